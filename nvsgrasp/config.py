@@ -1,0 +1,280 @@
+"""Typed, frozen configuration: one pydantic model per stage, composed into :class:`PipelineConfig`.
+
+Defaults are the paper's settings (Kashyap, Andreasson, Stoyanov, RSS 2024 workshop; DESIGN.md §1)
+unless a field says otherwise. Every field has its unit in its name or docstring. A typo in a YAML
+file or a ``--set`` override fails at load with the field's dotted name (``extra="forbid"``).
+
+Profiles (``paper``, ``demo``, ``smoke``) are sets of overrides on these defaults; see
+:data:`PROFILES` and :func:`load_config`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+
+class _Stage(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
+
+
+class DatasetConfig(_Stage):
+    """Which scenes to read and how (GraspNet-1Billion layout, specs.md §1)."""
+
+    camera: Literal["realsense", "kinect"] = "realsense"
+    """Camera subfolder of each scene; GraspNet-1Billion has both, the synthetic twin writes realsense."""
+    synthetic_scenes: int = Field(3, ge=1, le=1000)
+    """Number of scenes of the built-in synthetic dataset when ``dataset = synthetic``."""
+    synthetic_width: int = Field(320, ge=32, le=4096)
+    """Image width of the synthetic dataset, px (GraspNet's is 1280)."""
+    synthetic_height: int = Field(180, ge=18, le=4096)
+    """Image height of the synthetic dataset, px (GraspNet's is 720)."""
+    synthetic_seed: int = 0
+    """Seed of the synthetic dataset generator (same seed = same scenes, byte for byte)."""
+
+
+class ViewsConfig(_Stage):
+    """Selection of the M real and N novel viewpoints (DESIGN.md §1, 'select views')."""
+
+    num_real: int = Field(3, ge=1, le=64)
+    """M: real views the splat is fitted from (paper: 3)."""
+    num_novel: int = Field(16, ge=0, le=255)
+    """N: novel viewpoints rendered from the splat (paper: 16)."""
+    real_center: int = Field(128, ge=0, le=255)
+    """Dataset view id of the middle real view on the 256-view sweep."""
+    real_spacing: int = Field(2, ge=1, le=64)
+    """Sweep steps between consecutive real views (small: an eye-in-hand camera that moves little)."""
+    novel_strategy: Literal["dataset", "synthesized"] = "dataset"
+    """``dataset``: the N dataset viewpoints nearest the real ones (each has a ground-truth image);
+    ``synthesized``: new poses between and around the real views (no ground truth)."""
+    novel_max_angle_deg: float = Field(30.0, gt=0, le=180)
+    """Novel views must look within this angle of the nearest real view's optical axis, degrees."""
+    synth_spread_deg: float = Field(10.0, gt=0, le=90)
+    """``synthesized`` strategy: how far around the real views new viewpoints go, degrees of arc."""
+    seed: int = 0
+    """Seed for any random choice in view selection."""
+
+
+class SplatConfig(_Stage):
+    """Gaussian-splat fit (SplaTAM-style mapping with known poses, specs.md §6) and rendering."""
+
+    backend: Literal["auto", "torch", "gsplat"] = "auto"
+    """Rasterizer: ``torch`` (pure PyTorch, CPU/GPU), ``gsplat`` (CUDA only), ``auto`` = gsplat if CUDA is there."""
+    iterations: int = Field(300, ge=0)
+    """Total optimisation iterations over all real views."""
+    init_stride: int = Field(1, ge=1, le=16)
+    """Initialise one Gaussian per ``init_stride``-th pixel in each direction (1 = every valid pixel)."""
+    isotropic: bool = True
+    """One scale per Gaussian (SplaTAM's default) instead of three."""
+    lr_scale: float = Field(1.0, gt=0)
+    """Multiplier on SplaTAM's per-parameter learning rates."""
+    seed: int = 0
+    """Seed for initialisation sub-sampling and frame sampling."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Torch device for fitting and rendering."""
+
+
+class DetectConfig(_Stage):
+    """6-DoF grasp detection per rendered view."""
+
+    detector: str = "contact_graspnet"
+    """Registered detector name: ``contact_graspnet`` (pretrained), ``antipodal`` (analytic), ``graspnet_baseline``."""
+    num_points: int = Field(20000, ge=256)
+    """Points sampled from each view's cropped cloud as the detector's input."""
+    min_score: float = Field(0.0, ge=0.0)
+    """Drop grasps scoring below this."""
+    max_grasps_per_view: int = Field(1000, ge=1)
+    """Keep at most this many grasps per view, best first."""
+    workspace_min_height_m: float = Field(0.005, ge=0.0)
+    """Workspace crop: keep scene points with z above this (removes the table top), m."""
+    workspace_max_height_m: float = Field(0.4, gt=0.0)
+    """Workspace crop: keep scene points with z below this, m."""
+    workspace_half_extent_m: float = Field(0.5, gt=0.0)
+    """Workspace crop: keep |x|, |y| below this (GraspNet's table is 1 m x 1 m), m."""
+    checkpoint: str | None = None
+    """Path of a user-supplied checkpoint (graspnet_baseline: checkpoint-rs.tar / checkpoint-kn.tar)."""
+    seed: int = 0
+    """Seed for input sub-sampling."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Torch device for the network."""
+
+
+class PostprocessConfig(_Stage):
+    """The three post-processing branches (raw, nms, cluster)."""
+
+    nms_translation_m: float = Field(0.03, gt=0)
+    """Pose-NMS: suppress when translation distance < this, m (paper and graspnetAPI: 0.03)."""
+    nms_rotation_deg: float = Field(15.0, gt=0, le=180)
+    """Pose-NMS: ... and rotation angle < this, degrees (paper: 15; graspnetAPI's default: 30)."""
+    cluster_top_fraction: float = Field(0.5, gt=0, le=1)
+    """Cluster branch: keep this top fraction by score before clustering (paper: 50 %)."""
+    cluster_translation_m: float = Field(0.05, gt=0)
+    """Cluster branch: translation radius of a cluster, m (paper: 0.05)."""
+    cluster_rotation_deg: float = Field(10.0, gt=0, le=180)
+    """Cluster branch: rotation radius of a cluster, degrees (paper: 10)."""
+
+
+class EvaluateConfig(_Stage):
+    """Force-closure evaluation and coverage (Dex-Net 2.0 style, specs.md §5)."""
+
+    friction_coefficients: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
+    """μ list: a grasp is force-closure if it is at any μ (paper); graspnetAPI's eval adds 1.2."""
+    max_width_m: float = Field(0.1, gt=0)
+    """Widths are clipped to [0, this] before evaluation, m (graspnetAPI: 0.1)."""
+    check_collision: bool = True
+    """Also test the evaluation gripper (specs.md §3.3) against objects and table with python-fcl."""
+
+    @field_validator("friction_coefficients")
+    @classmethod
+    def _mu_sorted_positive(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if not v:
+            raise ValueError("needs at least one friction coefficient")
+        if any(m <= 0 for m in v):
+            raise ValueError(f"friction coefficients must be > 0, got {list(v)}")
+        return tuple(sorted(v))
+
+
+class RunConfig(_Stage):
+    """Execution: concurrency and threads (the laptop's cores without oversubscription)."""
+
+    max_scenes_in_flight: int = Field(2, ge=1)
+    """Scenes processed concurrently by the flow's task runner."""
+    torch_threads: int = Field(1, ge=1)
+    """torch.set_num_threads inside each stage task."""
+    task_runner: Literal["threads", "dask"] = "threads"
+    """``threads``: ThreadPoolTaskRunner; ``dask``: prefect-dask's DaskTaskRunner at ``dask_address``."""
+    dask_address: str | None = None
+    """Address of a running Dask scheduler (``tcp://host:8786``) for the ``dask`` runner."""
+
+
+class PipelineConfig(_Stage):
+    """All stage configs; the unit saved (as plain data) with every run."""
+
+    dataset: DatasetConfig = DatasetConfig()
+    views: ViewsConfig = ViewsConfig()
+    splat: SplatConfig = SplatConfig()
+    detect: DetectConfig = DetectConfig()
+    postprocess: PostprocessConfig = PostprocessConfig()
+    evaluate: EvaluateConfig = EvaluateConfig()
+    run: RunConfig = RunConfig()
+
+    @model_validator(mode="after")
+    def _dask_needs_address(self) -> "PipelineConfig":
+        if self.run.task_runner == "dask" and not self.run.dask_address:
+            raise ValueError("run.dask_address is required when run.task_runner = 'dask'")
+        return self
+
+
+#: Overrides per profile, applied on top of the defaults (and under the user's own overrides).
+PROFILES: dict[str, dict[str, dict[str, Any]]] = {
+    # The paper's settings; the defaults are already the paper's.
+    "paper": {},
+    # The README demo on the synthetic dataset: minutes on a laptop.
+    "demo": {
+        "dataset": {"synthetic_scenes": 3},
+    },
+    # Tiny images, few iterations: seconds per scene, for tests.
+    "smoke": {
+        "dataset": {"synthetic_scenes": 2, "synthetic_width": 96, "synthetic_height": 54},
+        "views": {"num_novel": 4},
+        "splat": {"iterations": 20, "init_stride": 2},
+        "detect": {"detector": "antipodal", "num_points": 2048, "max_grasps_per_view": 200},
+    },
+}
+
+
+class ConfigError(ValueError):
+    """A configuration value was rejected; the message names the dotted field."""
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """Turn ``section.field=value`` into a nested dict; the value is parsed as YAML (numbers, lists, ...)."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected section.field=value")
+    key, raw = text.split("=", 1)
+    parts = [p for p in key.strip().split(".") if p]
+    if len(parts) < 2:
+        raise ConfigError(f"--set {text!r}: the key must be section.field (e.g. views.num_novel)")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--set {text!r}: value is not valid YAML: {exc}") from None
+    if isinstance(value, list):
+        value = tuple(value)
+    nested: dict[str, Any] = {parts[-1]: value}
+    for p in reversed(parts[:-1]):
+        nested = {p: nested}
+    return nested
+
+
+def _format_error(exc: ValidationError, source: str) -> str:
+    msgs = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "<root>"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown field"
+        msgs.append(f"{loc}: {msg} (got {err.get('input')!r})" if err["type"] != "missing" else f"{loc}: {msg}")
+    return f"{source}: " + "; ".join(msgs)
+
+
+def build_config(
+    profile: str = "paper",
+    overrides: dict[str, Any] | None = None,
+    sets: list[str] | tuple[str, ...] = (),
+    source: str = "config",
+) -> PipelineConfig:
+    """Defaults ← profile ← ``overrides`` (nested dict, e.g. from YAML) ← ``sets`` (``section.field=value``).
+
+    Raises:
+        ConfigError: unknown profile, unknown field, or a rejected value, naming the dotted field.
+    """
+    if profile not in PROFILES:
+        raise ConfigError(f"unknown profile {profile!r}; choose one of {sorted(PROFILES)}")
+    data: dict[str, Any] = _deep_merge({}, PROFILES[profile])
+    if overrides:
+        if not isinstance(overrides, dict):
+            raise ConfigError(f"{source}: expected a mapping of sections, got {type(overrides).__name__}")
+        data = _deep_merge(data, overrides)
+    for s in sets:
+        data = _deep_merge(data, parse_override(s))
+    try:
+        return PipelineConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_error(exc, source)) from None
+
+
+def load_config(
+    profile: str = "paper", path: str | Path | None = None, sets: list[str] | tuple[str, ...] = ()
+) -> PipelineConfig:
+    """Build a config from a profile, an optional YAML file and ``--set`` overrides."""
+    overrides: dict[str, Any] = {}
+    source = "config"
+    if path is not None:
+        p = Path(path)
+        source = str(p)
+        if not p.is_file():
+            raise ConfigError(f"{p}: config file not found")
+        try:
+            overrides = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{p}: not valid YAML: {exc}") from None
+    return build_config(profile, overrides, sets, source=source)
+
+
+def config_to_dict(cfg: BaseModel) -> dict[str, Any]:
+    """Plain JSON-able data of a config (tuples become lists); what manifests store."""
+    return cfg.model_dump(mode="json")
