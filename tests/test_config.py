@@ -1,0 +1,77 @@
+"""Stage configs: paper defaults, YAML and --set overrides, and messages that name the field."""
+
+from __future__ import annotations
+
+import pytest
+
+from nvsgrasp.config import PROFILES, ConfigError, PipelineConfig, build_config, load_config, parse_override
+
+
+def test_paper_defaults():
+    c = PipelineConfig()
+    assert (c.views.num_real, c.views.num_novel) == (3, 16)
+    assert (c.postprocess.nms_translation_m, c.postprocess.nms_rotation_deg) == (0.03, 15.0)
+    assert (c.postprocess.cluster_translation_m, c.postprocess.cluster_rotation_deg) == (0.05, 10.0)
+    assert c.postprocess.cluster_top_fraction == 0.5
+    assert c.evaluate.friction_coefficients == (0.2, 0.4, 0.6, 0.8, 1.0)
+    assert build_config("paper") == c
+
+
+def test_every_field_is_documented():
+    for section, model in PipelineConfig.model_fields.items():
+        sub = model.annotation
+        for name, field in sub.model_fields.items():
+            assert field.description, f"{section}.{name} has no docstring"
+
+
+def test_frozen_and_extra_forbid():
+    c = PipelineConfig()
+    with pytest.raises(Exception):
+        c.views.num_real = 5  # type: ignore[misc]
+    with pytest.raises(ConfigError, match=r"views\.num_rel: unknown field"):
+        build_config(overrides={"views": {"num_rel": 2}})
+    with pytest.raises(ConfigError, match=r"viewz: unknown field"):
+        build_config(overrides={"viewz": {}})
+
+
+def test_set_overrides_and_messages():
+    c = build_config("paper", sets=["views.num_novel=8", "postprocess.nms_rotation_deg=30",
+                                    "evaluate.friction_coefficients=[1.2, 0.2, 0.4]"])
+    assert c.views.num_novel == 8 and c.postprocess.nms_rotation_deg == 30.0
+    assert c.evaluate.friction_coefficients == (0.2, 0.4, 1.2)  # sorted
+    with pytest.raises(ConfigError, match=r"views\.num_real: Input should be greater than or equal to 1"):
+        build_config(sets=["views.num_real=0"])
+    with pytest.raises(ConfigError, match=r"postprocess\.nms_translation_m: .*valid number"):
+        build_config(sets=["postprocess.nms_translation_m=far"])
+    with pytest.raises(ConfigError, match=r"evaluate\.friction_coefficients: .*must be > 0"):
+        build_config(sets=["evaluate.friction_coefficients=[0, 0.2]"])
+    with pytest.raises(ConfigError, match=r"expected section\.field=value"):
+        parse_override("views.num_real")
+    with pytest.raises(ConfigError, match=r"must be section\.field"):
+        parse_override("num_real=3")
+    with pytest.raises(ConfigError, match=r"unknown profile 'fast'"):
+        build_config("fast")
+    with pytest.raises(ConfigError, match=r"run\.dask_address is required"):
+        build_config(sets=["run.task_runner=dask"])
+
+
+def test_yaml_file(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("views:\n  num_novel: 4\nsplat:\n  iterations: 7\n")
+    c = load_config("demo", p, ["splat.iterations=9"])
+    assert c.views.num_novel == 4 and c.splat.iterations == 9  # --set wins over the file
+    p.write_text("views:\n  num_novel: [\n")
+    with pytest.raises(ConfigError, match=r"c\.yaml: not valid YAML"):
+        load_config("demo", p)
+    p.write_text("views:\n  novel_strategy: sideways\n")
+    with pytest.raises(ConfigError, match=r"c\.yaml: views\.novel_strategy"):
+        load_config("demo", p)
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config("demo", tmp_path / "none.yaml")
+
+
+def test_profiles_are_valid():
+    for name in PROFILES:
+        build_config(name)
+    smoke = build_config("smoke")
+    assert smoke.dataset.synthetic_width < PipelineConfig().dataset.synthetic_width
