@@ -84,7 +84,6 @@ def cmd_detect(args: argparse.Namespace) -> int:
     import numpy as np
 
     from nvsgrasp.config import build_config
-    from nvsgrasp.detect import detect_cloud
 
     cloud_path = Path(args.cloud)
     if not cloud_path.is_file():
@@ -101,6 +100,8 @@ def cmd_detect(args: argparse.Namespace) -> int:
     if args.detector:
         sets.append(f"detect.detector={args.detector}")
     cfg = build_config("paper", sets=sets).detect
+    from nvsgrasp.detect import detect_cloud
+
     grasps = detect_cloud(pts.astype(np.float32), cfg, T_scene_cam=T)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
