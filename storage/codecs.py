@@ -1,0 +1,218 @@
+"""Payload codecs: Parquet for tables (pyarrow), NPZ for arrays (numpy), one pair per payload kind.
+
+Every payload written here opens with plain pandas / pyarrow / numpy, without nvsgrasp
+(``pd.read_parquet(path)``, ``np.load(path)``); docs/formats.md lists every file, column, dtype and
+unit. Decoders check the columns / arrays a payload must have and raise
+:class:`storage.store.ArtifactError` naming the file and what is missing.
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Mapping
+
+import numpy as np
+import pandas as pd
+
+from nvsgrasp.grasps import GRASPNET_COLUMNS, PROVENANCE_COLUMNS, GraspSet
+from storage.store import ArtifactError, ArtifactRef, ArtifactStore
+
+
+# Required columns per table payload (DESIGN.md §4); extra columns are allowed.
+VIEWS_COLUMNS = ["view_id", "kind", "pose", "has_gt", "source"]
+OBJECTS_COLUMNS = ["object_id", "name", "mesh_path", "pose"]
+METRICS_COLUMNS = ["view_id", "kind", "psnr", "ms_ssim", "lpips", "depth_l1"]
+EVAL_COLUMNS = ["set", "owner_object_id", "min_mu", "fc", "collision", "fc_collision_free"]
+SUMMARY_COLUMNS = ["set", "n_grasps", "n_fc", "n_fc_collision_free", "n_objects", "n_covered", "coverage"]
+GRASP_COLUMNS = [*GRASPNET_COLUMNS, *PROVENANCE_COLUMNS]
+
+# File names of the payloads (DESIGN.md §4's table).
+SCENE_NPZ, OBJECTS_PARQUET = "scene.npz", "objects.parquet"
+VIEWS_PARQUET = "views.parquet"
+SPLAT_NPZ = "splat.npz"
+RENDER_NPZ, METRICS_PARQUET = "render.npz", "metrics.parquet"
+GRASPS_PARQUET = "grasps.parquet"
+EVAL_PARQUET, SUMMARY_PARQUET = "eval.parquet", "summary.parquet"
+
+_PARAM, _HISTORY = "param__", "history__"
+
+
+# ---------------------------------------------------------------------- generic
+def encode_table(df: pd.DataFrame) -> bytes:
+    """A DataFrame as Parquet bytes (pyarrow, no index)."""
+    buf = io.BytesIO()
+    df.reset_index(drop=True).to_parquet(buf, engine="pyarrow", index=False)
+    return buf.getvalue()
+
+
+def decode_table(data: bytes, source: str, required: list[str] | None = None) -> pd.DataFrame:
+    """Parquet bytes as a DataFrame; ``source`` (the file) names it in errors."""
+    try:
+        df = pd.read_parquet(io.BytesIO(data), engine="pyarrow")
+    except Exception as exc:  # pyarrow raises ArrowInvalid, OSError, ... for broken files
+        raise ArtifactError(f"{source}: not a readable Parquet file ({exc})") from None
+    missing = [c for c in (required or []) if c not in df.columns]
+    if missing:
+        raise ArtifactError(f"{source}: missing column(s) {missing}")
+    return df
+
+
+def encode_arrays(arrays: Mapping[str, np.ndarray], compress: bool = True) -> bytes:
+    """Named arrays as NPZ bytes (no pickled objects: every array must have a numeric/bool/str dtype)."""
+    buf = io.BytesIO()
+    clean = {}
+    for k, v in arrays.items():
+        a = np.asarray(v)
+        if a.dtype == object:
+            raise ValueError(f"array {k!r}: object arrays cannot be stored without pickle; convert to str or numbers")
+        clean[k] = a
+    (np.savez_compressed if compress else np.savez)(buf, **clean)
+    return buf.getvalue()
+
+
+def decode_arrays(data: bytes, source: str, required: list[str] | None = None) -> dict[str, np.ndarray]:
+    """NPZ bytes as a dict of arrays (``allow_pickle=False``)."""
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            out = {k: z[k] for k in z.files}
+    except Exception as exc:
+        raise ArtifactError(f"{source}: not a readable NPZ file ({exc})") from None
+    missing = [k for k in (required or []) if k not in out]
+    if missing:
+        raise ArtifactError(f"{source}: missing array(s) {missing}")
+    return out
+
+
+def _src(store: ArtifactStore, ref: ArtifactRef, name: str) -> str:
+    return f"{ref.uri}/{name}"
+
+
+def read_table(store: ArtifactStore, ref: ArtifactRef, name: str, required: list[str] | None = None) -> pd.DataFrame:
+    """A verified table payload of an artifact."""
+    return decode_table(store.read_bytes(ref, name), _src(store, ref, name), required)
+
+
+def read_arrays(store: ArtifactStore, ref: ArtifactRef, name: str, required: list[str] | None = None) -> dict:
+    """A verified NPZ payload of an artifact."""
+    return decode_arrays(store.read_bytes(ref, name), _src(store, ref, name), required)
+
+
+# ---------------------------------------------------------------------- poses
+def poses_to_column(poses: np.ndarray) -> list[list[float]]:
+    """(N, 4, 4) poses -> a ``pose`` column: one list of 16 float64 per row (row-major)."""
+    return [row.tolist() for row in np.asarray(poses, dtype=np.float64).reshape(-1, 16)]
+
+
+def column_to_poses(column: pd.Series) -> np.ndarray:
+    """A ``pose`` column (16 floats per row) -> (N, 4, 4) float64."""
+    if len(column) == 0:
+        return np.zeros((0, 4, 4))
+    return np.stack([np.asarray(p, dtype=np.float64).reshape(4, 4) for p in column])
+
+
+# ---------------------------------------------------------------------- load
+def encode_scene(K: np.ndarray, poses: np.ndarray, width: int, height: int, objects: pd.DataFrame) -> dict[str, bytes]:
+    """Payload of the ``load`` stage: scene.npz (K, poses, image_size) + objects.parquet."""
+    arrays = {
+        "K": np.asarray(K, np.float64),
+        "poses": np.asarray(poses, np.float64),
+        "image_size": np.array([width, height], np.int64),
+    }
+    return {SCENE_NPZ: encode_arrays(arrays), OBJECTS_PARQUET: encode_table(objects)}
+
+
+def read_scene(store: ArtifactStore, ref: ArtifactRef) -> tuple[dict[str, np.ndarray], pd.DataFrame]:
+    """(scene.npz arrays, objects table) of a ``load`` artifact."""
+    arrays = read_arrays(store, ref, SCENE_NPZ, ["K", "poses", "image_size"])
+    return arrays, read_table(store, ref, OBJECTS_PARQUET, OBJECTS_COLUMNS)
+
+
+# ---------------------------------------------------------------------- views
+def encode_views(views: pd.DataFrame) -> dict[str, bytes]:
+    """Payload of the ``views`` stage (views.parquet); checks the required columns first."""
+    missing = [c for c in VIEWS_COLUMNS if c not in views.columns]
+    if missing:
+        raise ValueError(f"views table: missing column(s) {missing}")
+    return {VIEWS_PARQUET: encode_table(views)}
+
+
+def read_views(store: ArtifactStore, ref: ArtifactRef) -> pd.DataFrame:
+    return read_table(store, ref, VIEWS_PARQUET, VIEWS_COLUMNS)
+
+
+# ---------------------------------------------------------------------- splat
+def encode_splat(params: Mapping[str, np.ndarray], history: Mapping[str, np.ndarray]) -> dict[str, bytes]:
+    """Payload of the ``splat`` stage: splat.npz with ``param__<name>`` and ``history__<name>`` arrays."""
+    arrays = {f"{_PARAM}{k}": np.asarray(v) for k, v in params.items()}
+    arrays.update({f"{_HISTORY}{k}": np.asarray(v) for k, v in history.items()})
+    return {SPLAT_NPZ: encode_arrays(arrays)}
+
+
+def read_splat(store: ArtifactStore, ref: ArtifactRef) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(params, history) of a ``splat`` artifact."""
+    arrays = read_arrays(store, ref, SPLAT_NPZ)
+    params = {k[len(_PARAM):]: v for k, v in arrays.items() if k.startswith(_PARAM)}
+    history = {k[len(_HISTORY):]: v for k, v in arrays.items() if k.startswith(_HISTORY)}
+    if not params:
+        raise ArtifactError(f"{_src(store, ref, SPLAT_NPZ)}: holds no {_PARAM}* arrays")
+    return params, history
+
+
+# ---------------------------------------------------------------------- render
+def encode_render(
+    view_ids: np.ndarray, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray | None, metrics: pd.DataFrame
+) -> dict[str, bytes]:
+    """Payload of the ``render`` stage: render.npz (view_ids, rgb, depth[, valid]) + metrics.parquet."""
+    view_ids = np.asarray(view_ids, np.int64)
+    rgb = np.asarray(rgb)
+    depth = np.asarray(depth, np.float32)
+    v = len(view_ids)
+    if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[0] != v or rgb.shape[3] != 3:
+        raise ValueError(f"render rgb: expected ({v}, H, W, 3) uint8, got {rgb.dtype} {rgb.shape}")
+    if depth.shape != rgb.shape[:3]:
+        raise ValueError(f"render depth: expected shape {rgb.shape[:3]}, got {depth.shape}")
+    arrays = {"view_ids": view_ids, "rgb": rgb, "depth": depth}
+    if valid is not None:
+        arrays["valid"] = np.asarray(valid, bool).reshape(rgb.shape[:3])
+    missing = [c for c in METRICS_COLUMNS if c not in metrics.columns]
+    if missing:
+        raise ValueError(f"render metrics table: missing column(s) {missing}")
+    return {RENDER_NPZ: encode_arrays(arrays), METRICS_PARQUET: encode_table(metrics)}
+
+
+def read_render(store: ArtifactStore, ref: ArtifactRef) -> dict[str, np.ndarray]:
+    """render.npz arrays of a ``render`` artifact (view_ids, rgb, depth, valid if stored)."""
+    return read_arrays(store, ref, RENDER_NPZ, ["view_ids", "rgb", "depth"])
+
+
+def read_metrics(store: ArtifactStore, ref: ArtifactRef) -> pd.DataFrame:
+    return read_table(store, ref, METRICS_PARQUET, METRICS_COLUMNS)
+
+
+# ---------------------------------------------------------------------- grasps (detect, post-*)
+def encode_grasps(grasps: GraspSet) -> dict[str, bytes]:
+    """Payload of ``detect`` and ``post-*``: grasps.parquet (GraspSet.to_frame, scene frame)."""
+    return {GRASPS_PARQUET: encode_table(grasps.to_frame())}
+
+
+def read_grasps(store: ArtifactStore, ref: ArtifactRef) -> GraspSet:
+    src = _src(store, ref, GRASPS_PARQUET)
+    df = read_table(store, ref, GRASPS_PARQUET, GRASP_COLUMNS)
+    return GraspSet.from_frame(df, source=src)
+
+
+# ---------------------------------------------------------------------- eval-*
+def encode_eval(table: pd.DataFrame, summary: pd.DataFrame) -> dict[str, bytes]:
+    """Payload of ``eval-*``: eval.parquet (one row per grasp) + summary.parquet (one row per set)."""
+    for name, df, req in (("eval table", table, EVAL_COLUMNS), ("eval summary", summary, SUMMARY_COLUMNS)):
+        missing = [c for c in req if c not in df.columns]
+        if missing:
+            raise ValueError(f"{name}: missing column(s) {missing}")
+    return {EVAL_PARQUET: encode_table(table), SUMMARY_PARQUET: encode_table(summary)}
+
+
+def read_eval(store: ArtifactStore, ref: ArtifactRef) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """(eval table, summary) of an ``eval-*`` artifact."""
+    return (read_table(store, ref, EVAL_PARQUET, EVAL_COLUMNS), read_table(store, ref, SUMMARY_PARQUET, SUMMARY_COLUMNS))
+
+

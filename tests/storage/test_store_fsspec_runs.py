@@ -1,0 +1,95 @@
+"""fsspec URL roots, run.json, and the ls/show/path/gc functions behind `nvsgrasp artifacts`."""
+
+import uuid
+
+import fsspec
+import pytest
+
+import storage
+from storage import ArtifactError, ArtifactStore
+from storage.runs import make_run_key, read_run, validate_run, write_report_files, write_run
+
+K1, K2, K3 = "1111111111111111", "2222222222222222", "3333333333333333"
+
+
+def _run_doc(store, run_key, keys, created):
+    return {
+        "run_key": run_key, "created": created, "dataset": "synthetic", "profile": "smoke", "config": {},
+        "scenes": {"0000": {"status": "completed", "error": None,
+                            "artifacts": {"views": {"key": k, "path": store.ref("views", "0000", k).uri} for k in keys}}},
+        "report": None,
+    }
+
+
+def test_memory_root_round_trip_and_corruption():
+    root = f"memory://nvs-{uuid.uuid4().hex[:8]}"
+    store = ArtifactStore(root)
+    assert store.root.startswith("memory://")
+    ref = store.save("views", "0000", K1, {"views.parquet": b"abc" * 50})
+    assert ref.uri.startswith("memory://") and ref.uri.endswith(f"/scenes/0000/views/{K1}")
+    assert store.check("views", "0000", K1).state == "valid"
+    assert store.read_bytes(ref, "views.parquet") == b"abc" * 50
+    fs = fsspec.filesystem("memory")
+    fs.pipe_file(f"{ref.uri}/views.parquet", b"abc")  # truncated behind the store's back
+    with pytest.warns(storage.CorruptArtifactWarning):
+        assert store.find("views", "0000", K1) is None
+    store.save("views", "0000", K1, {"views.parquet": b"abc" * 50})
+    assert store.find("views", "0000", K1) == ref
+    rows = storage.list_artifacts(root)
+    assert [(r["scene"], r["stage"], r["key"], r["status"]) for r in rows] == [("0000", "views", K1, "valid")]
+    assert storage.artifact_path(root, "views", "0000", "latest", "views.parquet") == f"{ref.uri}/views.parquet"
+
+
+def test_run_json_schema(tmp_path):
+    store = ArtifactStore(tmp_path)
+    rk = make_run_key("synthetic", ["0000"], "smoke", {"a": 1})
+    assert rk == make_run_key("synthetic", ["0000"], "smoke", {"a": 1}) != make_run_key("synthetic", ["0001"], "smoke", {"a": 1})
+    doc = _run_doc(store, rk, [K1], "2026-01-01T00:00:00+00:00")
+    path = write_run(store, doc)
+    assert path == str(tmp_path / "runs" / rk / "run.json")
+    assert read_run(store, rk) == doc
+    bad = {**doc, "extra": 1}
+    with pytest.raises(ValueError, match="expected fields"):
+        validate_run(bad)
+    failed = {**doc, "scenes": {"0000": {"status": "failed", "error": None, "artifacts": {}}}}
+    with pytest.raises(ValueError, match="needs its error"):
+        validate_run(failed)
+    with pytest.raises(storage.InvalidName):
+        write_report_files(store, rk, {"../x.png": b""})
+    out = write_report_files(store, rk, {"report.md": b"# hi", "scenes/0000/grasps.png": b"png"})
+    assert (tmp_path / "runs" / rk / "report" / "scenes" / "0000" / "grasps.png").read_bytes() == b"png"
+    assert out["report.md"].endswith("report/report.md")
+
+
+def test_show_and_path_latest(tmp_path):
+    store = ArtifactStore(tmp_path)
+    store.save("detect", "0003", K1, {"grasps.parquet": b"1"})
+    store.save("detect", "0003", K2, {"grasps.parquet": b"2"})
+    shown = storage.show_artifact(tmp_path, "detect", "0003", "latest")
+    assert shown["key"] == K2 and shown["status"] == "valid" and shown["files"]["grasps.parquet"]["size"] == 1
+    assert storage.artifact_path(tmp_path, "detect", "0003", K1) == str(tmp_path / "scenes" / "0003" / "detect" / K1)
+    with pytest.raises(ArtifactError, match="no valid detect artifact for scene 0004"):
+        storage.show_artifact(tmp_path, "detect", "0004", "latest")
+    with pytest.raises(ArtifactError, match="no such artifact"):
+        storage.show_artifact(tmp_path, "detect", "0003", K3)
+
+
+def test_gc_keeps_what_recent_runs_use(tmp_path):
+    store = ArtifactStore(tmp_path)
+    for k in (K1, K2, K3):
+        store.save("views", "0000", k, {"views.parquet": k.encode()})
+    old = make_run_key("d", ["0000"], "smoke", {"v": 1})
+    new = make_run_key("d", ["0000"], "smoke", {"v": 2})
+    write_run(store, _run_doc(store, old, [K1], "2026-01-01T00:00:00+00:00"))
+    write_run(store, _run_doc(store, new, [K2], "2026-01-02T00:00:00+00:00"))
+    (tmp_path / "scenes" / "0000" / "views" / ".tmp-leftover").mkdir()
+    dry = storage.gc(tmp_path, keep_runs=1, dry_run=True)
+    assert sorted(dry) == sorted([str(tmp_path / "runs" / old), str(tmp_path / "scenes/0000/views" / K1),
+                                  str(tmp_path / "scenes/0000/views" / K3),
+                                  str(tmp_path / "scenes/0000/views/.tmp-leftover")])
+    assert store.check("views", "0000", K1).state == "valid"  # dry run removed nothing
+    assert sorted(storage.gc(tmp_path, keep_runs=1)) == sorted(dry)
+    assert [r["key"] for r in storage.list_artifacts(tmp_path)] == [K2]
+    assert storage.gc(tmp_path, keep_runs=1) == []
+    with pytest.raises(ValueError, match="keep_runs"):
+        storage.gc(tmp_path, keep_runs=-1)
