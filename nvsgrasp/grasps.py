@@ -14,12 +14,12 @@ only at the graspnetAPI boundary (:meth:`GraspSet.to_graspnet_array`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 
-from nvsgrasp.geometry import is_rotation
+from nvsgrasp.geometry import as_pose, invert, is_rotation
 
 #: The 17 GraspNet columns, in their on-disk order (specs.md §2.1).
 ROTATION_COLUMNS = [f"r{i}{j}" for i in range(3) for j in range(3)]
@@ -275,3 +275,43 @@ def concat(sets: Iterable[GraspSet]) -> GraspSet:
         detector=np.concatenate([s.detector for s in sets]),
         extra={k: np.concatenate([s.extra[k] for s in sets]) for k in keys},
     )
+
+
+def to_graspnet_dumps(grasps: GraspSet, poses: Mapping[int, np.ndarray] | np.ndarray) -> dict[int, np.ndarray]:
+    """Split scene-frame grasps by view into graspnetAPI dump arrays, each in its view's camera frame.
+
+    graspnetAPI's evaluation reads one ``(N, 17)`` float array per view, in that view's camera
+    frame (specs.md §2.1); this returns those arrays so that a caller can save them (as
+    ``scene_%04d/<camera>/%04d.npy``) and run graspnetAPI's own evaluation on our grasps. A
+    post-processed set carries a ``set`` column in which one grasp may appear several times:
+    select one set (e.g. with :func:`nvsgrasp.postprocess.split_sets` or a mask) before exporting.
+
+    Args:
+        grasps: grasps in the scene frame with their ``view_id`` provenance.
+        poses: T_scene_cam per view id, either a mapping ``view_id -> (4, 4)`` or a
+            ``(V, 4, 4)`` array indexed by view id (e.g. ``Scene.poses``).
+
+    Returns:
+        ``{view_id: (N_v, 17) float64}`` in ascending view-id order; rows keep their input order.
+
+    Raises:
+        ValueError: a grasp has no view (``view_id`` < 0) or its view has no pose in ``poses``.
+    """
+    if len(grasps) and np.any(grasps.view_id < 0):
+        n_bad = int((grasps.view_id < 0).sum())
+        raise ValueError(f"grasps: {n_bad} grasp(s) have no view (view_id < 0); cannot place them in a camera frame")
+    if isinstance(poses, np.ndarray):
+        arr = np.asarray(poses, dtype=np.float64)
+        if arr.ndim != 3 or arr.shape[1:] != (4, 4):
+            raise ValueError(f"poses: expected a (V, 4, 4) array or a mapping view_id -> (4, 4), got shape {arr.shape}")
+        lookup = {i: arr[i] for i in range(len(arr))}
+    else:
+        lookup = dict(poses)
+    out: dict[int, np.ndarray] = {}
+    for view in np.unique(grasps.view_id):
+        v = int(view)
+        if v not in lookup:
+            raise ValueError(f"poses: no pose for view_id {v} (have {len(lookup)} view(s))")
+        T_scene_cam = as_pose(lookup[v], name=f"poses[{v}]")
+        out[v] = grasps.subset(grasps.view_id == view).transformed(invert(T_scene_cam)).to_graspnet_array()
+    return out
