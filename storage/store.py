@@ -132,8 +132,13 @@ class ArtifactStore:
     def runs_dir(self) -> str:
         return self._join("runs")
 
-    def datasets_dir(self) -> str:
-        return self._join("datasets")
+    def local_datasets_dir(self) -> str:
+        """Local folder for generated datasets: ``<root>/datasets`` for a local root; for a URL root
+        (datasets must be local files for the reader) ``$NVSGRASP_DATASETS`` or ``~/.cache/nvsgrasp/datasets``."""
+        if self.local:
+            return self._join("datasets")
+        return os.environ.get("NVSGRASP_DATASETS") or os.path.join(
+            os.path.expanduser("~"), ".cache", "nvsgrasp", "datasets")
 
     def join(self, *parts: str) -> str:
         """Path below the root; every part must be a safe single component."""

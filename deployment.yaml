@@ -1,0 +1,32 @@
+# Prefect deployments of nvsgrasp. This file follows the prefect.yaml schema and is used with
+#   prefect deploy --prefect-file deployment.yaml --all
+# from the repository root (docs/flow.md has the whole laptop path: server, pool, deploy, worker, run).
+# PROJECT_ROOT must be exported at deploy time (the Makefile does): the worker's flow-run process
+# starts in that folder. If it is unset, `prefect deploy` still succeeds but stores the literal
+# text, and runs then fail to find the folder (prefect.md §2.1).
+name: nvsgrasp
+prefect-version: 3.9.4
+
+build: null
+push: null
+pull:
+  - prefect.deployments.steps.set_working_directory:
+      directory: "{{ $PROJECT_ROOT }}"
+
+deployments:
+  - name: local
+    description: >-
+      The nvs-grasp pipeline on a laptop: a process work pool, the synthetic demo by default.
+      Override parameters with -p, e.g. -p profile=smoke -p num_scenes=1.
+    entrypoint: flows/nvs_grasp.py:nvs_grasp
+    # The synthetic demo (README): 3 scenes of the built-in dataset, demo profile, ./artifacts.
+    parameters:
+      dataset: synthetic
+      profile: demo
+      num_scenes: 3
+      artifacts: ./artifacts
+    work_pool:
+      name: local
+      work_queue_name: default
+      job_variables: {}
+    schedules: []

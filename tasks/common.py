@@ -1,0 +1,145 @@
+"""What every stage task shares: the key → reuse-or-compute → save protocol, versions, retry policy.
+
+A stage task body is always the same five steps (STYLE §8.10): compute the artifact key, return
+the existing artifact if it is valid, otherwise call one nvsgrasp function, save the payload
+through storage, return an :class:`~storage.ArtifactRef`. :func:`run_stage` is those steps; the
+task modules only say which nvsgrasp function to call and how to encode its output.
+"""
+
+from __future__ import annotations
+
+import logging
+import platform
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any, Callable, Mapping
+
+from prefect import get_run_logger
+from prefect.cache_policies import NO_CACHE
+from prefect.exceptions import MissingContextError
+
+from storage import ArtifactRef, ArtifactStore, artifact_key
+from storage.store import timed
+
+#: Bump a stage's version when its algorithm or payload changes: old artifacts then stop matching.
+STAGE_VERSIONS: dict[str, int] = {
+    "load": 1, "views": 1, "splat": 1, "render": 1, "detect": 1, "post": 1, "eval": 1,
+}
+
+#: Options every stage task shares: the artifact store is the only cache (DESIGN §5), so Prefect
+#: neither caches nor persists results; Prefect still records each task run and its state.
+STAGE_TASK_OPTIONS: dict[str, Any] = dict(cache_policy=NO_CACHE, persist_result=False)
+
+
+@dataclass(frozen=True)
+class SceneInput:
+    """Where a scene's input files are: the dataset root, the scene id and the camera."""
+
+    dataset_root: str
+    scene_id: int
+    camera: str = "realsense"
+
+
+def logger() -> logging.Logger | logging.LoggerAdapter:
+    """Prefect's run logger inside a task or flow (shows in the UI), the 'tasks' logger outside."""
+    try:
+        return get_run_logger()
+    except MissingContextError:
+        return logging.getLogger("tasks")
+
+
+def is_transient(exc: BaseException) -> bool:
+    """Failures worth retrying: I/O timeouts, dropped connections, CUDA out-of-memory.
+
+    A deterministic bug or bad input (ValueError, DatasetError, shape errors) is not: it fails
+    once, loudly, with its message.
+    """
+    if isinstance(exc, (TimeoutError, ConnectionError)):
+        return True
+    text = str(exc).lower()
+    return "cuda" in text and "out of memory" in text
+
+
+def retry_if_transient(task: Any, task_run: Any, state: Any) -> bool:
+    """Prefect ``retry_condition_fn``: retry only when :func:`is_transient` says so."""
+    try:
+        state.result()
+    except BaseException as exc:  # the task's own exception, re-raised by Prefect
+        return is_transient(exc)
+    return False
+
+
+#: Retry settings for stage tasks (transient causes only).
+RETRY_OPTIONS: dict[str, Any] = dict(retries=2, retry_delay_seconds=5, retry_condition_fn=retry_if_transient)
+
+
+@lru_cache(maxsize=1)
+def code_versions() -> dict[str, str]:
+    """Versions recorded in every manifest (what computed the artifact)."""
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for dist in ("nvsgrasp", "numpy", "torch", "open3d", "pandas", "pyarrow"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def set_torch_threads(n: int) -> None:
+    """torch intra-op threads for this stage (process-global; every task sets the same value)."""
+    import torch
+
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+
+
+def fingerprint_of(store: ArtifactStore, load_ref: ArtifactRef) -> str:
+    """The scene input fingerprint recorded by the load stage."""
+    return store.manifest(load_ref)["inputs"]["fingerprint"]
+
+
+def run_stage(
+    store: ArtifactStore,
+    stage: str,
+    scene: str,
+    config: Mapping[str, Any],
+    upstream: Mapping[str, ArtifactRef],
+    fingerprint: str,
+    compute: Callable[[], tuple[dict[str, bytes], dict[str, Any]]],
+    inputs: Mapping[str, Any] | None = None,
+) -> ArtifactRef:
+    """Return the valid artifact for these inputs, computing and saving it if needed.
+
+    Args:
+        stage: stage name (``post-nms``); its version is ``STAGE_VERSIONS[stage.split('-')[0]]``.
+        config: the stage's own config as plain data (part of the key and of the manifest).
+        upstream: upstream stage name -> ref (their keys are part of the key).
+        fingerprint: the scene's input fingerprint.
+        compute: called only when no valid artifact exists; returns (payload files, summary figures).
+        inputs: extra facts for the manifest's ``inputs`` (not part of the key).
+    """
+    version = STAGE_VERSIONS[stage.split("-")[0]]
+    up_keys = {name: ref.key for name, ref in upstream.items()}
+    key = artifact_key(stage, version, config, up_keys, fingerprint)
+    log = logger()
+    status = store.check(stage, scene, key)
+    if status.state == "valid":
+        log.info("%s/%s: reusing artifact %s", scene, stage, key)
+        return store.ref(stage, scene, key)
+    if status.state == "corrupt":
+        log.warning("%s/%s: corrupt artifact ignored and recomputed: %s", scene, stage, status.problem)
+    with timed() as t:
+        files, summary = compute()
+    manifest = {
+        "stage_version": version,
+        "inputs": {"upstream": up_keys, "fingerprint": fingerprint, **dict(inputs or {})},
+        "config": dict(config),
+        "code_version": code_versions(),
+        "duration_s": round(t.seconds, 4),
+        "summary": summary,
+    }
+    ref = store.save(stage, scene, key, files, manifest)
+    log.info("%s/%s: computed artifact %s in %.2f s", scene, stage, key, t.seconds)
+    return ref

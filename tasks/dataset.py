@@ -1,0 +1,48 @@
+"""The dataset step: resolve a GraspNet-layout root, or generate the synthetic one on demand."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from prefect import task
+
+from nvsgrasp.config import DatasetConfig
+from storage import ArtifactStore, hash_key
+from tasks.common import RETRY_OPTIONS, STAGE_TASK_OPTIONS, logger
+
+#: Views per synthetic scene (GraspNet's sweep; the views stage's defaults index into it).
+SYNTHETIC_NUM_VIEWS = 256
+
+
+def synthetic_dataset_name(cfg: DatasetConfig) -> str:
+    """``synthetic-<hash of the generator parameters>``; the scene count is not in it, because the
+    generator makes scene k independent of how many scenes are asked for (more scenes extend it)."""
+    params = {"seed": cfg.synthetic_seed, "width": cfg.synthetic_width, "height": cfg.synthetic_height,
+              "num_views": SYNTHETIC_NUM_VIEWS}
+    return f"synthetic-{hash_key(params)}"
+
+
+@task(name="dataset", task_run_name="dataset", **STAGE_TASK_OPTIONS, **RETRY_OPTIONS)
+def dataset_task(artifacts: str, dataset: str, cfg: DatasetConfig, num_scenes: int) -> str:
+    """The dataset root to read: ``dataset`` itself, or for ``synthetic`` the generated dataset.
+
+    The synthetic dataset lives under the store's datasets folder and is generated (or extended
+    to ``num_scenes`` scenes) only when missing; the generator is idempotent and renames each
+    scene into place, so a killed run leaves nothing half-written.
+
+    Raises:
+        FileNotFoundError: ``dataset`` is neither ``synthetic`` nor an existing folder.
+    """
+    if dataset != "synthetic":
+        root = Path(dataset).expanduser()
+        if not root.is_dir():
+            raise FileNotFoundError(f"dataset {dataset!r}: no such folder (give a GraspNet-layout root or 'synthetic')")
+        return str(root.resolve())
+    from nvsgrasp.data.synthetic import generate_dataset
+
+    out = os.path.join(ArtifactStore(artifacts).local_datasets_dir(), synthetic_dataset_name(cfg))
+    log = logger()
+    generate_dataset(out, num_scenes=num_scenes, seed=cfg.synthetic_seed, width=cfg.synthetic_width,
+                     height=cfg.synthetic_height, num_views=SYNTHETIC_NUM_VIEWS, progress=log.info)
+    return os.path.abspath(out)

@@ -1,0 +1,157 @@
+"""The reduce stage: read every finished scene's artifacts, build the dataset report, write it.
+
+:func:`write_report` is a plain function (also used by ``nvsgrasp report`` to rebuild a report
+from run.json); :func:`reduce_task` wraps it as a Prefect task and publishes the UI artifacts:
+the histograms as inline PNG (data URIs), the report as markdown, the per-scene table.
+"""
+
+from __future__ import annotations
+
+import base64
+import re
+from typing import Any, Mapping
+
+import numpy as np
+from prefect import task
+from prefect.artifacts import create_image_artifact, create_markdown_artifact, create_table_artifact
+
+from nvsgrasp import report as rp
+from storage import ArtifactRef, ArtifactStore, codecs
+from storage.runs import REPORT_DIR, report_dir, write_report_files
+from tasks.common import STAGE_TASK_OPTIONS, SceneInput, logger
+
+#: Novel views shown per scene in the render-vs-dataset check.
+VISUAL_VIEWS = 3
+#: Branch whose final grasps are drawn on a view (falls back to the first branch).
+VISUAL_BRANCH = "nms"
+
+
+def _scene_visuals(
+    store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef], si: SceneInput | None, branches: list[str]
+) -> dict[str, bytes]:
+    """Per-scene PNGs: rendered vs dataset images of a few novel views, and final grasps on a real view."""
+    from nvsgrasp.data.graspnet import DatasetError, load_scene
+
+    out: dict[str, bytes] = {}
+    if "views" not in refs or "render" not in refs:
+        return out
+    views = codecs.read_views(store, refs["views"])
+    r = codecs.read_render(store, refs["render"])
+    try:
+        sc = load_scene(si.dataset_root, si.scene_id, si.camera) if si is not None else None
+    except DatasetError as exc:
+        logger().warning("%s: no visual checks against the dataset images (%s)", scene, exc)
+        sc = None
+    if sc is not None:
+        gt = views[views["has_gt"] & (views["kind"] == "novel")]
+        if gt.empty:
+            gt = views[views["has_gt"]]
+        pick = gt.head(VISUAL_VIEWS)
+        if len(pick):
+            idx = [int(np.flatnonzero(r["view_ids"] == v)[0]) for v in pick["view_id"]]
+            ids = pick["view_id"].astype(int).tolist()
+            out[f"scenes/{scene}/render_vs_dataset.png"] = rp.render_check_png(
+                ids, r["rgb"][idx], np.stack([sc.rgb(i) for i in ids]), r["depth"][idx],
+                np.stack([sc.depth(i) for i in ids]))
+    branch = VISUAL_BRANCH if VISUAL_BRANCH in branches else branches[0]
+    post, ev = refs.get(f"post-{branch}"), refs.get(f"eval-{branch}")
+    if post is not None and ev is not None:
+        grasps = codecs.read_grasps(store, post)
+        table, _ = codecs.read_eval(store, ev)
+        keep = np.asarray(grasps.extra["set"]).astype(str) == "real+nvs"
+        real = views[views["kind"] == "real"].iloc[0]
+        k = int(np.flatnonzero(r["view_ids"] == int(real["view_id"]))[0])
+        image = sc.rgb(int(real["view_id"])) if sc is not None else r["rgb"][k]
+        arrays, _ = codecs.read_scene(store, refs["load"])
+        fc = table["fc"].to_numpy(bool)[keep]
+        out[f"scenes/{scene}/grasps_{branch}.png"] = rp.grasps_png(
+            image, arrays["K"], codecs.column_to_poses(views.loc[[real.name], "pose"])[0], grasps.subset(keep), fc,
+            title=f"scene {scene}, view {int(real['view_id'])}: {int(keep.sum())} grasps ({branch}, real+nvs), "
+                  f"{int(fc.sum())} force-closure")
+    return out
+
+
+def write_report(
+    artifacts: str,
+    run_key: str,
+    completed: Mapping[str, Mapping[str, ArtifactRef]],
+    failed: Mapping[str, str],
+    inputs: Mapping[str, SceneInput],
+    branches: list[str],
+    meta: Mapping[str, str] | None = None,
+) -> dict[str, Any]:
+    """Build and write ``runs/<run_key>/report/`` from the finished scenes' artifacts.
+
+    Args:
+        completed: scene -> stage -> ref, for the scenes that finished.
+        failed: scene -> error text, for the scenes that did not.
+        inputs: scene -> where its dataset files are (for the visual checks).
+        branches: post-processing branches in display order.
+
+    Returns:
+        report_dir, report_md (paths), files (relative name -> path), the report's tables as
+        records (counts, contributions, reconstruction) and ``figures`` (histogram name -> PNG bytes).
+    """
+    store = ArtifactStore(artifacts)
+    results = []
+    visuals: dict[str, bytes] = {}
+    for scene in sorted(completed):
+        refs = completed[scene]
+        summaries = {b: codecs.read_eval(store, refs[f"eval-{b}"])[1] for b in branches}
+        metrics = codecs.read_metrics(store, refs["render"]) if "render" in refs else None
+        results.append(rp.SceneResult(scene, summaries, metrics) if metrics is not None
+                       else rp.SceneResult(scene, summaries))
+        visuals.update(_scene_visuals(store, scene, refs, inputs.get(scene), branches))
+    scene_figs: dict[str, list[str]] = {}
+    for name in visuals:
+        scene_figs.setdefault(name.split("/")[1], []).append(name)
+    report = rp.build_report(results, failed, branches, meta=meta, scene_figures=scene_figs)
+    files: dict[str, bytes] = {f"{name}.parquet": codecs.encode_table(df) for name, df in report.tables.items()}
+    files.update(report.figures)
+    files.update(visuals)
+    files["report.md"] = report.markdown.encode()
+    written = write_report_files(store, run_key, files)
+    return {
+        "report_dir": store.uri_of(report_dir(store, run_key)),
+        "report_md": written["report.md"],
+        "files": written,
+        "markdown": report.markdown,
+        "tables": {k: v.to_dict("records") for k, v in report.tables.items()},
+        "figures": report.figures,
+    }
+
+
+def data_uri(png: bytes) -> str:
+    """A PNG as a ``data:`` URI (renders inline in the Prefect UI; prefect.md §1)."""
+    return "data:image/png;base64," + base64.b64encode(png).decode()
+
+
+def inline_figures(markdown: str, figures: Mapping[str, bytes]) -> str:
+    """report.md with its histogram links replaced by data URIs, for the Prefect UI."""
+    return re.sub(r"\]\(([\w.\-]+\.png)\)",
+                  lambda m: f"]({data_uri(figures[m.group(1)])})" if m.group(1) in figures else m.group(0), markdown)
+
+
+@task(name="reduce", task_run_name="reduce-{run_key}", **STAGE_TASK_OPTIONS)
+def reduce_task(
+    artifacts: str,
+    run_key: str,
+    completed: dict[str, dict[str, ArtifactRef]],
+    failed: dict[str, str],
+    inputs: dict[str, SceneInput],
+    branches: list[str],
+    meta: dict[str, str] | None = None,
+) -> dict[str, Any]:
+    """Write the dataset report and publish it in the Prefect UI; returns :func:`write_report`'s paths."""
+    out = write_report(artifacts, run_key, completed, failed, inputs, branches, meta)
+    figures = out.pop("figures")
+    for name, png in figures.items():
+        create_image_artifact(image_url=data_uri(png), key=name.removesuffix(".png").replace("_", "-"),
+                              description=f"{name} ({REPORT_DIR}/{name})")
+    create_markdown_artifact(key="nvs-grasp-report", markdown=inline_figures(out.pop("markdown"), figures),
+                             description=f"report.md of run {run_key}")
+    contrib = out["tables"]["contributions"]
+    if contrib:
+        create_table_artifact(key="nvs-grasp-contributions", table=contrib,
+                              description="novel-view contributions per scene and branch")
+    return out

@@ -1,0 +1,252 @@
+"""One Prefect task per stage: load, views, splat, render, detect, post (per branch), eval (per branch).
+
+Every task takes the artifact root, the scene's :class:`SceneInput`, the refs of its upstream
+artifacts and its own stage config, and returns an :class:`~storage.ArtifactRef`. The body is
+:func:`tasks.common.run_stage` around one nvsgrasp call; no algorithm lives here. Arrays travel
+through the artifact store, never through Prefect.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from prefect import task
+
+from nvsgrasp.config import (
+    DatasetConfig,
+    DetectConfig,
+    EvaluateConfig,
+    PostprocessConfig,
+    SplatConfig,
+    ViewsConfig,
+    config_to_dict,
+)
+from storage import ArtifactRef, ArtifactStore, codecs
+from tasks.common import (
+    RETRY_OPTIONS,
+    STAGE_TASK_OPTIONS,
+    SceneInput,
+    fingerprint_of,
+    run_stage,
+    set_torch_threads,
+)
+
+_OPTS = {**STAGE_TASK_OPTIONS, **RETRY_OPTIONS}
+
+
+def open_scene(si: SceneInput):
+    """The dataset scene (lazy images); cheap: reads calibration, poses and the object list."""
+    from nvsgrasp.data.graspnet import load_scene
+
+    return load_scene(si.dataset_root, si.scene_id, si.camera)
+
+
+def _views(store: ArtifactStore, views_ref: ArtifactRef) -> pd.DataFrame:
+    return codecs.read_views(store, views_ref)
+
+
+def _to_uint8(rgb: np.ndarray) -> np.ndarray:
+    """Rendered colour as uint8: floats in [0, 1] are scaled (renderers differ in what they return)."""
+    rgb = np.asarray(rgb)
+    if rgb.dtype == np.uint8:
+        return rgb
+    return np.clip(np.rint(np.asarray(rgb, np.float64) * 255.0), 0, 255).astype(np.uint8)
+
+
+def _np(x: Any) -> np.ndarray:
+    """A torch tensor or array-like as a numpy array (the renderer may hand back tensors)."""
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+# ---------------------------------------------------------------------- load
+@task(name="load", task_run_name="load-{scene}", **_OPTS)
+def load_task(artifacts: str, scene: str, si: SceneInput, cfg: DatasetConfig) -> ArtifactRef:
+    """Open the scene, fingerprint its input files, store its calibration, poses and objects."""
+    store = ArtifactStore(artifacts)
+    sc = open_scene(si)
+    fp = sc.fingerprint
+
+    def compute():
+        root = sc.root
+        objects = pd.DataFrame({
+            "object_id": np.array([o.object_id for o in sc.objects], np.int64),
+            "name": [o.name for o in sc.objects],
+            "mesh_path": [str(o.mesh_path.relative_to(root)) for o in sc.objects],
+            "pose": codecs.poses_to_column(np.stack([o.pose for o in sc.objects])),
+        })
+        files = codecs.encode_scene(sc.K, sc.poses, sc.width, sc.height, objects)
+        return files, {"n_objects": len(sc.objects), "num_views": sc.num_views, "width": sc.width,
+                       "height": sc.height}
+
+    # Only the camera decides what is read from a given dataset; the synthetic_* fields decide
+    # which dataset exists, and that is already in the fingerprint.
+    return run_stage(store, "load", scene, {"camera": cfg.camera}, {}, fp, compute,
+                     inputs={"dataset_root": si.dataset_root, "scene_id": si.scene_id})
+
+
+# ---------------------------------------------------------------------- views
+@task(name="views", task_run_name="views-{scene}", **_OPTS)
+def views_task(artifacts: str, scene: str, si: SceneInput, load_ref: ArtifactRef, cfg: ViewsConfig) -> ArtifactRef:
+    """Select the M real and N novel viewpoints (nvsgrasp.views.select_views)."""
+    from nvsgrasp.views import select_views
+
+    store = ArtifactStore(artifacts)
+
+    def compute():
+        views = select_views(open_scene(si), cfg)
+        kinds = views["kind"].value_counts().to_dict()
+        return codecs.encode_views(views), {"n_real": int(kinds.get("real", 0)), "n_novel": int(kinds.get("novel", 0))}
+
+    return run_stage(store, "views", scene, config_to_dict(cfg), {"load": load_ref}, fingerprint_of(store, load_ref),
+                     compute)
+
+
+# ---------------------------------------------------------------------- splat
+@task(name="splat", task_run_name="splat-{scene}", **_OPTS)
+def splat_task(
+    artifacts: str, scene: str, si: SceneInput, load_ref: ArtifactRef, views_ref: ArtifactRef, cfg: SplatConfig,
+    torch_threads: int = 1,
+) -> ArtifactRef:
+    """Fit the Gaussian splat to the real views' RGB-D images (nvsgrasp.splat.fit_splat)."""
+    store = ArtifactStore(artifacts)
+
+    def compute():
+        from nvsgrasp.splat import fit_splat
+
+        set_torch_threads(torch_threads)
+        sc = open_scene(si)
+        real = _views(store, views_ref).query("kind == 'real'")
+        ids = real["view_id"].to_numpy(np.int64)
+        rgbs = np.stack([sc.rgb(int(i)) for i in ids])
+        depths = np.stack([sc.depth(int(i)) for i in ids])
+        fit = fit_splat(rgbs, depths, codecs.column_to_poses(real["pose"]), sc.K, cfg)
+        params = {k: _np(v) for k, v in fit.params.items()}
+        history = {k: _np(v) for k, v in fit.history.items()}
+        n = len(next(iter(params.values()))) if params else 0
+        summary: dict[str, Any] = {"n_gaussians": int(n), "real_view_ids": ids.tolist()}
+        if "loss" in history and len(history["loss"]):
+            summary["final_loss"] = float(history["loss"][-1])
+        return codecs.encode_splat(params, history), summary
+
+    return run_stage(store, "splat", scene, config_to_dict(cfg), {"load": load_ref, "views": views_ref},
+                     fingerprint_of(store, load_ref), compute)
+
+
+# ---------------------------------------------------------------------- render
+@task(name="render", task_run_name="render-{scene}", **_OPTS)
+def render_task(
+    artifacts: str, scene: str, si: SceneInput, load_ref: ArtifactRef, views_ref: ArtifactRef,
+    splat_ref: ArtifactRef, cfg: SplatConfig, torch_threads: int = 1,
+) -> ArtifactRef:
+    """Render every selected view from the splat; score renders that have a dataset image."""
+    store = ArtifactStore(artifacts)
+
+    def compute():
+        from nvsgrasp.splat import image_metrics, render_splat
+
+        set_torch_threads(torch_threads)
+        sc = open_scene(si)
+        views = _views(store, views_ref)
+        params, _ = codecs.read_splat(store, splat_ref)
+        out = render_splat(params, codecs.column_to_poses(views["pose"]), sc.K, sc.width, sc.height, cfg)
+        rgb, depth = _to_uint8(_np(out.rgb)), _np(out.depth).astype(np.float32)
+        valid = _np(out.valid) if getattr(out, "valid", None) is not None else None
+        rows = []
+        for k, row in enumerate(views.itertuples(index=False)):
+            if not row.has_gt:
+                continue
+            m = image_metrics(rgb[k], depth[k], sc.rgb(int(row.view_id)), sc.depth(int(row.view_id)))
+            rows.append({"view_id": int(row.view_id), "kind": row.kind, "psnr": float(m["psnr"]),
+                         "ms_ssim": float(m["ms_ssim"]),
+                         "lpips": None if m.get("lpips") is None else float(m["lpips"]),
+                         "depth_l1": float(m["depth_l1"])})
+        metrics = pd.DataFrame(rows, columns=codecs.METRICS_COLUMNS).astype(
+            {"view_id": "int64", "psnr": "float64", "ms_ssim": "float64", "lpips": "float64", "depth_l1": "float64"})
+        summary = {f"mean_{c}_{kind}": float(metrics.loc[metrics["kind"] == kind, c].mean())
+                   for kind in ("real", "novel") for c in ("psnr", "ms_ssim", "depth_l1")
+                   if (metrics["kind"] == kind).any()}
+        summary["n_views"] = len(views)
+        files = codecs.encode_render(views["view_id"].to_numpy(np.int64), rgb, depth, valid, metrics)
+        return files, summary
+
+    return run_stage(store, "render", scene, config_to_dict(cfg),
+                     {"load": load_ref, "views": views_ref, "splat": splat_ref}, fingerprint_of(store, load_ref),
+                     compute)
+
+
+# ---------------------------------------------------------------------- detect
+@task(name="detect", task_run_name="detect-{scene}", **_OPTS)
+def detect_task(
+    artifacts: str, scene: str, si: SceneInput, load_ref: ArtifactRef, views_ref: ArtifactRef,
+    render_ref: ArtifactRef, cfg: DetectConfig, torch_threads: int = 1,
+) -> ArtifactRef:
+    """Detect grasps on every rendered RGB-D view, in the scene frame, with view provenance."""
+    store = ArtifactStore(artifacts)
+
+    def compute():
+        from nvsgrasp.detect import detect_views
+
+        set_torch_threads(torch_threads)
+        arrays, _ = codecs.read_scene(store, load_ref)
+        views = _views(store, views_ref)
+        r = codecs.read_render(store, render_ref)
+        if not np.array_equal(r["view_ids"], views["view_id"].to_numpy(np.int64)):
+            raise ValueError(f"{render_ref.uri}: render view ids do not match the views table {views_ref.uri}")
+        grasps = detect_views(r["rgb"], r["depth"], arrays["K"], codecs.column_to_poses(views["pose"]),
+                              views["view_id"].to_numpy(np.int64), views["kind"].to_numpy(object), cfg,
+                              valids=r.get("valid"))
+        kinds = pd.Series(grasps.view_kind).value_counts().to_dict()
+        summary = {"n_grasps": len(grasps), "n_real": int(kinds.get("real", 0)), "n_novel": int(kinds.get("novel", 0))}
+        return codecs.encode_grasps(grasps), summary
+
+    return run_stage(store, "detect", scene, config_to_dict(cfg),
+                     {"load": load_ref, "views": views_ref, "render": render_ref}, fingerprint_of(store, load_ref),
+                     compute)
+
+
+# ---------------------------------------------------------------------- post-<branch>
+@task(name="post", task_run_name="post-{branch}-{scene}", **_OPTS)
+def post_task(
+    artifacts: str, scene: str, load_ref: ArtifactRef, detect_ref: ArtifactRef, branch: str, cfg: PostprocessConfig
+) -> ArtifactRef:
+    """One post-processing branch on the three sets real / nvs / real+nvs (nvsgrasp.postprocess)."""
+    from nvsgrasp.postprocess import BRANCHES, postprocess
+
+    if branch not in BRANCHES:
+        raise ValueError(f"branch {branch!r}: not one of {sorted(BRANCHES)}")
+    store = ArtifactStore(artifacts)
+
+    def compute():
+        out = postprocess(codecs.read_grasps(store, detect_ref), branch, cfg)
+        sets = pd.Series(out.extra["set"]).value_counts().to_dict() if "set" in out.extra else {}
+        return codecs.encode_grasps(out), {"n_grasps": len(out), **{f"n_{k}": int(v) for k, v in sets.items()}}
+
+    return run_stage(store, f"post-{branch}", scene, config_to_dict(cfg), {"detect": detect_ref},
+                     fingerprint_of(store, load_ref), compute)
+
+
+# ---------------------------------------------------------------------- eval-<branch>
+@task(name="eval", task_run_name="eval-{branch}-{scene}", **_OPTS)
+def eval_task(
+    artifacts: str, scene: str, si: SceneInput, load_ref: ArtifactRef, post_ref: ArtifactRef, branch: str,
+    cfg: EvaluateConfig,
+) -> ArtifactRef:
+    """Force closure (and gripper collision) of every grasp against the true object meshes; coverage."""
+    store = ArtifactStore(artifacts)
+
+    def compute():
+        from nvsgrasp.evaluate import evaluate_grasps, scene_meshes
+
+        objects = scene_meshes(open_scene(si).objects)
+        result = evaluate_grasps(codecs.read_grasps(store, post_ref), objects, cfg)
+        summary = {str(r["set"]): {k: (float(v) if isinstance(v, (float, np.floating)) else int(v))
+                                   for k, v in r.items() if k != "set"}
+                   for r in result.summary.to_dict("records")}
+        return codecs.encode_eval(result.table, result.summary), summary
+
+    return run_stage(store, f"eval-{branch}", scene, config_to_dict(cfg), {"load": load_ref, "post": post_ref},
+                     fingerprint_of(store, load_ref), compute)

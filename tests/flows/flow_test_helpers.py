@@ -1,0 +1,13 @@
+"""Helpers shared by the flow and end-to-end tests."""
+
+import json
+from pathlib import Path
+
+
+def manifests(root: Path) -> dict[tuple[str, str, str], str]:
+    """(scene, stage, key) -> created, for every artifact manifest under ``root``."""
+    out = {}
+    for m in Path(root).glob("scenes/*/*/*/manifest.json"):
+        doc = json.loads(m.read_text())
+        out[(doc["scene"], doc["stage"], doc["key"])] = doc["created"]
+    return out

@@ -1,0 +1,74 @@
+"""Flow-side policies that need no Prefect server: retries, runner choice, dataset naming, UI helpers."""
+
+import sys
+
+import pytest
+
+from nvsgrasp.config import build_config
+from tasks.common import STAGE_TASK_OPTIONS, is_transient
+from tasks.dataset import synthetic_dataset_name
+from tasks.reduce import data_uri, inline_figures
+
+
+def test_only_transient_failures_are_retried():
+    from nvsgrasp.data.graspnet import DatasetError
+
+    assert is_transient(TimeoutError("read timed out"))
+    assert is_transient(ConnectionError("reset by peer"))
+    assert is_transient(RuntimeError("CUDA out of memory. Tried to allocate 2 GiB"))
+    assert not is_transient(DatasetError("/x/rgb/0128.png: cannot read PNG"))
+    assert not is_transient(ValueError("shape mismatch"))
+    assert not is_transient(RuntimeError("out of memory"))  # a CPU allocation failure is not transient
+
+
+def test_stage_tasks_do_not_use_prefect_caching():
+    from prefect.cache_policies import NO_CACHE
+
+    from tasks import stages
+    from tasks.reduce import reduce_task
+
+    assert STAGE_TASK_OPTIONS["cache_policy"] is NO_CACHE and STAGE_TASK_OPTIONS["persist_result"] is False
+    for t in (stages.load_task, stages.views_task, stages.splat_task, stages.render_task, stages.detect_task,
+              stages.post_task, stages.eval_task, reduce_task):
+        assert t.cache_policy is NO_CACHE and t.persist_result is False, t.name
+
+
+def test_runner_choice(monkeypatch):
+    from prefect.task_runners import ThreadPoolTaskRunner
+
+    from flows.runners import make_task_runner
+
+    r = make_task_runner(build_config("smoke", {"run": {"max_scenes_in_flight": 3}}).run)
+    assert isinstance(r, ThreadPoolTaskRunner) and r._max_workers == 3
+    monkeypatch.setitem(sys.modules, "prefect_dask", None)  # as when the optional extra is not installed
+    cfg = build_config("smoke", {"run": {"task_runner": "dask", "dask_address": "tcp://127.0.0.1:8786"}})
+    with pytest.raises(RuntimeError, match=r"needs prefect-dask.*nvsgrasp\[dask\]"):
+        make_task_runner(cfg.run)
+
+
+def test_synthetic_dataset_name_ignores_scene_count():
+    a = build_config("smoke").dataset
+    b = build_config("smoke", {"dataset": {"synthetic_scenes": 7}}).dataset
+    c = build_config("smoke", {"dataset": {"synthetic_width": 128}}).dataset
+    assert synthetic_dataset_name(a) == synthetic_dataset_name(b) != synthetic_dataset_name(c)
+    assert synthetic_dataset_name(a).startswith("synthetic-")
+
+
+def test_inline_figures():
+    png = b"\x89PNGdata"
+    md = "![a](fig3_x.png) ![b](missing.png)"
+    out = inline_figures(md, {"fig3_x.png": png})
+    assert out.startswith("![a](data:image/png;base64,") and "![b](missing.png)" in out
+    assert data_uri(png) == "data:image/png;base64,iVBOR2RhdGE="
+
+
+def test_flow_parameters_are_typed():
+    from flows.nvs_grasp import nvs_grasp
+
+    schema = nvs_grasp.parameters.model_dump()
+    props = schema["properties"]
+    assert list(props) == ["dataset", "scenes", "num_scenes", "profile", "config", "artifacts"]
+    assert props["dataset"]["default"] == "synthetic" and props["artifacts"]["default"] == "./artifacts"
+    assert props["profile"]["enum"] == ["paper", "demo", "smoke"] and props["profile"]["default"] == "demo"
+    assert {"type": "integer"} == props["scenes"]["anyOf"][0]["items"]
+    assert props["config"]["anyOf"][0]["type"] == "object" and props["num_scenes"]["default"] is None
