@@ -126,6 +126,24 @@ class EvaluateConfig(_Stage):
     """Widths are clipped to [0, this] before evaluation, m (graspnetAPI: 0.1)."""
     check_collision: bool = True
     """Also test the evaluation gripper (specs.md §3.3) against objects and table with python-fcl."""
+    finger_width_m: float = Field(0.01, gt=0)
+    """Evaluation gripper: finger thickness along the closing axis, also the palm's thickness
+    along the approach, m (default 0.01: graspnetAPI eval_utils.collision_detection, specs.md §3.3)."""
+    gripper_height_m: float = Field(0.02, gt=0)
+    """Evaluation gripper: extent of fingers and palm along the height axis, m (default 0.02,
+    graspnetAPI; the grasp's own height column is not used, as there)."""
+    depth_base_m: float = Field(0.02, ge=0)
+    """Evaluation gripper: fingers start this far behind the grasp centre along -approach, the palm
+    behind that, m (default 0.02, graspnetAPI)."""
+    table_half_extent_m: float = Field(0.5, gt=0)
+    """Table slab for collision: |x|, |y| <= this in the scene frame, m (default 0.5: graspnetAPI's
+    1 m x 1 m table grid, specs.md §3.1)."""
+    table_thickness_m: float = Field(0.05, gt=0)
+    """Table slab for collision: z in [-this, 0], m (default 0.05, graspnetAPI's table grid)."""
+    collision_inside_test: bool = True
+    """Also count a gripper box whose centre lies inside an object mesh (ray parity, needs
+    watertight meshes) as a collision; fcl meshes are surfaces and miss wholly buried boxes
+    (default True; ours, graspnetAPI's point test has no equivalent)."""
 
     @field_validator("friction_coefficients")
     @classmethod
