@@ -1,0 +1,136 @@
+"""Force-closure, collision and coverage evaluation of grasps against the object meshes at their true poses.
+
+Pipeline per scene (docs/evaluate.md):
+
+1. widths clipped to [0, ``max_width_m``] (graspnetAPI);
+2. jaw contacts by ray casting against all objects (:mod:`.contacts`);
+3. force closure at every μ of the list, both contacts on the same object (:mod:`.force_closure`);
+4. owner object of every grasp (:mod:`.assign`);
+5. gripper collision with the objects and the table (:mod:`.collision`, python-fcl);
+6. a per-grasp table and a per-set summary with coverage (:mod:`.coverage`).
+
+Example:
+    >>> from nvsgrasp.evaluate import SceneMesh, evaluate_grasps          # doctest: +SKIP
+    >>> result = evaluate_grasps(post_grasps, meshes, EvaluateConfig())  # doctest: +SKIP
+    >>> result.summary[["set", "n_fc", "coverage"]]                      # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import pandas as pd
+
+from nvsgrasp.config import EvaluateConfig
+from nvsgrasp.evaluate.assign import assign_owners
+from nvsgrasp.evaluate.collision import CollisionResult, gripper_boxes, gripper_collision
+from nvsgrasp.evaluate.contacts import JawContacts, close_jaws
+from nvsgrasp.evaluate.coverage import SUMMARY_COLUMNS, summarize
+from nvsgrasp.evaluate.force_closure import FCResult, contact_angles, force_closure
+from nvsgrasp.evaluate.scene import MeshIndex, SceneMesh, scene_meshes
+from nvsgrasp.geometry import is_rotation
+from nvsgrasp.grasps import GraspSet
+from nvsgrasp.postprocess import SETS
+
+__all__ = [
+    "SceneMesh", "scene_meshes", "MeshIndex", "EvalResult", "evaluate_grasps", "TABLE_COLUMNS",
+    "SUMMARY_COLUMNS", "JawContacts", "close_jaws", "FCResult", "force_closure", "contact_angles",
+    "CollisionResult", "gripper_boxes", "gripper_collision", "assign_owners", "summarize",
+]
+
+#: Columns of :attr:`EvalResult.table`, in order (docs/evaluate.md describes each).
+TABLE_COLUMNS = [
+    "set", "owner_object_id", "min_mu", "fc", "collision", "fc_collision_free", "contacts_found",
+    "contacts_same_object",
+    "contact1_x", "contact1_y", "contact1_z", "normal1_x", "normal1_y", "normal1_z", "contact1_object_id",
+    "contact2_x", "contact2_y", "contact2_z", "normal2_x", "normal2_y", "normal2_z", "contact2_object_id",
+    "angle1_deg", "angle2_deg", "collision_table", "collision_object",
+]
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Evaluation of one post-processed grasp set of a scene.
+
+    Attributes:
+        table: one row per input grasp, same order, columns :data:`TABLE_COLUMNS`.
+        summary: one row per set (``real``, ``nvs``, ``real+nvs`` first), columns
+            :data:`~nvsgrasp.evaluate.coverage.SUMMARY_COLUMNS`.
+    """
+
+    table: pd.DataFrame
+    summary: pd.DataFrame
+
+
+def _check_grasps(grasps: GraspSet) -> np.ndarray:
+    if "set" not in grasps.extra:
+        raise ValueError("grasps: missing the 'set' column (evaluate post-processed grasps, see nvsgrasp.postprocess)")
+    if len(grasps) == 0:
+        return np.zeros(0, dtype=object)
+    ok = is_rotation(grasps.rotation, atol=1e-4)
+    if not np.all(ok):
+        raise ValueError(f"grasps.rotation: {int((~ok).sum())} matrix(es) are not rotations (orthonormal, det +1)")
+    for name in ("translation", "width", "depth"):
+        if not np.all(np.isfinite(getattr(grasps, name))):
+            raise ValueError(f"grasps.{name}: contains non-finite values")
+    return grasps.extra["set"].astype(str)
+
+
+def evaluate_grasps(grasps: GraspSet, objects: Sequence[SceneMesh], cfg: EvaluateConfig) -> EvalResult:
+    """Evaluate every grasp of a scene: contacts, force closure, owner, collision; then per-set coverage.
+
+    Args:
+        grasps: N grasps in the scene frame with an ``extra['set']`` column (post-processing output).
+        objects: every object of the scene at its true pose (at least one).
+        cfg: μ list, width clip, gripper and table dimensions.
+
+    Returns:
+        :class:`EvalResult` with the per-grasp table (same order as ``grasps``) and the summary.
+
+    Raises:
+        ValueError: no ``set`` column, bad rotations or non-finite values, no objects, duplicate ids.
+    """
+    sets = _check_grasps(grasps)
+    index = MeshIndex(objects)
+    n = len(grasps)
+    width = np.clip(grasps.width, 0.0, cfg.max_width_m)
+    contacts = close_jaws(grasps.tip_centers, grasps.closing, width, index)
+    fc = force_closure(
+        contacts.point[:, 0], contacts.normal[:, 0], contacts.point[:, 1], contacts.normal[:, 1],
+        cfg.friction_coefficients, valid=contacts.same_object,
+    )
+    owner = assign_owners(contacts, grasps.translation, index)
+    if cfg.check_collision:
+        col = gripper_collision(grasps.rotation, grasps.translation, width, grasps.depth, index, cfg)
+        collision = pd.array(col.collision, dtype="boolean")
+        col_table = pd.array(col.with_table, dtype="boolean")
+        col_object = pd.array(col.with_object, dtype="boolean")
+        fc_free = pd.array(fc.fc & ~col.collision, dtype="boolean")
+    else:
+        collision = col_table = col_object = fc_free = pd.array([pd.NA] * n, dtype="boolean")
+    data: dict[str, object] = {
+        "set": sets,
+        "owner_object_id": owner,
+        "min_mu": fc.min_mu,
+        "fc": fc.fc,
+        "collision": collision,
+        "fc_collision_free": fc_free,
+        "contacts_found": contacts.both_found,
+        "contacts_same_object": contacts.same_object,
+    }
+    for jaw in (0, 1):
+        k = jaw + 1
+        for a, axis in enumerate("xyz"):
+            data[f"contact{k}_{axis}"] = contacts.point[:, jaw, a]
+        for a, axis in enumerate("xyz"):
+            data[f"normal{k}_{axis}"] = contacts.normal[:, jaw, a]
+        data[f"contact{k}_object_id"] = contacts.object_id[:, jaw]
+    data["angle1_deg"] = np.degrees(fc.angles[:, 0])
+    data["angle2_deg"] = np.degrees(fc.angles[:, 1])
+    data["collision_table"] = col_table
+    data["collision_object"] = col_object
+    table = pd.DataFrame(data, columns=TABLE_COLUMNS)
+    summary = summarize(table, index.object_ids.tolist(), SETS)
+    return EvalResult(table=table, summary=summary)

@@ -1,0 +1,122 @@
+"""evaluate_grasps end to end on hand-made scenes: table layout, owners, per-set coverage, errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pandas as pd
+import pytest
+import trimesh
+from evalkit import box, frame, grasps
+
+from nvsgrasp.config import EvaluateConfig
+from nvsgrasp.evaluate import SUMMARY_COLUMNS, TABLE_COLUMNS, SceneMesh, evaluate_grasps, scene_meshes
+from nvsgrasp.geometry import make_pose
+from nvsgrasp.grasps import concat
+
+DOWN = (0, 0, -1)
+TOP = frame(DOWN, (0, 1, 0))
+
+
+def two_boxes():
+    return [box(object_id=10, center=(0, 0, 0.02)), box(object_id=20, center=(0.2, 0, 0.02))]
+
+
+def scene_grasps():
+    on_a = grasps(TOP, [0, 0, 0.05], set_name="real")  # FC on object 10, free
+    miss_near_b = grasps(TOP, [0.2, 0.1, 0.05], set_name="real")  # misses, nearest object 20
+    on_b_in_table = grasps(frame((1, 0, 0), (0, 1, 0)), [0.18, 0, 0.005], depth=0.02, set_name="nvs")  # FC, hits table
+    both = concat([g.with_extra(set=np.full(1, "real+nvs", object)) for g in (on_a, miss_near_b, on_b_in_table)])
+    return concat([on_a, miss_near_b, on_b_in_table, both])
+
+
+def test_table_rows_follow_input_order_with_owner_and_flags():
+    res = evaluate_grasps(scene_grasps(), two_boxes(), EvaluateConfig())
+    tab = res.table
+    assert list(tab.columns) == TABLE_COLUMNS and len(tab) == 6
+    assert list(tab.set) == ["real", "real", "nvs", "real+nvs", "real+nvs", "real+nvs"]
+    assert list(tab.owner_object_id) == [10, 20, 20, 10, 20, 20]
+    assert list(tab.fc) == [True, False, True, True, False, True]
+    assert list(tab.collision) == [False, False, True, False, False, True]
+    assert list(tab.fc_collision_free) == [True, False, False, True, False, False]
+    np.testing.assert_allclose(tab.min_mu, [0.2, np.nan, 0.2, 0.2, np.nan, 0.2])
+
+
+def test_summary_counts_and_coverage_per_set():
+    s = evaluate_grasps(scene_grasps(), two_boxes(), EvaluateConfig()).summary
+    assert list(s.columns) == SUMMARY_COLUMNS
+    s = s.set_index("set")
+    assert list(s.index) == ["real", "nvs", "real+nvs"]
+    assert s.loc["real"].tolist() == [2, 1, 1, 2, 1, 0.5, 1, 0.5]
+    assert s.loc["nvs"].tolist() == [1, 1, 0, 2, 1, 0.5, 0, 0.0]
+    assert s.loc["real+nvs"].tolist() == [3, 2, 1, 2, 2, 1.0, 1, 0.5]
+
+
+def test_empty_sets_get_zero_rows():
+    g = grasps(TOP, [0, 0, 0.05], set_name="nvs")
+    s = evaluate_grasps(g, two_boxes(), EvaluateConfig()).summary.set_index("set")
+    assert s.loc["real", "n_grasps"] == 0 and s.loc["real", "coverage"] == 0.0
+    assert s.loc["nvs", "n_covered"] == 1
+    empty = evaluate_grasps(g.subset(np.zeros(0, int)), two_boxes(), EvaluateConfig())
+    assert len(empty.table) == 0 and empty.summary.n_grasps.sum() == 0
+
+
+def test_owner_when_jaws_touch_different_objects_is_nearest():
+    a = box(object_id=3, extents=(0.04, 0.02, 0.04), center=(0, -0.015, 0.02))
+    b = box(object_id=4, extents=(0.04, 0.02, 0.04), center=(0, 0.015, 0.02))
+    g = grasps(TOP, [0, 0.004, 0.05], width=0.09)  # centre 4 mm towards b's side of the gap
+    row = evaluate_grasps(g, [a, b], EvaluateConfig()).table.iloc[0]
+    assert not row.contacts_same_object and row.owner_object_id == 4
+
+
+def test_errors_name_the_problem():
+    g = grasps(TOP, [0, 0, 0.05])
+    plain = g.subset([0])
+    plain = type(plain)(**{**plain._fields(), "extra": {}})
+    with pytest.raises(ValueError, match="missing the 'set' column"):
+        evaluate_grasps(plain, two_boxes(), EvaluateConfig())
+    with pytest.raises(ValueError, match="at least one SceneMesh"):
+        evaluate_grasps(g, [], EvaluateConfig())
+    with pytest.raises(ValueError, match=r"duplicate object ids \[10\]"):
+        evaluate_grasps(g, [box(10), box(10)], EvaluateConfig())
+    bad = grasps(TOP * 1.5, [0, 0, 0.05])
+    with pytest.raises(ValueError, match="not rotations"):
+        evaluate_grasps(bad, two_boxes(), EvaluateConfig())
+    nan = grasps(TOP, [np.nan, 0, 0.05])
+    with pytest.raises(ValueError, match="grasps.translation: contains non-finite"):
+        evaluate_grasps(nan, two_boxes(), EvaluateConfig())
+
+
+def test_scene_mesh_validation():
+    m = trimesh.creation.box()
+    with pytest.raises(ValueError, match=r"SceneMesh\(object_id=1\).faces: vertex index out of range"):
+        SceneMesh(1, m.vertices, m.faces + 100, np.eye(4))
+    with pytest.raises(ValueError, match=r"vertices: expected shape \(V, 3\)"):
+        SceneMesh(1, m.vertices[:, :2], m.faces, np.eye(4))
+    with pytest.raises(ValueError, match=r"SceneMesh\(object_id=1\).pose: last row"):
+        SceneMesh(1, m.vertices, m.faces, np.ones((4, 4)))
+
+
+def test_scene_meshes_reads_files(tmp_path: Path):
+    path = tmp_path / "textured.obj"
+    trimesh.creation.box(extents=(0.04, 0.04, 0.04)).export(path)
+    rec = SimpleNamespace(object_id=7, mesh_path=path, pose=make_pose(np.eye(3), [0, 0, 0.02]))
+    (mesh,) = scene_meshes([rec])
+    assert mesh.object_id == 7 and len(mesh.faces) == 12
+    row = evaluate_grasps(grasps(TOP, [0, 0, 0.05]), [mesh], EvaluateConfig()).table.iloc[0]
+    assert row.fc and row.owner_object_id == 7
+    bad = tmp_path / "broken.obj"
+    bad.write_text("this is not a mesh\n")
+    with pytest.raises(ValueError, match="broken.obj"):
+        scene_meshes([SimpleNamespace(object_id=1, mesh_path=bad, pose=np.eye(4))])
+
+
+def test_table_round_trips_through_parquet(tmp_path: Path):
+    res = evaluate_grasps(scene_grasps(), two_boxes(), EvaluateConfig(check_collision=False))
+    res.table.to_parquet(tmp_path / "eval.parquet")
+    res.summary.to_parquet(tmp_path / "summary.parquet")
+    back = pd.read_parquet(tmp_path / "eval.parquet")
+    pd.testing.assert_frame_equal(back, res.table)
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "summary.parquet"), res.summary)
