@@ -34,6 +34,10 @@ class DatasetConfig(_Stage):
     """Image height of the synthetic dataset, px (GraspNet's is 720)."""
     synthetic_seed: int = 0
     """Seed of the synthetic dataset generator (same seed = same scenes, byte for byte)."""
+    synthetic_views: int = Field(256, ge=1, le=10000)
+    """Views per synthetic scene on the quarter-sphere sweep (default 256, as GraspNet-1Billion)."""
+    synthetic_depth_noise: bool = False
+    """RealSense-like depth noise and holes in the synthetic depth (default off: exact depth; docs/synthetic.md)."""
 
 
 class ViewsConfig(_Stage):

@@ -1,0 +1,306 @@
+"""Ray-cast RGB-D and label rendering of textured meshes on a table (open3d's RaycastingScene).
+
+One scene (objects and table, all in the table frame) is built once and every view's rays are cast
+through it in large batches, so 256 views cost one pass over ~15 M rays at 320×180.
+
+Image model (DESIGN.md §3, specs.md §1.8):
+
+* Pinhole camera, OpenCV axes (x right, y down, z forward). The ray of pixel (u, v) (column, row)
+  passes through camera-frame direction ((u − cx)/fx, (v − cy)/fy, 1): integer pixel indices,
+  no +0.5, so that :func:`nvsgrasp.geometry.backproject` of the depth lands exactly on the surface.
+* Depth = z in the camera frame, metres; 0 where the ray hits nothing.
+* Colour = albedo × (ambient + (1 − ambient) · max(0, n · l)): Lambertian with one directional
+  light fixed in the table frame, so that the same surface point has the same colour in every view
+  (what a photometric fit assumes). Object albedo is the mesh's vertex colours interpolated with
+  the hit's barycentric coordinates; the table's comes from :func:`nvsgrasp.data.shapes.table_albedo`.
+  No shadows, no specular highlights.
+* Label = the value given per object (default index + 1); the table and empty pixels are 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Callable, Sequence
+
+import numpy as np
+import open3d as o3d
+import trimesh
+
+from nvsgrasp.data.shapes import table_albedo as _default_table_albedo
+
+__all__ = [
+    "RenderResult",
+    "DepthNoiseModel",
+    "LIGHT_DIR_TABLE",
+    "AMBIENT",
+    "TABLE_HALF_EXTENT_M",
+    "pixel_rays_cam",
+    "render_scene_views",
+    "add_depth_noise",
+]
+
+#: Direction towards the light in the table frame (unit): from above, a little to the side, so
+#: that vertical faces get different shades.
+LIGHT_DIR_TABLE = np.array([0.35, 0.25, 0.9]) / np.linalg.norm([0.35, 0.25, 0.9])
+#: Ambient share of the shading in [0, 1]: faces turned away from the light keep this much albedo.
+AMBIENT = 0.35
+#: Half side of the square table top, metres (GraspNet's eval builds a 1 m × 1 m table, specs.md §1.1).
+TABLE_HALF_EXTENT_M = 0.5
+#: Texel spacing of the table texture, metres (the table is a grid mesh with vertex colours).
+TABLE_TEXEL_M = 0.0025
+#: Rays per cast call: bounds the temporary memory (~60 B per ray) to a few hundred MB.
+MAX_RAYS_PER_CAST = 1 << 22
+
+
+@dataclass(frozen=True, eq=False)
+class RenderResult:
+    """Images of V views of one scene.
+
+    Attributes:
+        rgb: (V, H, W, 3) uint8 colour.
+        depth: (V, H, W) float32 camera-frame z, metres; 0 where nothing was hit.
+        label: (V, H, W) int32 label value of the object hit; 0 for the table and for no hit.
+        incidence_cos: (V, H, W) float32 |cos| of the angle between the ray and the surface
+            normal (1 = head-on, 0 = grazing; 0 where nothing was hit). Used by the depth-noise model.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    label: np.ndarray
+    incidence_cos: np.ndarray
+
+
+def pixel_rays_cam(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Camera-frame ray directions (H, W, 3) float64 with z = 1, one per pixel (u = column, v = row)."""
+    K = np.asarray(K, dtype=np.float64)
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+
+
+def _check_inputs(meshes, poses, K, width, height, T_table_cam, labels):
+    if len(meshes) != len(poses):
+        raise ValueError(f"poses_T_table_obj: {len(poses)} poses for {len(meshes)} meshes")
+    P = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4) if len(poses) else np.zeros((0, 4, 4))
+    if not np.all(np.isfinite(P)):
+        raise ValueError("poses_T_table_obj: contains non-finite values")
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"K: expected (3, 3) intrinsics with positive focal lengths, got {K.tolist()}")
+    if int(width) < 1 or int(height) < 1:
+        raise ValueError(f"width, height: must be positive, got {width}x{height}")
+    T = np.asarray(T_table_cam, dtype=np.float64)
+    if T.ndim == 2:
+        T = T[None]
+    if T.ndim != 3 or T.shape[1:] != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_table_cam: expected finite (V, 4, 4) camera poses, got shape {T.shape}")
+    lab = np.arange(1, len(meshes) + 1) if labels is None else np.asarray(labels, dtype=np.int64)
+    if lab.shape != (len(meshes),):
+        raise ValueError(f"labels: expected {len(meshes)} values, got shape {lab.shape}")
+    return P, K, T, lab
+
+
+def render_scene_views(
+    meshes: Sequence[trimesh.Trimesh],
+    poses_T_table_obj: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    T_table_cam: np.ndarray,
+    *,
+    labels: Sequence[int] | None = None,
+    table_half_extent_m: float | None = TABLE_HALF_EXTENT_M,
+    table_albedo: Callable[[np.ndarray], np.ndarray] = _default_table_albedo,
+    light_dir_table: np.ndarray = LIGHT_DIR_TABLE,
+    ambient: float = AMBIENT,
+) -> RenderResult:
+    """Render colour, depth and labels of textured meshes on a table from V cameras.
+
+    Args:
+        meshes: object meshes in their object frames, metres; vertex colours (``ColorVisuals``)
+            give the albedo, meshes without them render mid-grey.
+        poses_T_table_obj: (N, 4, 4) T_table←obj, one per mesh.
+        K: (3, 3) intrinsics for an image of ``width`` × ``height`` px.
+        width, height: image size, px.
+        T_table_cam: (V, 4, 4) (or (4, 4)) camera poses T_table←cam, OpenCV axes.
+        labels: label value per mesh (default 1..N); 0 is the table / nothing.
+        table_half_extent_m: the table is the square |x|, |y| <= this at z = 0 of the table frame;
+            None renders no table.
+        table_albedo: maps table points (M, 2) (x, y) metres to albedo (M, 3) in [0, 1].
+        light_dir_table: (3,) direction towards the light, table frame.
+        ambient: ambient share of the shading in [0, 1].
+
+    Returns:
+        RenderResult with (V, H, W[, 3]) arrays.
+
+    Example:
+        >>> from nvsgrasp.geometry import look_at
+        >>> box = trimesh.creation.box((0.1, 0.1, 0.1)); T = np.eye(4); T[2, 3] = 0.05
+        >>> K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+        >>> r = render_scene_views([box], T[None], K, 64, 48, look_at([0.4, 0, 0.4], [0, 0, 0]))
+        >>> r.depth.shape, int(r.label.max())
+        ((1, 48, 64), 1)
+    """
+    P, K, T, lab = _check_inputs(meshes, poses_T_table_obj, K, width, height, T_table_cam, labels)
+    width, height = int(width), int(height)
+
+    # One global triangle table (table frame): the objects, then the table's grid.
+    parts = [
+        (np.asarray(m.vertices, dtype=np.float64) @ T_obj[:3, :3].T + T_obj[:3, 3], np.asarray(m.faces),
+         _vertex_albedo(m), int(lv))
+        for m, T_obj, lv in zip(meshes, P, lab)
+    ]
+    if table_half_extent_m is not None:
+        tv, tf, tc = _table_mesh(float(table_half_extent_m), table_albedo)
+        parts.append((tv, tf, tc, 0))
+    scene = o3d.t.geometry.RaycastingScene()
+    offsets = [0]
+    n_verts = 0
+    F_all, C_all, L_all, V_all = [], [], [], []
+    for v, f, c, lv in parts:
+        scene.add_triangles(v.astype(np.float32), f.astype(np.uint32))
+        offsets.append(offsets[-1] + len(f))
+        V_all.append(v)
+        F_all.append(f.astype(np.int64) + n_verts)
+        C_all.append(c.astype(np.float32))
+        L_all.append(np.full(len(f), lv, dtype=np.int32))
+        n_verts += len(v)
+    offsets = np.array(offsets, dtype=np.int64)
+    if parts:
+        V_all, F_all = np.concatenate(V_all), np.concatenate(F_all)
+        C_all, L_all = np.concatenate(C_all), np.concatenate(L_all)
+        fn = np.cross(V_all[F_all[:, 1]] - V_all[F_all[:, 0]], V_all[F_all[:, 2]] - V_all[F_all[:, 0]])
+        N_all = (fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)).astype(np.float32)
+
+    light = np.asarray(light_dir_table, dtype=np.float64)
+    light = (light / np.linalg.norm(light)).astype(np.float32)
+    d_cam = pixel_rays_cam(K, width, height).reshape(-1, 3)  # (HW, 3), z = 1
+    inv_len = (1.0 / np.linalg.norm(d_cam, axis=1)).astype(np.float32)  # rotation keeps ray lengths
+    HW = len(d_cam)
+    V = len(T)
+    rgb = np.zeros((V * HW, 3), dtype=np.uint8)
+    depth = np.zeros(V * HW, dtype=np.float32)
+    label = np.zeros(V * HW, dtype=np.int32)
+    inc = np.zeros(V * HW, dtype=np.float32)
+    per_cast = max(1, MAX_RAYS_PER_CAST // HW)
+    for v0 in range(0, V if parts else 0, per_cast):
+        Tc = T[v0 : v0 + per_cast]
+        n = len(Tc)
+        rays = np.empty((n, HW, 6), dtype=np.float32)
+        rays[..., :3] = Tc[:, None, :3, 3]
+        rays[..., 3:] = np.matmul(d_cam[None], np.transpose(Tc[:, :3, :3], (0, 2, 1)))  # table frame
+        hit = scene.cast_rays(o3d.core.Tensor(rays))
+        t = hit["t_hit"].numpy().reshape(-1)
+        sel = np.flatnonzero(np.isfinite(t))  # no hit = inf
+        if not len(sel):
+            continue
+        g = hit["geometry_ids"].numpy().reshape(-1)[sel].astype(np.int64)
+        fidx = offsets[g] + hit["primitive_ids"].numpy().reshape(-1)[sel].astype(np.int64)
+        uv = hit["primitive_uvs"].numpy().reshape(-1, 2)[sel]
+        # Barycentric interpolation: open3d's hit point is (1 - u - v) p0 + u p1 + v p2.
+        tri = F_all[fidx]
+        u_, v_ = uv[:, 0:1], uv[:, 1:2]
+        albedo = C_all[tri[:, 0]] * (1.0 - u_ - v_) + C_all[tri[:, 1]] * u_ + C_all[tri[:, 2]] * v_
+        nrm = N_all[fidx]
+        d_hit = rays.reshape(-1, 6)[sel, 3:]
+        cos_view = np.einsum("pc,pc->p", nrm, d_hit) * inv_len[sel % HW]
+        # Face the camera (meshes that are open or wound inconsistently still shade sensibly).
+        lit = np.einsum("pc,c->p", nrm, light) * np.where(cos_view > 0, -1.0, 1.0).astype(np.float32)
+        shade = ambient + (1.0 - ambient) * np.clip(lit, 0.0, None)
+        out = v0 * HW + sel
+        rgb[out] = np.round(np.clip(albedo * shade[:, None], 0.0, 1.0) * 255).astype(np.uint8)
+        # The ray direction has camera-frame z = 1, so the ray parameter is the depth z itself.
+        depth[out] = t[sel]
+        label[out] = L_all[fidx]
+        inc[out] = np.abs(cos_view)
+    shape = (V, height, width)
+    return RenderResult(rgb.reshape(*shape, 3), depth.reshape(shape), label.reshape(shape), inc.reshape(shape))
+
+
+def _vertex_albedo(mesh: trimesh.Trimesh) -> np.ndarray:
+    """(Nv, 3) float32 albedo in [0, 1] from vertex colours; mid-grey without them."""
+    if mesh.visual.kind == "vertex":
+        return np.asarray(mesh.visual.vertex_colors, dtype=np.float32)[:, :3] / 255.0
+    return np.full((len(mesh.vertices), 3), 0.5, dtype=np.float32)
+
+
+@lru_cache(maxsize=8)
+def _table_mesh(half_extent_m: float, albedo: Callable[[np.ndarray], np.ndarray]):
+    """Table top as a regular grid at z = 0 with per-vertex albedo sampled every TABLE_TEXEL_M."""
+    n = max(1, int(np.ceil(2 * half_extent_m / TABLE_TEXEL_M)))
+    g = np.linspace(-half_extent_m, half_extent_m, n + 1)
+    x, y = np.meshgrid(g, g)
+    v = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)]
+    i = np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]  # lower-left corner of each cell
+    i = i.ravel()
+    f = np.concatenate([np.c_[i, i + 1, i + n + 2], np.c_[i, i + n + 2, i + n + 1]])  # counter-clockwise: +z
+    c = np.asarray(albedo(v[:, :2]), dtype=np.float32)
+    return v, f, c
+
+
+@dataclass(frozen=True)
+class DepthNoiseModel:
+    """RealSense-D400-like depth corruption (off by default in the synthetic twin).
+
+    Stereo depth error grows with the square of the distance: σ_z = z² · σ_d / (f · b), with the
+    disparity noise σ_d in pixels, the focal length f in pixels and the baseline b (Intel's D400
+    depth-accuracy formula; D435: b = 50 mm, depth imager f ≈ 640 px at 1280×720, σ_d ≈ 0.08 px
+    sub-pixel RMS). Holes appear where stereo matching fails: at grazing angles, in the band
+    behind a foreground edge that only one imager sees, and as sparse speckle.
+    """
+
+    baseline_m: float = 0.050
+    """Stereo baseline, metres (D435: 50 mm)."""
+    focal_px: float = 640.0
+    """Focal length of the depth imagers at 1280×720, px (D435, 87° horizontal FOV)."""
+    subpixel_rms_px: float = 0.08
+    """Disparity noise, px RMS (Intel's typical sub-pixel figure for D400 cameras)."""
+    grazing_cos: float = 0.17
+    """Pixels whose |cos(incidence)| is below this (about 80° from head-on) get no depth."""
+    edge_jump_m: float = 0.01
+    """A neighbour this much nearer marks the far pixel as occluded for the second imager, metres."""
+    edge_band_px: int = 2
+    """Width of that occlusion band (towards the left of foreground objects), px."""
+    edge_drop_prob: float = 0.7
+    """Probability that a pixel in the occlusion band loses its depth."""
+    speckle_prob: float = 0.002
+    """Probability that any other pixel loses its depth."""
+    min_depth_m: float = 0.105
+    """Nearer than this reads 0 (D435 minimum range at low resolution), metres."""
+    max_depth_m: float = 10.0
+    """Farther than this reads 0, metres."""
+
+
+def add_depth_noise(
+    depth: np.ndarray,
+    incidence_cos: np.ndarray,
+    rng: np.random.Generator,
+    model: DepthNoiseModel = DepthNoiseModel(),
+) -> np.ndarray:
+    """Corrupt exact depth images like a RealSense (see :class:`DepthNoiseModel`).
+
+    Args:
+        depth: (..., H, W) float32 exact depth, metres, 0 = none.
+        incidence_cos: same shape, |cos| of the incidence angle (RenderResult.incidence_cos).
+        rng: random generator (seeded by the caller for reproducibility).
+        model: noise parameters.
+
+    Returns:
+        (..., H, W) float32 noisy depth, metres, 0 = hole.
+    """
+    z = np.asarray(depth, dtype=np.float64)
+    valid = z > 0
+    sigma = z * z * model.subpixel_rms_px / (model.focal_px * model.baseline_m)
+    out = z + rng.standard_normal(z.shape) * sigma
+    holes = valid & (np.asarray(incidence_cos) < model.grazing_cos)
+    # Occlusion band: a pixel whose right-hand neighbours (within the band) are much nearer.
+    band = np.zeros_like(valid)
+    for k in range(1, model.edge_band_px + 1):
+        nearer = np.zeros_like(valid)
+        nearer[..., :-k] = valid[..., k:] & (z[..., :-k] - z[..., k:] > model.edge_jump_m)
+        band |= nearer
+    holes |= band & (rng.random(z.shape) < model.edge_drop_prob)
+    holes |= rng.random(z.shape) < model.speckle_prob
+    out[holes | ~valid] = 0.0
+    out[(out < model.min_depth_m) | (out > model.max_depth_m)] = 0.0
+    return out.astype(np.float32)
