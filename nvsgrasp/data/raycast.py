@@ -1,7 +1,9 @@
 """Ray-cast RGB-D and label rendering of textured meshes on a table (open3d's RaycastingScene).
 
-One scene (objects and table, all in the table frame) is built once and every view's rays are cast
-through it in large batches, so 256 views cost one pass over ~15 M rays at 320×180.
+One open3d scene of the objects (in the table frame) is built once and every view's rays are cast
+through it in large batches, so 256 views cost one pass over ~15 M rays at 320×180. The table top
+is the square |x|, |y| <= 0.5 m of the plane z = 0, intersected analytically (exact depth, and
+no ray slips through a tessellation vertex).
 
 Image model (DESIGN.md §3, specs.md §1.8):
 
@@ -47,7 +49,7 @@ LIGHT_DIR_TABLE = np.array([0.35, 0.25, 0.9]) / np.linalg.norm([0.35, 0.25, 0.9]
 AMBIENT = 0.35
 #: Half side of the square table top, metres (GraspNet's eval builds a 1 m × 1 m table, specs.md §1.1).
 TABLE_HALF_EXTENT_M = 0.5
-#: Texel spacing of the table texture, metres (the table is a grid mesh with vertex colours).
+#: Texel spacing of the table texture, metres (sampled once, then looked up bilinearly).
 TABLE_TEXEL_M = 0.0025
 #: Rays per cast call: bounds the temporary memory (~60 B per ray) to a few hundred MB.
 MAX_RAYS_PER_CAST = 1 << 22
@@ -144,36 +146,32 @@ def render_scene_views(
     P, K, T, lab = _check_inputs(meshes, poses_T_table_obj, K, width, height, T_table_cam, labels)
     width, height = int(width), int(height)
 
-    # One global triangle table (table frame): the objects, then the table's grid.
-    parts = [
-        (np.asarray(m.vertices, dtype=np.float64) @ T_obj[:3, :3].T + T_obj[:3, 3], np.asarray(m.faces),
-         _vertex_albedo(m), int(lv))
-        for m, T_obj, lv in zip(meshes, P, lab)
-    ]
-    if table_half_extent_m is not None:
-        tv, tf, tc = _table_mesh(float(table_half_extent_m), table_albedo)
-        parts.append((tv, tf, tc, 0))
+    # One global triangle table of the objects in the table frame. The table itself is not a mesh:
+    # its plane is intersected analytically (exact, and free of rays that slip through a vertex).
     scene = o3d.t.geometry.RaycastingScene()
-    offsets = [0]
-    n_verts = 0
+    offsets, n_verts = [0], 0
     F_all, C_all, L_all, V_all = [], [], [], []
-    for v, f, c, lv in parts:
+    for m, T_obj, lv in zip(meshes, P, lab):
+        v = np.asarray(m.vertices, dtype=np.float64) @ T_obj[:3, :3].T + T_obj[:3, 3]
+        f = np.asarray(m.faces, dtype=np.int64)
         scene.add_triangles(v.astype(np.float32), f.astype(np.uint32))
         offsets.append(offsets[-1] + len(f))
         V_all.append(v)
-        F_all.append(f.astype(np.int64) + n_verts)
-        C_all.append(c.astype(np.float32))
+        F_all.append(f + n_verts)
+        C_all.append(_vertex_albedo(m))
         L_all.append(np.full(len(f), lv, dtype=np.int32))
         n_verts += len(v)
     offsets = np.array(offsets, dtype=np.int64)
-    if parts:
+    if len(meshes):
         V_all, F_all = np.concatenate(V_all), np.concatenate(F_all)
         C_all, L_all = np.concatenate(C_all), np.concatenate(L_all)
         fn = np.cross(V_all[F_all[:, 1]] - V_all[F_all[:, 0]], V_all[F_all[:, 2]] - V_all[F_all[:, 0]])
         N_all = (fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)).astype(np.float32)
+    texture = None if table_half_extent_m is None else _table_texture(float(table_half_extent_m), table_albedo)
 
     light = np.asarray(light_dir_table, dtype=np.float64)
     light = (light / np.linalg.norm(light)).astype(np.float32)
+    amb = np.float32(ambient)
     d_cam = pixel_rays_cam(K, width, height).reshape(-1, 3)  # (HW, 3), z = 1
     inv_len = (1.0 / np.linalg.norm(d_cam, axis=1)).astype(np.float32)  # rotation keeps ray lengths
     HW = len(d_cam)
@@ -183,15 +181,35 @@ def render_scene_views(
     label = np.zeros(V * HW, dtype=np.int32)
     inc = np.zeros(V * HW, dtype=np.float32)
     per_cast = max(1, MAX_RAYS_PER_CAST // HW)
-    for v0 in range(0, V if parts else 0, per_cast):
+    for v0 in range(0, V, per_cast):
         Tc = T[v0 : v0 + per_cast]
         n = len(Tc)
-        rays = np.empty((n, HW, 6), dtype=np.float32)
-        rays[..., :3] = Tc[:, None, :3, 3]
-        rays[..., 3:] = np.matmul(d_cam[None], np.transpose(Tc[:, :3, :3], (0, 2, 1)))  # table frame
-        hit = scene.cast_rays(o3d.core.Tensor(rays))
-        t = hit["t_hit"].numpy().reshape(-1)
-        sel = np.flatnonzero(np.isfinite(t))  # no hit = inf
+        dirs = np.matmul(d_cam[None], np.transpose(Tc[:, :3, :3], (0, 2, 1))).reshape(-1, 3)  # table frame
+        origin = np.repeat(Tc[:, :3, 3], HW, axis=0)  # (n HW, 3) float64
+        if len(meshes):
+            rays = np.concatenate([origin, dirs], axis=1).astype(np.float32)
+            hit = scene.cast_rays(o3d.core.Tensor(rays))
+            t_obj = hit["t_hit"].numpy().reshape(-1).astype(np.float64)  # inf where nothing is hit
+        else:
+            t_obj = np.full(n * HW, np.inf)
+        t_tab = np.full(n * HW, np.inf)
+        if texture is not None:
+            down = dirs[:, 2] < 0
+            t = np.where(down, -origin[:, 2] / np.where(down, dirs[:, 2], -1.0), np.inf)
+            xy = origin[:, :2] + t[:, None] * dirs[:, :2]
+            inside = down & (t > 0) & (np.abs(xy) <= table_half_extent_m).all(axis=1)
+            t_tab = np.where(inside, t, np.inf)
+        on_tab = t_tab < t_obj
+        if texture is not None and on_tab.any():
+            sel = np.flatnonzero(on_tab)
+            xy = origin[sel, :2] + t_tab[sel, None] * dirs[sel, :2]
+            cos_view = dirs[sel, 2].astype(np.float32) * inv_len[sel % HW]  # normal +z
+            shade = amb + (1 - amb) * max(float(light[2]), 0.0)
+            out = v0 * HW + sel
+            rgb[out] = _to_u8(_sample(texture, xy, float(table_half_extent_m)) * shade)
+            depth[out] = t_tab[sel]
+            inc[out] = np.abs(cos_view)
+        sel = np.flatnonzero(np.isfinite(t_obj) & ~on_tab)
         if not len(sel):
             continue
         g = hit["geometry_ids"].numpy().reshape(-1)[sel].astype(np.int64)
@@ -202,15 +220,14 @@ def render_scene_views(
         u_, v_ = uv[:, 0:1], uv[:, 1:2]
         albedo = C_all[tri[:, 0]] * (1.0 - u_ - v_) + C_all[tri[:, 1]] * u_ + C_all[tri[:, 2]] * v_
         nrm = N_all[fidx]
-        d_hit = rays.reshape(-1, 6)[sel, 3:]
-        cos_view = np.einsum("pc,pc->p", nrm, d_hit) * inv_len[sel % HW]
+        cos_view = np.einsum("pc,pc->p", nrm, dirs[sel].astype(np.float32)) * inv_len[sel % HW]
         # Face the camera (meshes that are open or wound inconsistently still shade sensibly).
-        lit = np.einsum("pc,c->p", nrm, light) * np.where(cos_view > 0, -1.0, 1.0).astype(np.float32)
-        shade = ambient + (1.0 - ambient) * np.clip(lit, 0.0, None)
+        lit = (nrm @ light) * np.where(cos_view > 0, -1.0, 1.0).astype(np.float32)
+        shade = amb + (1 - amb) * np.clip(lit, 0.0, None)
         out = v0 * HW + sel
-        rgb[out] = np.round(np.clip(albedo * shade[:, None], 0.0, 1.0) * 255).astype(np.uint8)
+        rgb[out] = _to_u8(albedo * shade[:, None])
         # The ray direction has camera-frame z = 1, so the ray parameter is the depth z itself.
-        depth[out] = t[sel]
+        depth[out] = t_obj[sel]
         label[out] = L_all[fidx]
         inc[out] = np.abs(cos_view)
     shape = (V, height, width)
@@ -224,18 +241,31 @@ def _vertex_albedo(mesh: trimesh.Trimesh) -> np.ndarray:
     return np.full((len(mesh.vertices), 3), 0.5, dtype=np.float32)
 
 
+def _to_u8(rgb01: np.ndarray) -> np.ndarray:
+    return np.round(np.clip(rgb01, 0.0, 1.0) * 255).astype(np.uint8)
+
+
 @lru_cache(maxsize=8)
-def _table_mesh(half_extent_m: float, albedo: Callable[[np.ndarray], np.ndarray]):
-    """Table top as a regular grid at z = 0 with per-vertex albedo sampled every TABLE_TEXEL_M."""
+def _table_texture(half_extent_m: float, albedo: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """(n+1, n+1, 3) float32 table albedo sampled every TABLE_TEXEL_M over the table (row = y, column = x)."""
     n = max(1, int(np.ceil(2 * half_extent_m / TABLE_TEXEL_M)))
     g = np.linspace(-half_extent_m, half_extent_m, n + 1)
     x, y = np.meshgrid(g, g)
-    v = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)]
-    i = np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]  # lower-left corner of each cell
-    i = i.ravel()
-    f = np.concatenate([np.c_[i, i + 1, i + n + 2], np.c_[i, i + n + 2, i + n + 1]])  # counter-clockwise: +z
-    c = np.asarray(albedo(v[:, :2]), dtype=np.float32)
-    return v, f, c
+    c = np.asarray(albedo(np.c_[x.ravel(), y.ravel()]), dtype=np.float32)
+    return c.reshape(n + 1, n + 1, 3)
+
+
+def _sample(tex: np.ndarray, xy: np.ndarray, half_extent_m: float) -> np.ndarray:
+    """Bilinear lookup (M, 3) of a texture from :func:`_table_texture` at table points xy (M, 2)."""
+    n = tex.shape[0] - 1
+    g = (np.asarray(xy, dtype=np.float64) + half_extent_m) * (n / (2 * half_extent_m))
+    i0 = np.clip(np.floor(g).astype(np.int64), 0, n - 1)
+    f = np.clip(g - i0, 0.0, 1.0).astype(np.float32)
+    fx, fy = f[:, 0:1], f[:, 1:2]
+    ix, iy = i0[:, 0], i0[:, 1]
+    top = tex[iy, ix] * (1 - fx) + tex[iy, ix + 1] * fx
+    bot = tex[iy + 1, ix] * (1 - fx) + tex[iy + 1, ix + 1] * fx
+    return top * (1 - fy) + bot * fy
 
 
 @dataclass(frozen=True)

@@ -471,7 +471,9 @@ def stable_poses(mesh: trimesh.Trimesh, min_margin_m: float = MIN_SUPPORT_MARGIN
         T = np.eye(4)
         T[:3, :3] = R
         c = R @ com
-        T[:3, 3] = [-c[0], -c[1], d]  # facet plane n·x = d maps to z = -d; lift it to z = 0
+        # The facet plane n·x = d maps to z = -d; lift the lowest hull vertex exactly to z = 0
+        # (trimesh merges nearly coplanar hull faces into one facet, so d is a mean).
+        T[:3, 3] = [-c[0], -c[1], -float((H_verts @ R.T)[:, 2].min())]
         T_list.append(T)
         w.append(omega)
         m.append(margin)
