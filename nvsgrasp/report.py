@@ -59,6 +59,15 @@ class Report:
 
 
 # ---------------------------------------------------------------------- tables
+_DTYPES = {"scene": "object", "branch": "object", "set": "object", "kind": "object", "coverage": "float64",
+           **{m: "float64" for m in METRIC_COLUMNS}}
+
+
+def _empty(columns: list[str]) -> pd.DataFrame:
+    """An empty table with the columns' real dtypes (strings, float64 rates/metrics, int64 counts)."""
+    return pd.DataFrame({c: pd.Series(dtype=_DTYPES.get(c, "int64")) for c in columns})
+
+
 def counts_table(results: Sequence[SceneResult]) -> pd.DataFrame:
     """One row per (scene, branch, set) with the COUNT_COLUMNS, sorted."""
     frames = []
@@ -73,7 +82,7 @@ def counts_table(results: Sequence[SceneResult]) -> pd.DataFrame:
             frames.append(f)
     cols = ["scene", "branch", "set", *COUNT_COLUMNS]
     if not frames:
-        return pd.DataFrame(columns=cols)
+        return _empty(cols)
     out = pd.concat(frames, ignore_index=True)[cols]
     for c in ("n_grasps", "n_fc", "n_fc_collision_free", "n_objects", "n_covered"):
         out[c] = out[c].astype("int64")
@@ -88,7 +97,7 @@ def contributions_table(counts: pd.DataFrame) -> pd.DataFrame:
     cols = ["scene", "branch", "n_fc_real", "n_fc_real_nvs", "fc_gain", "fc_collision_free_gain",
             "n_covered_real", "n_covered_real_nvs", "covered_gain", "n_objects"]
     if counts.empty:
-        return pd.DataFrame(columns=cols)
+        return _empty(cols)
     wide = counts.pivot_table(index=["scene", "branch"], columns="set",
                               values=["n_fc", "n_fc_collision_free", "n_covered", "n_objects"], aggfunc="first")
     for s in ("real", "real+nvs"):
@@ -115,7 +124,7 @@ def reconstruction_table(results: Sequence[SceneResult]) -> tuple[pd.DataFrame, 
     frames = [r.metrics.assign(scene=r.scene) for r in results if len(r.metrics)]
     cols = ["kind", "n_views", *METRIC_COLUMNS]
     if not frames:
-        return pd.DataFrame(columns=["scene", *cols]), pd.DataFrame(columns=cols)
+        return _empty(["scene", *cols]), _empty(cols)
     m = pd.concat(frames, ignore_index=True)
     m[METRIC_COLUMNS] = m[METRIC_COLUMNS].astype("float64")
     m_all = pd.concat([m, m.assign(kind="all")], ignore_index=True)

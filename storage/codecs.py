@@ -160,9 +160,10 @@ def read_splat(store: ArtifactStore, ref: ArtifactRef) -> tuple[dict[str, np.nda
 
 # ---------------------------------------------------------------------- render
 def encode_render(
-    view_ids: np.ndarray, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray | None, metrics: pd.DataFrame
+    view_ids: np.ndarray, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray | None, metrics: pd.DataFrame,
+    alpha: np.ndarray | None = None,
 ) -> dict[str, bytes]:
-    """Payload of the ``render`` stage: render.npz (view_ids, rgb, depth[, valid]) + metrics.parquet."""
+    """Payload of the ``render`` stage: render.npz (view_ids, rgb, depth[, valid, alpha]) + metrics.parquet."""
     view_ids = np.asarray(view_ids, np.int64)
     rgb = np.asarray(rgb)
     depth = np.asarray(depth, np.float32)
@@ -174,6 +175,8 @@ def encode_render(
     arrays = {"view_ids": view_ids, "rgb": rgb, "depth": depth}
     if valid is not None:
         arrays["valid"] = np.asarray(valid, bool).reshape(rgb.shape[:3])
+    if alpha is not None:
+        arrays["alpha"] = np.asarray(alpha, np.float32).reshape(rgb.shape[:3])
     missing = [c for c in METRICS_COLUMNS if c not in metrics.columns]
     if missing:
         raise ValueError(f"render metrics table: missing column(s) {missing}")

@@ -11,15 +11,11 @@ from nvsgrasp.config import DatasetConfig
 from storage import ArtifactStore, hash_key
 from tasks.common import RETRY_OPTIONS, STAGE_TASK_OPTIONS, logger
 
-#: Views per synthetic scene (GraspNet's sweep; the views stage's defaults index into it).
-SYNTHETIC_NUM_VIEWS = 256
-
-
 def synthetic_dataset_name(cfg: DatasetConfig) -> str:
     """``synthetic-<hash of the generator parameters>``; the scene count is not in it, because the
     generator makes scene k independent of how many scenes are asked for (more scenes extend it)."""
     params = {"seed": cfg.synthetic_seed, "width": cfg.synthetic_width, "height": cfg.synthetic_height,
-              "num_views": SYNTHETIC_NUM_VIEWS}
+              "num_views": cfg.synthetic_views, "depth_noise": cfg.synthetic_depth_noise}
     return f"synthetic-{hash_key(params)}"
 
 
@@ -44,5 +40,6 @@ def dataset_task(artifacts: str, dataset: str, cfg: DatasetConfig, num_scenes: i
     out = os.path.join(ArtifactStore(artifacts).local_datasets_dir(), synthetic_dataset_name(cfg))
     log = logger()
     generate_dataset(out, num_scenes=num_scenes, seed=cfg.synthetic_seed, width=cfg.synthetic_width,
-                     height=cfg.synthetic_height, num_views=SYNTHETIC_NUM_VIEWS, progress=log.info)
+                     height=cfg.synthetic_height, num_views=cfg.synthetic_views,
+                     depth_noise=cfg.synthetic_depth_noise, progress=log.info)
     return os.path.abspath(out)

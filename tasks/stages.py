@@ -55,6 +55,11 @@ def _to_uint8(rgb: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(np.asarray(rgb, np.float64) * 255.0), 0, 255).astype(np.uint8)
 
 
+def _opt_float(v: Any) -> float | None:
+    """A metric value as float, None where the metric could not be computed (stored as null)."""
+    return None if v is None else float(v)
+
+
 def _np(x: Any) -> np.ndarray:
     """A torch tensor or array-like as a numpy array (the renderer may hand back tensors)."""
     if hasattr(x, "detach"):
@@ -155,22 +160,21 @@ def render_task(
         out = render_splat(params, codecs.column_to_poses(views["pose"]), sc.K, sc.width, sc.height, cfg)
         rgb, depth = _to_uint8(_np(out.rgb)), _np(out.depth).astype(np.float32)
         valid = _np(out.valid) if getattr(out, "valid", None) is not None else None
+        alpha = _np(out.alpha).astype(np.float32) if getattr(out, "alpha", None) is not None else None
         rows = []
         for k, row in enumerate(views.itertuples(index=False)):
             if not row.has_gt:
                 continue
             m = image_metrics(rgb[k], depth[k], sc.rgb(int(row.view_id)), sc.depth(int(row.view_id)))
-            rows.append({"view_id": int(row.view_id), "kind": row.kind, "psnr": float(m["psnr"]),
-                         "ms_ssim": float(m["ms_ssim"]),
-                         "lpips": None if m.get("lpips") is None else float(m["lpips"]),
-                         "depth_l1": float(m["depth_l1"])})
+            rows.append({"view_id": int(row.view_id), "kind": row.kind,
+                         **{c: _opt_float(m.get(c)) for c in ("psnr", "ms_ssim", "lpips", "depth_l1")}})
         metrics = pd.DataFrame(rows, columns=codecs.METRICS_COLUMNS).astype(
             {"view_id": "int64", "psnr": "float64", "ms_ssim": "float64", "lpips": "float64", "depth_l1": "float64"})
         summary = {f"mean_{c}_{kind}": float(metrics.loc[metrics["kind"] == kind, c].mean())
                    for kind in ("real", "novel") for c in ("psnr", "ms_ssim", "depth_l1")
                    if (metrics["kind"] == kind).any()}
         summary["n_views"] = len(views)
-        files = codecs.encode_render(views["view_id"].to_numpy(np.int64), rgb, depth, valid, metrics)
+        files = codecs.encode_render(views["view_id"].to_numpy(np.int64), rgb, depth, valid, metrics, alpha=alpha)
         return files, summary
 
     return run_stage(store, "render", scene, config_to_dict(cfg),

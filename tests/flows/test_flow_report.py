@@ -71,6 +71,7 @@ def test_report_markdown_names_failures_and_figures():
 def test_empty_report_still_builds():
     rep = rp.build_report([], {"0000": "load: boom"}, ["raw"])
     assert rep.tables["counts"].empty and "no finished scenes" in rep.markdown
+    assert rep.tables["counts"]["n_fc"].dtype == np.int64 and rep.tables["reconstruction"]["psnr"].dtype == np.float64
     assert rep.figures["fig3_fc_gain_raw.png"].startswith(PNG)
 
 
