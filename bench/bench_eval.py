@@ -45,20 +45,39 @@ def eight_objects(rng: np.random.Generator) -> list[SceneMesh]:
 
 
 def random_grasps(objects: list[SceneMesh], n: int, rng: np.random.Generator) -> GraspSet:
-    """Grasps around the objects: centre near an object's centre, random orientation and width."""
-    centres = np.stack([m.world_vertices.mean(axis=0) for m in objects])
-    which = rng.integers(0, len(objects), n)
-    t = centres[which] + rng.normal(scale=0.015, size=(n, 3))
-    a = rng.normal(size=(n, 3))
-    a /= np.linalg.norm(a, axis=1, keepdims=True)
-    b = np.cross(a, rng.normal(size=(n, 3)))
-    b /= np.linalg.norm(b, axis=1, keepdims=True)
-    R = np.stack([a, b, np.cross(a, b)], axis=2)
-    t = t - 0.02 * a  # centre 2 cm before the object's middle, along the approach
+    """Detector-like grasps: at a random surface point of a random object, approaching against the
+    surface normal (perturbed), closing axis random about the approach, opening just wider than the
+    object across it (at most 10 cm), depth 1-4 cm,
+    so that a fair share is force-closed and a fair share collides (both paths get exercised)."""
+    pts, Rs, widths = [], [], []
+    per = np.bincount(rng.integers(0, len(objects), n), minlength=len(objects))
+    for m, k in zip(objects, per):
+        k = int(k)
+        tm = trimesh.Trimesh(m.world_vertices, m.faces, process=False)
+        p, f = trimesh.sample.sample_surface(tm, 3 * k + 10, seed=int(rng.integers(1 << 31)))
+        up = tm.face_normals[f][:, 2] > -0.3  # no grasps from under the table
+        p, f = p[up][:k], f[up][:k]
+        a = -tm.face_normals[f] + 0.4 * rng.normal(size=(k, 3))
+        a[:, 2] = np.minimum(a[:, 2], 0.0)
+        a /= np.linalg.norm(a, axis=1, keepdims=True)
+        b = np.cross(a, rng.normal(size=(k, 3)))
+        b /= np.linalg.norm(b, axis=1, keepdims=True)
+        # Open just wider than the object across the closing axis (as a detector would), capped.
+        proj = np.einsum("vj,kj->kv", tm.vertices, b)
+        span = proj.max(axis=1) - proj.min(axis=1)
+        widths.append(np.minimum(span + rng.uniform(0.0, 0.02, k), 0.1))
+        mid = 0.5 * (proj.max(axis=1) + proj.min(axis=1))  # centre the jaws on the object
+        pts.append(p + (mid - np.einsum("kj,kj->k", p, b))[:, None] * b)
+        Rs.append(np.stack([a, b, np.cross(a, b)], axis=2))
+    p, R, width = np.concatenate(pts), np.concatenate(Rs), np.concatenate(widths)
+    a = R[:, :, 0]
+    depth = rng.choice([0.01, 0.02, 0.03, 0.04], n)
+    t = p + (0.01 - depth)[:, None] * a  # finger tips 1 cm below the surface point
+    perm = rng.permutation(n)
     kinds = np.where(rng.random(n) < 0.3, "real", "novel").astype(object)
     return GraspSet.create(
-        rotation=R, translation=t, width=rng.uniform(0.02, 0.1, n), score=rng.random(n),
-        depth=rng.choice([0.01, 0.02, 0.03, 0.04], n), view_id=rng.integers(0, 19, n), view_kind=kinds,
+        rotation=R[perm], translation=t[perm], width=width[perm], score=rng.random(n),
+        depth=depth[perm], view_id=rng.integers(0, 19, n), view_kind=kinds,
     )
 
 
@@ -91,25 +110,39 @@ def main() -> None:
     print("note: shared machine (other engineers' jobs running); see the load average above")
 
     objects = eight_objects(rng)
-    faces = sum(len(m.faces) for m in objects)
     g = random_grasps(objects, args.grasps, rng)
     g = g.with_extra(set=np.full(len(g), SETS[2], dtype=object))
-    for check in (True, False):
+    free = None
+    # Detector-like grasps (most collide, which ends their fcl checks early), then only the
+    # collision-free ones (every broad-phase pair goes to fcl: the slow path), then the same
+    # scene with every mesh subdivided to edges <= 4 mm (~10x the faces, closer to GraspNet models).
+    dense = [SceneMesh(m.object_id, *trimesh.remesh.subdivide_to_size(m.vertices, m.faces, 0.004)[:2], m.pose)
+             for m in objects]
+    for label, objs, check, which in (
+        ("detector-like", objects, True, "all"), ("detector-like", objects, False, "all"),
+        ("collision-free only", objects, True, "free"), ("detector-like, fine meshes", dense, True, "all"),
+    ):
+        grasp_set = g if which == "all" else free
         cfg = EvaluateConfig(check_collision=check)
-        evaluate_grasps(g.subset(np.arange(200)), objects, cfg)  # warm-up (imports, BVH build paths)
+        evaluate_grasps(grasp_set.subset(np.arange(200)), objs, cfg)  # warm-up (imports)
         times = []
         for _ in range(args.repeats):
             t0 = time.perf_counter()
-            res = evaluate_grasps(g, objects, cfg)
+            res = evaluate_grasps(grasp_set, objs, cfg)
             times.append(time.perf_counter() - t0)
         best = min(times)
         tab = res.table
+        if free is None:
+            free = grasp_set.subset(~tab["collision"].to_numpy(bool))
+        faces = sum(len(m.faces) for m in objs)
         print(
-            f"evaluate_grasps: {len(g)} grasps, 8 objects ({faces} faces), collision={'on' if check else 'off'}: "
+            f"evaluate_grasps [{label}]: {len(grasp_set)} grasps, 8 objects ({faces} faces), "
+            f"collision={'on' if check else 'off'}: "
             f"best {best:.3f} s of {args.repeats} -> {len(g) / best:,.0f} grasps/s "
             f"(median {np.median(times):.3f} s); fc {int(tab['fc'].sum())}, "
             f"contacts_found {int(tab['contacts_found'].sum())}"
-            + (f", collision {int(tab['collision'].sum())}" if check else "")
+            + (f", collision {int(tab['collision'].sum())}, fc_collision_free {int(tab['fc_collision_free'].sum())}"
+               if check else "")
         )
 
     pcfg = PostprocessConfig()
@@ -127,7 +160,7 @@ def main() -> None:
     big = random_grasps(objects, args.nms_grasps, rng)
     t0 = time.perf_counter()
     kept = pose_nms(big, pcfg)
-    print(f"pose-NMS (paper) on {len(big)} random-orientation grasps -> {len(kept)} kept: {time.perf_counter() - t0:.3f} s")
+    print(f"pose-NMS (paper) on {len(big)} grasps of the evaluation scene -> {len(kept)} kept: {time.perf_counter() - t0:.3f} s")
 
 
 if __name__ == "__main__":

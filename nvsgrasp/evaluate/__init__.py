@@ -17,15 +17,15 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import pandas as pd
 
 from nvsgrasp.config import EvaluateConfig
 from nvsgrasp.evaluate.assign import assign_owners
-from nvsgrasp.evaluate.collision import CollisionResult, gripper_boxes, gripper_collision
+from nvsgrasp.evaluate.collision import CollisionResult, gripper_boxes, gripper_collision, obb_overlaps_aabb
 from nvsgrasp.evaluate.contacts import JawContacts, close_jaws
 from nvsgrasp.evaluate.coverage import SUMMARY_COLUMNS, summarize
 from nvsgrasp.evaluate.force_closure import FCResult, contact_angles, force_closure
@@ -35,9 +35,23 @@ from nvsgrasp.grasps import GraspSet
 from nvsgrasp.postprocess import SETS
 
 __all__ = [
-    "SceneMesh", "scene_meshes", "MeshIndex", "EvalResult", "evaluate_grasps", "TABLE_COLUMNS",
-    "SUMMARY_COLUMNS", "JawContacts", "close_jaws", "FCResult", "force_closure", "contact_angles",
-    "CollisionResult", "gripper_boxes", "gripper_collision", "assign_owners", "summarize",
+    "SUMMARY_COLUMNS",
+    "TABLE_COLUMNS",
+    "CollisionResult",
+    "EvalResult",
+    "FCResult",
+    "JawContacts",
+    "MeshIndex",
+    "SceneMesh",
+    "assign_owners",
+    "close_jaws",
+    "contact_angles",
+    "evaluate_grasps",
+    "force_closure",
+    "gripper_boxes",
+    "gripper_collision",
+    "scene_meshes",
+    "summarize",
 ]
 
 #: Columns of :attr:`EvalResult.table`, in order (docs/evaluate.md describes each).
@@ -94,41 +108,51 @@ def evaluate_grasps(grasps: GraspSet, objects: Sequence[SceneMesh], cfg: Evaluat
     """
     sets = _check_grasps(grasps)
     index = MeshIndex(objects)
-    n = len(grasps)
-    width = np.clip(grasps.width, 0.0, cfg.max_width_m)
-    contacts = close_jaws(grasps.tip_centers, grasps.closing, width, index)
+    # The same grasp appears once per set it belongs to (real+nvs repeats real and nvs): evaluate
+    # each distinct gripper pose (rotation, translation, clipped width, depth) once, then expand.
+    width_all = np.clip(grasps.width, 0.0, cfg.max_width_m)
+    key = np.concatenate(
+        [grasps.rotation.reshape(-1, 9), grasps.translation, width_all[:, None], grasps.depth[:, None]], axis=1
+    )
+    key, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    g = grasps.subset(first)
+    width = width_all[first]
+    contacts = close_jaws(g.tip_centers, g.closing, width, index)
     fc = force_closure(
         contacts.point[:, 0], contacts.normal[:, 0], contacts.point[:, 1], contacts.normal[:, 1],
         cfg.friction_coefficients, valid=contacts.same_object,
     )
-    owner = assign_owners(contacts, grasps.translation, index)
+    owner = assign_owners(contacts, g.translation, index)
     if cfg.check_collision:
-        col = gripper_collision(grasps.rotation, grasps.translation, width, grasps.depth, index, cfg)
-        collision = pd.array(col.collision, dtype="boolean")
-        col_table = pd.array(col.with_table, dtype="boolean")
-        col_object = pd.array(col.with_object, dtype="boolean")
-        fc_free = pd.array(fc.fc & ~col.collision, dtype="boolean")
+        col = gripper_collision(g.rotation, g.translation, width, g.depth, index, cfg)
+        collision = pd.array(col.collision[inverse], dtype="boolean")
+        col_table = pd.array(col.with_table[inverse], dtype="boolean")
+        col_object = pd.array(col.with_object[inverse], dtype="boolean")
+        fc_free = pd.array((fc.fc & ~col.collision)[inverse], dtype="boolean")
     else:
-        collision = col_table = col_object = fc_free = pd.array([pd.NA] * n, dtype="boolean")
+        collision = col_table = col_object = fc_free = pd.array([pd.NA] * len(grasps), dtype="boolean")
     data: dict[str, object] = {
         "set": sets,
-        "owner_object_id": owner,
-        "min_mu": fc.min_mu,
-        "fc": fc.fc,
+        "owner_object_id": owner[inverse],
+        "min_mu": fc.min_mu[inverse],
+        "fc": fc.fc[inverse],
         "collision": collision,
         "fc_collision_free": fc_free,
-        "contacts_found": contacts.both_found,
-        "contacts_same_object": contacts.same_object,
+        "contacts_found": contacts.both_found[inverse],
+        "contacts_same_object": contacts.same_object[inverse],
     }
+    point, normal, oid = contacts.point[inverse], contacts.normal[inverse], contacts.object_id[inverse]
     for jaw in (0, 1):
         k = jaw + 1
         for a, axis in enumerate("xyz"):
-            data[f"contact{k}_{axis}"] = contacts.point[:, jaw, a]
+            data[f"contact{k}_{axis}"] = point[:, jaw, a]
         for a, axis in enumerate("xyz"):
-            data[f"normal{k}_{axis}"] = contacts.normal[:, jaw, a]
-        data[f"contact{k}_object_id"] = contacts.object_id[:, jaw]
-    data["angle1_deg"] = np.degrees(fc.angles[:, 0])
-    data["angle2_deg"] = np.degrees(fc.angles[:, 1])
+            data[f"normal{k}_{axis}"] = normal[:, jaw, a]
+        data[f"contact{k}_object_id"] = oid[:, jaw]
+    angles = np.degrees(fc.angles[inverse])
+    data["angle1_deg"] = angles[:, 0]
+    data["angle2_deg"] = angles[:, 1]
     data["collision_table"] = col_table
     data["collision_object"] = col_object
     table = pd.DataFrame(data, columns=TABLE_COLUMNS)

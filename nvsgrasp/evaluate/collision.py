@@ -13,8 +13,9 @@ bottom     [-(db + fw), -db]    [-(w/2 + fw), w/2 + fw]      [-h/2, h/2]
 =========  ===================  ===========================  ============
 
 graspnetAPI counts scene *points* (model vertices and a table point grid) inside these boxes; we
-test the solid boxes against the meshes' triangles with python-fcl (exact; no sampling), and the
-table as a solid slab (x, y ∈ [-0.5, 0.5], z ∈ [-0.05, 0]). A triangle mesh in fcl is a surface,
+test the solid boxes against the meshes' triangles with python-fcl (exact; no sampling), and
+against the table as a solid slab (x, y ∈ [-0.5, 0.5], z ∈ [-0.05, 0]) with a vectorised exact
+separating-axis test that a test proves equal to fcl's box-box result. A triangle mesh in fcl is a surface,
 so a box wholly inside an object meets no triangle: the box centres are also tested for being
 inside an object (ray parity), so that a finger buried in an object counts as a collision.
 
@@ -31,7 +32,7 @@ import numpy as np
 from nvsgrasp.config import EvaluateConfig
 from nvsgrasp.evaluate.scene import MeshIndex
 
-__all__ = ["CollisionResult", "gripper_boxes", "gripper_collision"]
+__all__ = ["CollisionResult", "gripper_boxes", "gripper_collision", "obb_overlaps_aabb"]
 
 #: Box order in :func:`gripper_boxes`.
 BOX_NAMES = ("left", "right", "bottom")
@@ -91,6 +92,39 @@ def _box_aabbs(rotation: np.ndarray, centers: np.ndarray, sizes: np.ndarray) -> 
     return centers - half, centers + half
 
 
+def obb_overlaps_aabb(
+    centers: np.ndarray, rotation: np.ndarray, half_sizes: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> np.ndarray:
+    """Exact overlap of oriented boxes with one axis-aligned box (separating-axis theorem, 15 axes).
+
+    Args:
+        centers: (N, B, 3) box centres; rotation: (N, 3, 3) shared by the B boxes of a row (columns =
+            box axes); half_sizes: (N, B, 3) half side lengths along those axes.
+        lo, hi: (3,) corners of the axis-aligned box.
+
+    Returns:
+        (N, B) bool, True where the closed boxes intersect (touching counts).
+    """
+    R = np.asarray(rotation, dtype=np.float64)
+    c_a = (np.asarray(lo, dtype=np.float64) + np.asarray(hi, dtype=np.float64)) / 2
+    h_a = (np.asarray(hi, dtype=np.float64) - np.asarray(lo, dtype=np.float64)) / 2
+    d = np.asarray(centers, dtype=np.float64) - c_a  # (N, B, 3)
+    h_b = np.asarray(half_sizes, dtype=np.float64)
+    # Candidate axes: the 3 world axes, the 3 box axes and their 9 cross products, all (N, 15, 3).
+    eye = np.broadcast_to(np.eye(3), R.shape)
+    box_axes = np.swapaxes(R, 1, 2)  # rows = box axes
+    cross = np.cross(eye[:, :, None, :], box_axes[:, None, :, :]).reshape(-1, 9, 3)
+    axes = np.concatenate([eye, box_axes, cross], axis=1)
+    # Projection radii: AABB sum_k h_a[k] |L_k|; OBB sum_k h_b[k] |L . R[:, k]|.
+    r_a = np.abs(axes) @ h_a  # (N, 15)
+    proj_b = np.abs(np.einsum("nlj,njk->nlk", axes, R))  # (N, 15, 3)
+    r_b = np.einsum("nlk,nbk->nbl", proj_b, h_b)  # (N, B, 15)
+    dist = np.abs(np.einsum("nlj,nbj->nbl", axes, d))
+    # A degenerate cross product (parallel axes) has zero length: it separates nothing.
+    separated = dist > r_a[:, None, :] + r_b + 1e-12
+    return ~separated.any(axis=2)
+
+
 def gripper_collision(
     rotation: np.ndarray,
     translation: np.ndarray,
@@ -117,23 +151,13 @@ def gripper_collision(
     lo, hi = _box_aabbs(R, centers, sizes)
     present = sizes.min(axis=2) > 0  # a zero-length finger (depth <= -depth_base) is no box
 
-    # Table: broad phase on bounds, then fcl box-box.
+    # Table: an exact separating-axis test (box vs axis-aligned slab), vectorised; equal to fcl's
+    # box-box result (tests/evaluate/test_eval_collision.py compares them).
     half = cfg.table_half_extent_m
     t_lo = np.array([-half, -half, -cfg.table_thickness_m])
     t_hi = np.array([half, half, 0.0])
-    table_cand = present & np.all((lo <= t_hi) & (hi >= t_lo), axis=2)  # (N, 3)
-    table_obj = fcl.CollisionObject(
-        fcl.Box(2 * half, 2 * half, cfg.table_thickness_m),
-        fcl.Transform(np.eye(3), np.array([0.0, 0.0, -cfg.table_thickness_m / 2])),
-    )
-    request = fcl.CollisionRequest()
-    with_table = np.zeros(n, dtype=bool)
-    for g, b in zip(*np.nonzero(table_cand)):
-        if with_table[g]:
-            continue
-        box = fcl.CollisionObject(fcl.Box(*sizes[g, b]), fcl.Transform(R[g], centers[g, b]))
-        if fcl.collide(box, table_obj, request, fcl.CollisionResult()):
-            with_table[g] = True
+    table_hit = present & obb_overlaps_aabb(centers, R, sizes / 2, t_lo, t_hi)
+    with_table = table_hit.any(axis=1)
 
     # Objects: buried box centres (ray parity), then bounds broad phase and fcl box-vs-BVH.
     with_object = np.zeros(n, dtype=bool)
@@ -144,6 +168,7 @@ def gripper_collision(
         (lo[:, :, None, :] <= index.aabb_max[None, None]) & (hi[:, :, None, :] >= index.aabb_min[None, None]), axis=3
     )  # (N, 3, K)
     objs = index.fcl_objects()
+    request = fcl.CollisionRequest()
     for g, b, k in zip(*np.nonzero(overlap & ~with_object[:, None, None])):
         if with_object[g]:
             continue

@@ -10,12 +10,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
-__all__ = ["FCResult", "force_closure", "contact_angles"]
+__all__ = ["FCResult", "contact_angles", "force_closure"]
 
 
 @dataclass(frozen=True)

@@ -6,14 +6,14 @@ table itself is GraspNet's evaluation slab x, y ∈ [-0.5, 0.5] m, z ∈ [-0.05,
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
 from nvsgrasp.geometry import as_pose, transform_points
 
-__all__ = ["SceneMesh", "scene_meshes", "MeshIndex"]
+__all__ = ["MeshIndex", "SceneMesh", "scene_meshes"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,7 +57,7 @@ class SceneMesh:
         return transform_points(self.pose, self.vertices)
 
     @classmethod
-    def from_trimesh(cls, object_id: int, mesh, pose: np.ndarray) -> "SceneMesh":
+    def from_trimesh(cls, object_id: int, mesh, pose: np.ndarray) -> SceneMesh:
         """From a ``trimesh.Trimesh`` in the object frame and its pose T_table←obj (4, 4)."""
         return cls(object_id=object_id, vertices=np.asarray(mesh.vertices), faces=np.asarray(mesh.faces), pose=pose)
 

@@ -20,7 +20,8 @@ def frame(approach, closing) -> np.ndarray:
     return np.stack([a, b, np.cross(a, b)], axis=1)
 
 
-def box(object_id=0, extents=(0.04, 0.04, 0.04), center=(0, 0, 0.02), R=np.eye(3)) -> SceneMesh:
+def box(object_id=0, extents=(0.04, 0.04, 0.04), center=(0, 0, 0.02), R=None) -> SceneMesh:
+    R = np.eye(3) if R is None else R
     return SceneMesh.from_trimesh(object_id, trimesh.creation.box(extents=extents), make_pose(R, center))
 
 

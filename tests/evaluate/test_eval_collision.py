@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
-import trimesh
 from evalkit import box, cylinder, frame, grasps
 from scipy.spatial.transform import Rotation
 
 from nvsgrasp.config import EvaluateConfig
-from nvsgrasp.evaluate import MeshIndex, evaluate_grasps, gripper_boxes, gripper_collision
+from nvsgrasp.evaluate import MeshIndex, evaluate_grasps, gripper_boxes, gripper_collision, obb_overlaps_aabb
 
 CFG = EvaluateConfig()
 DOWN = (0, 0, -1)
@@ -133,3 +131,25 @@ def test_evaluate_reports_fc_and_collision_side_by_side():
     off = evaluate_grasps(g, [cube], EvaluateConfig(check_collision=False))
     assert off.table.collision.isna().all() and off.table.fc_collision_free.isna().all()
     assert off.summary.n_fc_collision_free.isna().all() and (off.summary.n_fc.iloc[0] == 2)
+
+
+def test_separating_axis_table_test_equals_fcl():
+    import fcl
+
+    rng = np.random.default_rng(9)
+    n = 3000
+    R = Rotation.random(n, random_state=10).as_matrix()
+    # Boxes of gripper size scattered around the slab's faces, edges and corners.
+    centers = rng.uniform([-0.6, -0.6, -0.1], [0.6, 0.6, 0.05], (n, 1, 3))
+    centers[: n // 3, 0, :2] = rng.choice([-0.5, 0.5], (n // 3, 2)) + rng.normal(scale=0.02, size=(n // 3, 2))
+    half = rng.uniform(0.002, 0.04, (n, 1, 3))
+    lo, hi = np.array([-0.5, -0.5, -0.05]), np.array([0.5, 0.5, 0.0])
+    got = obb_overlaps_aabb(centers, R, half, lo, hi)[:, 0]
+    table = fcl.CollisionObject(fcl.Box(1.0, 1.0, 0.05), fcl.Transform(np.eye(3), np.array([0.0, 0.0, -0.025])))
+    want = np.array([
+        bool(fcl.collide(fcl.CollisionObject(fcl.Box(*(2 * half[i, 0])), fcl.Transform(R[i], centers[i, 0])), table,
+                         fcl.CollisionRequest(), fcl.CollisionResult()))
+        for i in range(n)
+    ])
+    np.testing.assert_array_equal(got, want)
+    assert 0.2 < want.mean() < 0.8

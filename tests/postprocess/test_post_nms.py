@@ -11,11 +11,20 @@ from scipy.spatial.transform import Rotation
 from nvsgrasp.config import PostprocessConfig
 from nvsgrasp.grasps import GraspSet
 from nvsgrasp.postprocess import (
-    BRANCHES, SETS, close_pairs, greedy_leaders, leader_labels, nms_indices, pose_nms, postprocess, split_sets,
+    BRANCHES,
+    SETS,
+    close_pairs,
+    greedy_leaders,
+    leader_labels,
+    nms_indices,
+    pose_nms,
+    postprocess,
+    split_sets,
 )
 
 
-def rot_about(axis, deg, base=np.eye(3)):
+def rot_about(axis, deg, base=None):
+    base = np.eye(3) if base is None else base
     return Rotation.from_rotvec(np.radians(deg) * np.asarray(axis, float) / np.linalg.norm(axis)).as_matrix() @ base
 
 
