@@ -1,0 +1,191 @@
+"""PointNet++ neighbourhood ops in plain numpy/PyTorch (no torch_cluster / torch_geometric).
+
+These reproduce the exact semantics the Contact-GraspNet checkpoint was trained with
+(reference/contact-graspnet.md §2, §9), which differ from "textbook" PointNet++:
+
+* :func:`farthest_point_sample`: greedy FPS from a given start index, centres kept in
+  *selection order*, squared Euclidean distances, first maximum wins ties.
+* :func:`ball_query`: for each centre, the **first** ``k`` source points with squared distance
+  strictly below r², in *source-index order* (torch_cluster's CUDA ``radius``), not the k nearest.
+  With ``self_loop=True`` a last column holds source point ``i`` for centre ``i`` (PyG
+  ``PointNetConv(add_self_loops=True)`` on a bipartite graph), wherever that point lies.
+* :func:`knn_interpolate`: inverse squared-distance weights over the 3 nearest source points,
+  ``1 / max(d², 1e-16)``, normalised.
+
+All functions take and return torch tensors on the caller's device, except FPS, which runs in
+numpy on the CPU (a Python loop of numpy ops on 20 k points is ~10x faster than the same loop in
+torch, because torch's per-op overhead dominates at this size).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+__all__ = ["farthest_point_sample", "ball_query", "BallQuery", "knn_interpolate", "squared_distances"]
+
+
+def farthest_point_sample(points: np.ndarray | torch.Tensor, num: int, start: int = 0) -> np.ndarray:
+    """Indices of ``num`` farthest-point samples of ``points`` (N, 3), in selection order.
+
+    The first index is ``start``; each next one maximises the squared distance to the already
+    selected set (the first maximum in index order wins ties, like torch_cluster's ``fps``).
+    If ``num >= N`` all N indices are returned in FPS order.
+
+    Returns:
+        (min(num, N),) int64 indices into ``points``.
+    """
+    if isinstance(points, torch.Tensor):
+        points = points.detach().cpu().numpy()
+    p = np.ascontiguousarray(points, dtype=np.float32)
+    n = p.shape[0]
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points: expected (N, 3), got shape {p.shape}")
+    if not 0 <= start < max(n, 1):
+        raise ValueError(f"start: expected an index in [0, {n}), got {start}")
+    num = min(int(num), n)
+    x, y, z = p[:, 0].copy(), p[:, 1].copy(), p[:, 2].copy()
+    out = np.empty(num, dtype=np.int64)
+    dist = np.full(n, np.inf, dtype=np.float32)
+    tmp = np.empty(n, dtype=np.float32)
+    acc = np.empty(n, dtype=np.float32)
+    last = int(start)
+    for i in range(num):
+        out[i] = last
+        # (dx² + dy²) + dz², in float32, the same summation order as torch's sum over xyz.
+        np.subtract(x, x[last], out=tmp)
+        np.multiply(tmp, tmp, out=acc)
+        np.subtract(y, y[last], out=tmp)
+        tmp *= tmp
+        acc += tmp
+        np.subtract(z, z[last], out=tmp)
+        tmp *= tmp
+        acc += tmp
+        np.minimum(dist, acc, out=dist)
+        last = int(dist.argmax())
+    return out
+
+
+def squared_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(A, B) squared distances by ‖a‖² + ‖b‖² − 2 a·b (fast, ~1e-7 absolute error for |x| < 1 m)."""
+    d = (a * a).sum(1, keepdim=True) + (b * b).sum(1)[None, :]
+    d.addmm_(a, b.T, alpha=-2.0)
+    return d.clamp_min_(0.0)
+
+
+class BallQuery:
+    """Neighbour indices of one centre set for several radii (see :func:`ball_query`).
+
+    Attributes:
+        index: list, per radius, of (M, k + self_loop) int64 source indices. Slots beyond the
+            in-ball count are padded with the centre's self-loop point (``i``) if ``self_loop``
+            is set, else with the first neighbour; duplicates do not change a max-pool.
+        valid: list, per radius, of (M, k + self_loop) bool; False marks padded slots.
+        count: list, per radius, of (M,) int64 in-ball counts before the cap at ``k``.
+    """
+
+    def __init__(self, index: list[torch.Tensor], valid: list[torch.Tensor], count: list[torch.Tensor]):
+        self.index, self.valid, self.count = index, valid, count
+
+
+def ball_query(
+    src: torch.Tensor,
+    centres: torch.Tensor,
+    radii: list[float] | tuple[float, ...],
+    k: int = 64,
+    self_loop: bool = True,
+    order: str = "index",
+    chunk: int = 256,
+) -> BallQuery:
+    """Radius neighbourhoods of ``centres`` (M, 3) among ``src`` (N, 3), for every radius at once.
+
+    Args:
+        src: (N, 3) float32 source points.
+        centres: (M, 3) float32 centre points (M <= N when ``self_loop``).
+        radii: radii in metres; a source point is in the ball iff its squared distance < r².
+        k: maximum number of in-ball neighbours kept per centre (64 in the checkpoint).
+        self_loop: append source point ``i`` as an extra neighbour of centre ``i`` (PyG quirk).
+        order: ``index`` keeps the first ``k`` in-ball points in source-index order (what the
+            weights were trained with); ``nearest`` keeps the ``k`` nearest (only for tests that
+            show the difference matters).
+        chunk: centres per distance block (bounds memory at chunk × N floats).
+
+    Returns:
+        :class:`BallQuery` with one entry per radius, in the order given.
+    """
+    if order not in ("index", "nearest"):
+        raise ValueError(f"order: expected 'index' or 'nearest', got {order!r}")
+    m, n = centres.shape[0], src.shape[0]
+    if self_loop and m > n:
+        raise ValueError(f"self_loop needs at most as many centres as sources, got {m} > {n}")
+    dev = src.device
+    r_max = float(max(radii))
+    # Candidates by the fast matmul distance with a small margin; membership is then decided on
+    # the exact float32 squared difference, like torch_cluster's kernel computes it.
+    r_cand = (r_max + 1e-4) ** 2
+    rows_l, cols_l, d2_l = [], [], []
+    for s in range(0, m, chunk):
+        c = centres[s : s + chunk]
+        approx = squared_distances(c, src)
+        rr, cc = torch.nonzero(approx < r_cand, as_tuple=True)  # row-major: source-index order per row
+        diff = src[cc] - c[rr]
+        rows_l.append(rr + s)
+        cols_l.append(cc)
+        d2_l.append((diff * diff).sum(1))
+    rows = torch.cat(rows_l)
+    cols = torch.cat(cols_l)
+    d2 = torch.cat(d2_l)
+    index, valid, count = [], [], []
+    ar = torch.arange(m, device=dev)
+    for r in radii:
+        sel = d2 < r * r
+        rr, cc, dd = rows[sel], cols[sel], d2[sel]
+        if order == "nearest":
+            # Sort by (row, distance): stable sort on distance, then on row.
+            o = torch.argsort(dd, stable=True)
+            rr, cc, dd = rr[o], cc[o], dd[o]
+            o = torch.argsort(rr, stable=True)
+            rr, cc = rr[o], cc[o]
+        first = torch.searchsorted(rr, rr)  # start of each row's run (rr is sorted)
+        rank = torch.arange(len(rr), device=dev) - first
+        keep = rank < k
+        cnt = torch.bincount(rr, minlength=m)
+        width = k + (1 if self_loop else 0)
+        idx = torch.empty((m, width), dtype=torch.long, device=dev)
+        if self_loop:
+            idx[:] = ar[:, None]
+        else:
+            # Pad with the first neighbour (or 0 for an empty ball: then the whole row is invalid).
+            first_nb = torch.zeros(m, dtype=torch.long, device=dev)
+            has = cnt > 0
+            starts = torch.cumsum(cnt, 0) - cnt
+            first_nb[has] = cc[starts[has]]
+            idx[:] = first_nb[:, None]
+        idx[rr[keep], rank[keep]] = cc[keep]
+        val = torch.arange(width, device=dev)[None, :] < cnt.clamp(max=k)[:, None]
+        if self_loop:
+            val[:, k] = True
+        index.append(idx)
+        valid.append(val)
+        count.append(cnt)
+    return BallQuery(index, valid, count)
+
+
+def knn_interpolate(
+    feat_src: torch.Tensor, pos_src: torch.Tensor, pos_dst: torch.Tensor, k: int = 3
+) -> torch.Tensor:
+    """Features at ``pos_dst`` (T, 3) interpolated from ``feat_src`` (S, C) at ``pos_src`` (S, 3).
+
+    Weights are 1 / max(d², 1e-16) over the ``k`` nearest sources (exact float32 d²), normalised.
+
+    Returns:
+        (T, C) interpolated features.
+    """
+    k = min(k, pos_src.shape[0])
+    approx = squared_distances(pos_dst, pos_src)
+    nn_idx = torch.topk(approx, k, dim=1, largest=False).indices  # (T, k)
+    diff = pos_src[nn_idx] - pos_dst[:, None, :]
+    d2 = (diff * diff).sum(-1)
+    w = 1.0 / d2.clamp_min(1e-16)
+    w = w / w.sum(1, keepdim=True)
+    return (feat_src[nn_idx] * w[..., None]).sum(1)

@@ -1,0 +1,59 @@
+"""Shared fixtures of the detection tests: the real Contact-GraspNet weights, the package's bundled
+sample clouds, and small ray-cast tabletop scenes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from nvsgrasp.detect import weights
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _two_threads():
+    torch.set_num_threads(2)
+
+
+@pytest.fixture(scope="session")
+def cgn():
+    """(reference module, fast evaluator) with the real weights; skipped if they are not fetched."""
+    try:
+        weights.weights_path()
+    except weights.WeightsError as exc:
+        pytest.skip(f"{exc}")
+    from nvsgrasp.detect.contact_graspnet import load_model
+
+    return load_model("cpu")
+
+
+@pytest.fixture(scope="session")
+def samples(cgn):
+    """The three bundled samples: dicts of arrays (see nvsgrasp.detect.weights._convert_sample)."""
+    return {p.stem: weights.load_sample(p) for p in weights.sample_paths()}
+
+
+@pytest.fixture(scope="session")
+def synthetic_scene(tmp_path_factory):
+    """Scene 0 of a small synthetic GraspNet-layout dataset (the project's generator)."""
+    from nvsgrasp.data.graspnet import load_scene
+    from nvsgrasp.data.synthetic import generate_dataset
+
+    root = tmp_path_factory.mktemp("synth")
+    generate_dataset(root, num_scenes=1, seed=0, width=640, height=360, num_views=16)
+    return load_scene(root, 0)
+
+
+def object_signed_distance(scene, points: np.ndarray) -> np.ndarray:
+    """Signed distance (m, negative inside) of scene-frame ``points`` to the union of the objects."""
+    import open3d as o3d
+    import trimesh
+
+    rc = o3d.t.geometry.RaycastingScene()
+    for obj in scene.objects:
+        m = trimesh.load(obj.mesh_path, force="mesh")
+        m.apply_transform(obj.pose)
+        rc.add_triangles(o3d.core.Tensor(np.asarray(m.vertices, np.float32)),
+                         o3d.core.Tensor(np.asarray(m.faces, np.uint32)))
+    q = o3d.core.Tensor(np.asarray(points, np.float32))
+    return rc.compute_signed_distance(q).numpy()
