@@ -104,6 +104,35 @@ class DetectConfig(_Stage):
     """Seed for input sub-sampling."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Torch device for the network."""
+    keep_table_points: bool | None = None
+    """Keep the table top in the detector's input: None = as the detector expects (contact_graspnet
+    yes, it was trained with the table in view, reference/contact-graspnet.md §3; others no)."""
+    table_band_m: float = Field(0.01, ge=0.0)
+    """With the table kept, also keep points down to this far below the table plane (depth noise), m."""
+    table_height_m: float | None = 0.0
+    """Height of the table plane in the detector's input frame, m: 0 in the scene frame (DESIGN §3);
+    None = unknown (``nvsgrasp detect --cloud`` without --cam-pose): no table filtering."""
+    drop_table_contacts: bool = True
+    """Drop grasps whose contact lies on the table (below table + workspace_min_height_m)."""
+    grasp_depth_m: float = Field(0.02, ge=0.0, le=0.1)
+    """GraspNet ``depth`` given to converted/analytic grasps: the finger tips reach this far past the
+    translation, which sits this far behind the closing line (GraspNet's default Grasp: 0.02 m)."""
+    width_margin_m: float = Field(0.01, ge=0.0, le=0.05)
+    """Opening re-estimated from the cloud = measured extent along the closing axis + 2 × this, m (our choice)."""
+    max_width_m: float = Field(0.1, gt=0.0, le=0.2)
+    """Grasps needing a wider opening are dropped, m (graspnetAPI's max width: 0.1)."""
+    contact_graspnet_threshold: float = Field(0.5, ge=0.0, le=1.0)
+    """contact_graspnet: keep points with sigmoid score >= this (cgn-pytorch's ``inference()`` default: 0.5)."""
+    antipodal_num_seeds: int = Field(400, ge=1)
+    """antipodal: surface points tried as first contact per view (seeded random choice)."""
+    antipodal_cone_deg: float = Field(20.0, gt=0.0, lt=90.0)
+    """antipodal: both normals must lie within this angle of the contact line (friction cone), degrees."""
+    antipodal_voxel_m: float = Field(0.004, gt=0.0)
+    """antipodal: voxel size of the downsampling before normal estimation, m."""
+    antipodal_normal_radius_m: float = Field(0.012, gt=0.0)
+    """antipodal: neighbourhood radius of the open3d normal estimation (at most 30 neighbours), m."""
+    antipodal_min_width_m: float = Field(0.005, ge=0.0)
+    """antipodal: contact pairs closer than this are rejected, m."""
 
 
 class PostprocessConfig(_Stage):
