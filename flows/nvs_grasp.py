@@ -8,7 +8,8 @@ Scheduling: at most ``run.max_scenes_in_flight`` scenes are active; a scene's ne
 submitted when the previous one finishes (no worker thread ever blocks waiting for an upstream
 task). A failing task marks its scene failed with the error; the other scenes go on. The flow's
 final state is Completed when every scene finished, Completed named ``Partially failed`` (with a
-message naming the failed scenes) when some did, and Failed when none did.
+message naming the failed scenes) when some did, and Failed (:class:`ScenesFailed`, after run.json
+and the report are written) when none did.
 
 Run it in-process with :func:`run_pipeline` (what ``nvsgrasp run`` does) or through the
 deployment in deployment.yaml (``prefect deployment run 'nvs-grasp/local'``).
@@ -23,7 +24,7 @@ from typing import Any, Literal
 
 from prefect import flow
 from prefect.artifacts import create_progress_artifact, create_table_artifact, update_progress_artifact
-from prefect.states import Completed, Failed
+from prefect.states import Completed
 
 from nvsgrasp.config import PipelineConfig, build_config, config_to_dict
 from storage import ArtifactRef, ArtifactStore, make_run_key, scene_dir_name, write_run
@@ -33,6 +34,14 @@ from tasks.dataset import dataset_task
 from tasks.reduce import reduce_task, write_report
 from tasks.stages import detect_task, eval_task, load_task, post_task, render_task, splat_task, views_task
 from flows.runners import make_task_runner
+
+
+class ScenesFailed(RuntimeError):
+    """Every scene of the run failed; ``result`` holds run.json's content (each scene's error)."""
+
+    def __init__(self, message: str, result: dict | None = None) -> None:
+        super().__init__(message)
+        self.result = result
 
 
 def _branches() -> list[str]:
@@ -212,7 +221,8 @@ def nvs_grasp(
     msg = f"{len(sched.failed)} of {len(ids)} scene(s) failed: {names}"
     if sched.completed:
         return Completed(data=result, name="Partially failed", message=msg)
-    return Failed(data=result, message=msg)
+    # A Failed state must carry an exception (Prefect cannot resolve other data into one).
+    raise ScenesFailed(msg, result)
 
 
 def _scene_table(doc: dict, counts: list[dict]) -> None:
@@ -248,6 +258,8 @@ def run_pipeline(
     state = nvs_grasp(dataset=dataset, scenes=scenes, num_scenes=num_scenes, profile=profile, config=config,
                       artifacts=os.fspath(artifacts), return_state=True)
     value = state.result(raise_on_failure=False)
+    if isinstance(value, ScenesFailed) and value.result is not None:
+        return value.result
     if isinstance(value, BaseException):
         raise value
     return value
@@ -279,4 +291,4 @@ def rebuild_report(artifacts: str = "./artifacts", run_key: str | None = None) -
     return out["report_md"]
 
 
-__all__ = ["nvs_grasp", "run_pipeline", "rebuild_report", "write_report"]
+__all__ = ["ScenesFailed", "nvs_grasp", "run_pipeline", "rebuild_report", "write_report"]

@@ -263,7 +263,7 @@ class ArtifactStore:
             "created": _now_iso(),
             "files": {n: {"size": len(b), "sha256": sha256_hex(b)} for n, b in files.items()},
         }
-        mbytes = json.dumps(doc, indent=2, sort_keys=True, default=_json_default).encode()
+        mbytes = json.dumps(doc, indent=2, sort_keys=True, default=_json_default, allow_nan=False).encode()
         if self.local:
             self._save_local(adir, files, mbytes, stage, scene, key)
         else:

@@ -9,6 +9,7 @@ task modules only say which nvsgrasp function to call and how to encode its outp
 from __future__ import annotations
 
 import logging
+import math
 import platform
 from dataclasses import dataclass
 from functools import lru_cache
@@ -100,6 +101,19 @@ def fingerprint_of(store: ArtifactStore, load_ref: ArtifactRef) -> str:
     return store.manifest(load_ref)["inputs"]["fingerprint"]
 
 
+def _plain(value: Any) -> Any:
+    """Summary figures as strict JSON: numpy scalars to Python, NaN/inf to None (null)."""
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if hasattr(value, "item") and getattr(value, "ndim", 1) == 0:
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def run_stage(
     store: ArtifactStore,
     stage: str,
@@ -138,7 +152,7 @@ def run_stage(
         "config": dict(config),
         "code_version": code_versions(),
         "duration_s": round(t.seconds, 4),
-        "summary": summary,
+        "summary": _plain(summary),
     }
     ref = store.save(stage, scene, key, files, manifest)
     log.info("%s/%s: computed artifact %s in %.2f s", scene, stage, key, t.seconds)
