@@ -50,6 +50,7 @@ __all__ = [
     "force_closure",
     "gripper_boxes",
     "gripper_collision",
+    "obb_overlaps_aabb",
     "scene_meshes",
     "summarize",
 ]

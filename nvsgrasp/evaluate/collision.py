@@ -19,8 +19,9 @@ separating-axis test that a test proves equal to fcl's box-box result. A triangl
 so a box wholly inside an object meets no triangle: the box centres are also tested for being
 inside an object (ray parity), so that a finger buried in an object counts as a collision.
 
-A broad phase on axis-aligned bounding boxes (vectorised) leaves fcl only the (grasp, box,
-object) triples whose bounds overlap, and a grasp's remaining triples are skipped once it collides.
+A broad phase on each object's axis-aligned and then oriented bounding box (vectorised, exact
+separating-axis tests) leaves fcl only the (grasp, box, object) triples whose bounds overlap, and
+a grasp's remaining triples are skipped once it collides.
 """
 
 from __future__ import annotations
@@ -117,12 +118,12 @@ def obb_overlaps_aabb(
     axes = np.concatenate([eye, box_axes, cross], axis=1)
     # Projection radii: AABB sum_k h_a[k] |L_k|; OBB sum_k h_b[k] |L . R[:, k]|.
     r_a = np.abs(axes) @ h_a  # (N, 15)
-    proj_b = np.abs(np.einsum("nlj,njk->nlk", axes, R))  # (N, 15, 3)
-    r_b = np.einsum("nlk,nbk->nbl", proj_b, h_b)  # (N, B, 15)
-    dist = np.abs(np.einsum("nlj,nbj->nbl", axes, d))
+    proj_b = np.abs(axes @ R)  # (N, 15, 3)
+    r_b = proj_b @ np.swapaxes(h_b, 1, 2)  # (N, 15, B)
+    dist = np.abs(axes @ np.swapaxes(d, 1, 2))  # (N, 15, B)
     # A degenerate cross product (parallel axes) has zero length: it separates nothing.
-    separated = dist > r_a[:, None, :] + r_b + 1e-12
-    return ~separated.any(axis=2)
+    separated = dist > r_a[:, :, None] + r_b + 1e-12
+    return ~separated.any(axis=1)
 
 
 def gripper_collision(
@@ -156,7 +157,9 @@ def gripper_collision(
     half = cfg.table_half_extent_m
     t_lo = np.array([-half, -half, -cfg.table_thickness_m])
     t_hi = np.array([half, half, 0.0])
-    table_hit = present & obb_overlaps_aabb(centers, R, sizes / 2, t_lo, t_hi)
+    table_hit = present & np.all((lo <= t_hi) & (hi >= t_lo), axis=2)  # bounds first: most boxes are above
+    rows = np.flatnonzero(table_hit.any(axis=1))
+    table_hit[rows] &= obb_overlaps_aabb(centers[rows], R[rows], sizes[rows] / 2, t_lo, t_hi)
     with_table = table_hit.any(axis=1)
 
     # Objects: buried box centres (ray parity), then bounds broad phase and fcl box-vs-BVH.
@@ -167,9 +170,19 @@ def gripper_collision(
     overlap = present[:, :, None] & np.all(
         (lo[:, :, None, :] <= index.aabb_max[None, None]) & (hi[:, :, None, :] >= index.aabb_min[None, None]), axis=3
     )  # (N, 3, K)
+    overlap &= ~with_object[:, None, None]
+    # Refine with each object's oriented bounding box (exact SAT in the box's own frame).
+    for k in range(len(index.object_ids)):
+        rows = np.flatnonzero(overlap[:, :, k].any(axis=1))
+        if len(rows) == 0:
+            continue
+        Rk = index.obb_rotation[k]
+        c_k = np.einsum("ji,nbj->nbi", Rk, centers[rows] - index.obb_center[k])
+        R_k = np.einsum("ji,njl->nil", Rk, R[rows])
+        overlap[rows, :, k] &= obb_overlaps_aabb(c_k, R_k, sizes[rows] / 2, index.obb_lo[k], index.obb_hi[k])
     objs = index.fcl_objects()
     request = fcl.CollisionRequest()
-    for g, b, k in zip(*np.nonzero(overlap & ~with_object[:, None, None])):
+    for g, b, k in zip(*np.nonzero(overlap)):
         if with_object[g]:
             continue
         box = fcl.CollisionObject(fcl.Box(*sizes[g, b]), fcl.Transform(R[g], centers[g, b]))

@@ -96,6 +96,8 @@ class MeshIndex:
     Attributes:
         object_ids: (K,) int64 object id of each mesh, in input order.
         aabb_min, aabb_max: (K, 3) float64 scene-frame bounds of each object.
+        obb_rotation, obb_center, obb_lo, obb_hi: (K, 3, 3), (K, 3), (K, 3), (K, 3) an oriented
+            bounding box per object: vertices v satisfy obb_lo <= R^T (v - center) <= obb_hi.
     """
 
     def __init__(self, meshes: Sequence[SceneMesh]):
@@ -112,6 +114,21 @@ class MeshIndex:
         self.world_vertices = [m.world_vertices for m in meshes]
         self.aabb_min = np.stack([v.min(axis=0) for v in self.world_vertices])
         self.aabb_max = np.stack([v.max(axis=0) for v in self.world_vertices])
+        # A second, tighter bound for the collision broad phase: a box along each object's
+        # principal axes (any orientation bounds the vertices; PCA's is usually tight).
+        self.obb_rotation = np.zeros((len(meshes), 3, 3))
+        self.obb_center = np.zeros((len(meshes), 3))
+        self.obb_lo = np.zeros((len(meshes), 3))
+        self.obb_hi = np.zeros((len(meshes), 3))
+        for k, v in enumerate(self.world_vertices):
+            mu = v.mean(axis=0)
+            _, _, vt = np.linalg.svd(v - mu, full_matrices=False)
+            axes = vt.T if len(vt) == 3 else np.eye(3)
+            if np.linalg.det(axes) < 0:
+                axes[:, 2] *= -1
+            p = (v - mu) @ axes
+            self.obb_rotation[k], self.obb_center[k] = axes, mu
+            self.obb_lo[k], self.obb_hi[k] = p.min(axis=0), p.max(axis=0)
         self._o3d = o3d
         self.raycaster = o3d.t.geometry.RaycastingScene()
         gids = []
