@@ -39,6 +39,9 @@ __all__ = [
     "TABLE_HALF_EXTENT_M",
     "pixel_rays_cam",
     "render_scene_views",
+    "PreparedScene",
+    "prepare_scene",
+    "render_views",
     "add_depth_noise",
 ]
 
@@ -49,8 +52,8 @@ LIGHT_DIR_TABLE = np.array([0.35, 0.25, 0.9]) / np.linalg.norm([0.35, 0.25, 0.9]
 AMBIENT = 0.35
 #: Half side of the square table top, metres (GraspNet's eval builds a 1 m × 1 m table, specs.md §1.1).
 TABLE_HALF_EXTENT_M = 0.5
-#: Texel spacing of the table texture, metres (sampled once, then looked up bilinearly).
-TABLE_TEXEL_M = 0.0025
+#: Texel spacing of the table texture, metres (sampled once per process, then looked up).
+TABLE_TEXEL_M = 0.001
 #: Rays per cast call: bounds the temporary memory (~60 B per ray) to a few hundred MB.
 MAX_RAYS_PER_CAST = 1 << 22
 
@@ -80,12 +83,19 @@ def pixel_rays_cam(K: np.ndarray, width: int, height: int) -> np.ndarray:
     return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
 
 
-def _check_inputs(meshes, poses, K, width, height, T_table_cam, labels):
+def _check_scene_inputs(meshes, poses, labels) -> tuple[np.ndarray, np.ndarray]:
     if len(meshes) != len(poses):
         raise ValueError(f"poses_T_table_obj: {len(poses)} poses for {len(meshes)} meshes")
     P = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4) if len(poses) else np.zeros((0, 4, 4))
     if not np.all(np.isfinite(P)):
         raise ValueError("poses_T_table_obj: contains non-finite values")
+    lab = np.arange(1, len(meshes) + 1) if labels is None else np.asarray(labels, dtype=np.int64)
+    if lab.shape != (len(meshes),):
+        raise ValueError(f"labels: expected {len(meshes)} values, got shape {lab.shape}")
+    return P, lab
+
+
+def _check_view_inputs(K, width, height, T_table_cam) -> tuple[np.ndarray, np.ndarray]:
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise ValueError(f"K: expected (3, 3) intrinsics with positive focal lengths, got {K.tolist()}")
@@ -96,10 +106,61 @@ def _check_inputs(meshes, poses, K, width, height, T_table_cam, labels):
         T = T[None]
     if T.ndim != 3 or T.shape[1:] != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"T_table_cam: expected finite (V, 4, 4) camera poses, got shape {T.shape}")
-    lab = np.arange(1, len(meshes) + 1) if labels is None else np.asarray(labels, dtype=np.int64)
-    if lab.shape != (len(meshes),):
-        raise ValueError(f"labels: expected {len(meshes)} values, got shape {lab.shape}")
-    return P, K, T, lab
+    return K, T
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedScene:
+    """Objects placed in the table frame with their ray-casting structure built, ready for many views.
+
+    Make with :func:`prepare_scene`; render with :func:`render_views`. Holds state only (the
+    open3d BVH and flat triangle tables), so that rendering in batches builds the BVH once.
+    """
+
+    scene: o3d.t.geometry.RaycastingScene
+    offsets: np.ndarray  # (N + 1,) int64 first global face index per geometry id
+    faces: np.ndarray  # (F, 3) int64 global vertex indices
+    albedo: np.ndarray  # (Nv, 3) float32 per vertex, [0, 1]
+    face_label: np.ndarray  # (F,) int32
+    face_normal: np.ndarray  # (F, 3) float32 unit, table frame
+    table_half_extent_m: float | None
+    table_texture: np.ndarray | None  # (n + 1, n + 1, 3) float32
+
+
+def prepare_scene(
+    meshes: Sequence[trimesh.Trimesh],
+    poses_T_table_obj: np.ndarray,
+    *,
+    labels: Sequence[int] | None = None,
+    table_half_extent_m: float | None = TABLE_HALF_EXTENT_M,
+    table_albedo: Callable[[np.ndarray], np.ndarray] = _default_table_albedo,
+) -> PreparedScene:
+    """Place meshes in the table frame and build the ray-casting structure (arguments as :func:`render_scene_views`)."""
+    P, lab = _check_scene_inputs(meshes, poses_T_table_obj, labels)
+    scene = o3d.t.geometry.RaycastingScene()
+    offsets, n_verts = [0], 0
+    F_all, C_all, L_all, V_all = [], [], [], []
+    for m, T_obj, lv in zip(meshes, P, lab):
+        v = np.asarray(m.vertices, dtype=np.float64) @ T_obj[:3, :3].T + T_obj[:3, 3]
+        f = np.asarray(m.faces, dtype=np.int64)
+        scene.add_triangles(v.astype(np.float32), f.astype(np.uint32))
+        offsets.append(offsets[-1] + len(f))
+        V_all.append(v)
+        F_all.append(f + n_verts)
+        C_all.append(_vertex_albedo(m))
+        L_all.append(np.full(len(f), lv, dtype=np.int32))
+        n_verts += len(v)
+    if len(meshes):
+        Va, Fa = np.concatenate(V_all), np.concatenate(F_all)
+        fn = np.cross(Va[Fa[:, 1]] - Va[Fa[:, 0]], Va[Fa[:, 2]] - Va[Fa[:, 0]])
+        Na = (fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)).astype(np.float32)
+        Ca, La = np.concatenate(C_all), np.concatenate(L_all)
+    else:
+        Fa, Na = np.zeros((0, 3), np.int64), np.zeros((0, 3), np.float32)
+        Ca, La = np.zeros((0, 3), np.float32), np.zeros(0, np.int32)
+    ext = None if table_half_extent_m is None else float(table_half_extent_m)
+    tex = None if ext is None else _table_texture(ext, table_albedo)
+    return PreparedScene(scene, np.array(offsets, dtype=np.int64), Fa, Ca, La, Na, ext, tex)
 
 
 def render_scene_views(
@@ -117,6 +178,9 @@ def render_scene_views(
     ambient: float = AMBIENT,
 ) -> RenderResult:
     """Render colour, depth and labels of textured meshes on a table from V cameras.
+
+    Equivalent to ``render_views(prepare_scene(meshes, poses_T_table_obj, ...), K, width, height,
+    T_table_cam, ...)``; use those two when rendering the same objects in several batches.
 
     Args:
         meshes: object meshes in their object frames, metres; vertex colours (``ColorVisuals``)
@@ -143,37 +207,33 @@ def render_scene_views(
         >>> r.depth.shape, int(r.label.max())
         ((1, 48, 64), 1)
     """
-    P, K, T, lab = _check_inputs(meshes, poses_T_table_obj, K, width, height, T_table_cam, labels)
+    _check_view_inputs(K, width, height, T_table_cam)  # fail before the BVH is built
+    prep = prepare_scene(meshes, poses_T_table_obj, labels=labels, table_half_extent_m=table_half_extent_m,
+                         table_albedo=table_albedo)
+    return render_views(prep, K, width, height, T_table_cam, light_dir_table=light_dir_table, ambient=ambient)
+
+
+def render_views(
+    prep: PreparedScene,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    T_table_cam: np.ndarray,
+    *,
+    light_dir_table: np.ndarray = LIGHT_DIR_TABLE,
+    ambient: float = AMBIENT,
+) -> RenderResult:
+    """Render a :class:`PreparedScene` from V cameras (arguments as :func:`render_scene_views`)."""
+    K, T = _check_view_inputs(K, width, height, T_table_cam)
     width, height = int(width), int(height)
-
-    # One global triangle table of the objects in the table frame. The table itself is not a mesh:
-    # its plane is intersected analytically (exact, and free of rays that slip through a vertex).
-    scene = o3d.t.geometry.RaycastingScene()
-    offsets, n_verts = [0], 0
-    F_all, C_all, L_all, V_all = [], [], [], []
-    for m, T_obj, lv in zip(meshes, P, lab):
-        v = np.asarray(m.vertices, dtype=np.float64) @ T_obj[:3, :3].T + T_obj[:3, 3]
-        f = np.asarray(m.faces, dtype=np.int64)
-        scene.add_triangles(v.astype(np.float32), f.astype(np.uint32))
-        offsets.append(offsets[-1] + len(f))
-        V_all.append(v)
-        F_all.append(f + n_verts)
-        C_all.append(_vertex_albedo(m))
-        L_all.append(np.full(len(f), lv, dtype=np.int32))
-        n_verts += len(v)
-    offsets = np.array(offsets, dtype=np.int64)
-    if len(meshes):
-        V_all, F_all = np.concatenate(V_all), np.concatenate(F_all)
-        C_all, L_all = np.concatenate(C_all), np.concatenate(L_all)
-        fn = np.cross(V_all[F_all[:, 1]] - V_all[F_all[:, 0]], V_all[F_all[:, 2]] - V_all[F_all[:, 0]])
-        N_all = (fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)).astype(np.float32)
-    texture = None if table_half_extent_m is None else _table_texture(float(table_half_extent_m), table_albedo)
-
+    has_objects = len(prep.faces) > 0
+    ext, texture = prep.table_half_extent_m, prep.table_texture
     light = np.asarray(light_dir_table, dtype=np.float64)
     light = (light / np.linalg.norm(light)).astype(np.float32)
     amb = np.float32(ambient)
     d_cam = pixel_rays_cam(K, width, height).reshape(-1, 3)  # (HW, 3), z = 1
     inv_len = (1.0 / np.linalg.norm(d_cam, axis=1)).astype(np.float32)  # rotation keeps ray lengths
+    d_cam = d_cam.astype(np.float32)
     HW = len(d_cam)
     V = len(T)
     rgb = np.zeros((V * HW, 3), dtype=np.uint8)
@@ -184,51 +244,57 @@ def render_scene_views(
     for v0 in range(0, V, per_cast):
         Tc = T[v0 : v0 + per_cast]
         n = len(Tc)
-        dirs = np.matmul(d_cam[None], np.transpose(Tc[:, :3, :3], (0, 2, 1))).reshape(-1, 3)  # table frame
-        origin = np.repeat(Tc[:, :3, 3], HW, axis=0)  # (n HW, 3) float64
-        if len(meshes):
-            rays = np.concatenate([origin, dirs], axis=1).astype(np.float32)
-            hit = scene.cast_rays(o3d.core.Tensor(rays))
-            t_obj = hit["t_hit"].numpy().reshape(-1).astype(np.float64)  # inf where nothing is hit
+        rays = np.empty((n, HW, 6), dtype=np.float32)
+        rays[..., :3] = Tc[:, None, :3, 3]
+        rays[..., 3:] = np.matmul(d_cam[None], np.transpose(Tc[:, :3, :3], (0, 2, 1)).astype(np.float32))
+        rays = rays.reshape(-1, 6)
+        dirs = rays[:, 3:]  # (n HW, 3) table frame
+        if has_objects:
+            hit = prep.scene.cast_rays(o3d.core.Tensor(rays))
+            t_obj = hit["t_hit"].numpy().reshape(-1)  # inf where nothing is hit
         else:
-            t_obj = np.full(n * HW, np.inf)
-        t_tab = np.full(n * HW, np.inf)
+            t_obj = np.full(n * HW, np.inf, dtype=np.float32)
         if texture is not None:
-            down = dirs[:, 2] < 0
-            t = np.where(down, -origin[:, 2] / np.where(down, dirs[:, 2], -1.0), np.inf)
-            xy = origin[:, :2] + t[:, None] * dirs[:, :2]
-            inside = down & (t > 0) & (np.abs(xy) <= table_half_extent_m).all(axis=1)
-            t_tab = np.where(inside, t, np.inf)
-        on_tab = t_tab < t_obj
-        if texture is not None and on_tab.any():
+            # The table plane z = 0, intersected analytically: t = -o_z / d_z for rays going down.
+            oz = np.repeat(Tc[:, 2, 3].astype(np.float32), HW)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t_tab = -oz / dirs[:, 2]
+            on_tab = (dirs[:, 2] < 0) & (t_tab < t_obj)
             sel = np.flatnonzero(on_tab)
-            xy = origin[sel, :2] + t_tab[sel, None] * dirs[sel, :2]
-            cos_view = dirs[sel, 2].astype(np.float32) * inv_len[sel % HW]  # normal +z
+            view = sel // HW
+            xy = Tc[view, :2, 3] + t_tab[sel, None].astype(np.float64) * dirs[sel, :2]
+            inside = (np.abs(xy) <= ext).all(axis=1)
+            sel, xy = sel[inside], xy[inside]
+            on_tab[:] = False
+            on_tab[sel] = True
             shade = amb + (1 - amb) * max(float(light[2]), 0.0)
             out = v0 * HW + sel
-            rgb[out] = _to_u8(_sample(texture, xy, float(table_half_extent_m)) * shade)
+            rgb[out] = _to_u8(_sample(texture, xy, ext) * shade)
             depth[out] = t_tab[sel]
-            inc[out] = np.abs(cos_view)
-        sel = np.flatnonzero(np.isfinite(t_obj) & ~on_tab)
+            inc[out] = dirs[sel, 2] * -inv_len[sel % HW]  # the table's normal is +z
+            sel = np.flatnonzero(np.isfinite(t_obj) & ~on_tab)
+        else:
+            sel = np.flatnonzero(np.isfinite(t_obj))
         if not len(sel):
             continue
         g = hit["geometry_ids"].numpy().reshape(-1)[sel].astype(np.int64)
-        fidx = offsets[g] + hit["primitive_ids"].numpy().reshape(-1)[sel].astype(np.int64)
+        fidx = prep.offsets[g] + hit["primitive_ids"].numpy().reshape(-1)[sel].astype(np.int64)
         uv = hit["primitive_uvs"].numpy().reshape(-1, 2)[sel]
         # Barycentric interpolation: open3d's hit point is (1 - u - v) p0 + u p1 + v p2.
-        tri = F_all[fidx]
+        tri = prep.faces[fidx]
+        C = prep.albedo
         u_, v_ = uv[:, 0:1], uv[:, 1:2]
-        albedo = C_all[tri[:, 0]] * (1.0 - u_ - v_) + C_all[tri[:, 1]] * u_ + C_all[tri[:, 2]] * v_
-        nrm = N_all[fidx]
-        cos_view = np.einsum("pc,pc->p", nrm, dirs[sel].astype(np.float32)) * inv_len[sel % HW]
+        albedo = C[tri[:, 0]] * (1.0 - u_ - v_) + C[tri[:, 1]] * u_ + C[tri[:, 2]] * v_
+        nrm = prep.face_normal[fidx]
+        cos_view = np.einsum("pc,pc->p", nrm, dirs[sel]) * inv_len[sel % HW]
         # Face the camera (meshes that are open or wound inconsistently still shade sensibly).
-        lit = (nrm @ light) * np.where(cos_view > 0, -1.0, 1.0).astype(np.float32)
+        lit = (nrm @ light) * np.where(cos_view > 0, np.float32(-1), np.float32(1))
         shade = amb + (1 - amb) * np.clip(lit, 0.0, None)
         out = v0 * HW + sel
         rgb[out] = _to_u8(albedo * shade[:, None])
         # The ray direction has camera-frame z = 1, so the ray parameter is the depth z itself.
         depth[out] = t_obj[sel]
-        label[out] = L_all[fidx]
+        label[out] = prep.face_label[fidx]
         inc[out] = np.abs(cos_view)
     shape = (V, height, width)
     return RenderResult(rgb.reshape(*shape, 3), depth.reshape(shape), label.reshape(shape), inc.reshape(shape))
@@ -256,16 +322,15 @@ def _table_texture(half_extent_m: float, albedo: Callable[[np.ndarray], np.ndarr
 
 
 def _sample(tex: np.ndarray, xy: np.ndarray, half_extent_m: float) -> np.ndarray:
-    """Bilinear lookup (M, 3) of a texture from :func:`_table_texture` at table points xy (M, 2)."""
+    """Nearest-texel lookup (M, 3) float32 of a texture from :func:`_table_texture` at table points xy (M, 2).
+
+    Nearest, not bilinear: one gather per pixel instead of four, and at 1 mm texels the table's
+    finest pattern (5 mm noise) spans several texels.
+    """
     n = tex.shape[0] - 1
-    g = (np.asarray(xy, dtype=np.float64) + half_extent_m) * (n / (2 * half_extent_m))
-    i0 = np.clip(np.floor(g).astype(np.int64), 0, n - 1)
-    f = np.clip(g - i0, 0.0, 1.0).astype(np.float32)
-    fx, fy = f[:, 0:1], f[:, 1:2]
-    ix, iy = i0[:, 0], i0[:, 1]
-    top = tex[iy, ix] * (1 - fx) + tex[iy, ix + 1] * fx
-    bot = tex[iy + 1, ix] * (1 - fx) + tex[iy + 1, ix + 1] * fx
-    return top * (1 - fy) + bot * fy
+    g = np.rint((np.asarray(xy) + half_extent_m) * (n / (2 * half_extent_m))).astype(np.int64)
+    np.clip(g, 0, n, out=g)
+    return tex.reshape(-1, 3)[g[:, 1] * (n + 1) + g[:, 0]]
 
 
 @dataclass(frozen=True)

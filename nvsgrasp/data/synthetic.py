@@ -44,7 +44,8 @@ from nvsgrasp.data.raycast import (
     TABLE_HALF_EXTENT_M,
     DepthNoiseModel,
     add_depth_noise,
-    render_scene_views,
+    prepare_scene,
+    render_views,
 )
 from nvsgrasp.data.shapes import LibraryObject, load_user_meshes, procedural_library
 from nvsgrasp.geometry import invert, look_at, matrix_to_quat_wxyz
@@ -348,32 +349,36 @@ def _render_and_write_scene(
 
     batch = max(1, PIXELS_PER_BATCH // (width * height))
     cls = np.array(ids, dtype=np.int64) + 1
-    with ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
-        futures = []
+    prep = prepare_scene(meshes, T_objs, labels=cls)
+    with ThreadPoolExecutor(max_workers=max(2, min(4, os.cpu_count() or 1))) as pool:
+        pending: list = []
         for v0 in range(0, num_views, batch):
             Tc = T_table_cam[v0 : v0 + batch]
-            res = render_scene_views(meshes, T_objs, K, width, height, Tc, labels=cls)
+            res = render_views(prep, K, width, height, Tc)
             depth = res.depth
             if depth_noise:
                 depth = add_depth_noise(depth, res.incidence_cos, noise_rng, DepthNoiseModel())
             mm = np.round(depth.astype(np.float64) * FACTOR_DEPTH)
             depth_png = np.where(mm <= np.iinfo(np.uint16).max, mm, 0).astype(np.uint16)
             label_png = res.label.astype(np.uint8)
+            # The previous batch's PNGs were encoding while this one rendered; finish them first so
+            # that at most two batches of images are held in memory.
+            for f in pending:
+                f.result()
+            pending = []
             for j in range(len(Tc)):
                 v = v0 + j
                 name = f"{v:04d}"
-                futures.append(pool.submit(_save_png, cam_dir / "rgb" / f"{name}.png", res.rgb[j]))
-                futures.append(pool.submit(_save_png, cam_dir / "depth" / f"{name}.png", depth_png[j]))
-                futures.append(pool.submit(_save_png, cam_dir / "label" / f"{name}.png", label_png[j]))
+                pending.append(pool.submit(_save_png, cam_dir / "rgb" / f"{name}.png", res.rgb[j]))
+                pending.append(pool.submit(_save_png, cam_dir / "depth" / f"{name}.png", depth_png[j]))
+                pending.append(pool.submit(_save_png, cam_dir / "label" / f"{name}.png", label_png[j]))
                 T_cam_obj = invert(T_table_cam[v])[None] @ T_objs  # (K, 4, 4) cam_v←obj
                 (cam_dir / "annotations" / f"{name}.xml").write_text(
                     _xml_text(list(zip(ids, names, T_cam_obj))))
                 (cam_dir / "meta" / f"{name}.mat").write_bytes(
                     _mat_bytes(np.transpose(T_cam_obj[:, :3, :], (1, 2, 0)), cls, K))
-            # Wait per batch so at most one batch of images is held in memory.
-            for f in futures:
-                f.result()
-            futures.clear()
+        for f in pending:
+            f.result()
     _rename_into_place(tmp, final)
     return len(ids)
 
