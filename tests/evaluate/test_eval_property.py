@@ -100,6 +100,11 @@ def test_ray_cast_fc_equals_exact_box_fc():
         sel = use & both
         np.testing.assert_allclose(got[["contact1_x", "contact1_y", "contact1_z"]].to_numpy()[sel], world_p1[sel],
                                    atol=2e-6)
+        # Normals: the hit face's axis, pointing against jaw 1's travel (+closing), in the scene frame.
+        n1 = got[["normal1_x", "normal1_y", "normal1_z"]].to_numpy()[sel]
+        face_axis = Rb[:, ax1[sel]].T  # box axis of each hit face, scene frame
+        np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", n1, face_axis)), 1.0, atol=1e-5)
+        assert np.all(np.einsum("ij,ij->i", n1, Rk[sel, :, 1]) <= 1e-9)
         compared += use.sum()
         fc_seen += (use & exact_fc).sum()
         nfc_seen += (use & ~exact_fc & both).sum()
