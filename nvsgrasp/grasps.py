@@ -13,8 +13,8 @@ only at the graspnetAPI boundary (:meth:`GraspSet.to_graspnet_array`).
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -89,7 +89,7 @@ class GraspSet:
         view_kind: np.ndarray | str = "",
         detector: np.ndarray | str = "",
         extra: dict[str, np.ndarray] | None = None,
-    ) -> "GraspSet":
+    ) -> GraspSet:
         """Build a set from arrays; scalars are broadcast to N = len(translation)."""
         rotation = np.asarray(rotation, dtype=np.float64).reshape(-1, 3, 3)
         translation = np.asarray(translation, dtype=np.float64).reshape(-1, 3)
@@ -112,14 +112,14 @@ class GraspSet:
         )
 
     @classmethod
-    def empty(cls) -> "GraspSet":
+    def empty(cls) -> GraspSet:
         """A set with no grasps."""
         return cls.create(np.zeros((0, 3, 3)), np.zeros((0, 3)))
 
     @classmethod
     def from_graspnet_array(
         cls, array: np.ndarray, view_id: int = -1, view_kind: str = "", detector: str = ""
-    ) -> "GraspSet":
+    ) -> GraspSet:
         """Read an (N, 17) GraspNet array (graspnetAPI's GraspGroup layout)."""
         a = np.asarray(array, dtype=np.float64)
         if a.ndim != 2 or a.shape[1] != 17:
@@ -177,7 +177,7 @@ class GraspSet:
         return pd.DataFrame(data)
 
     @classmethod
-    def from_frame(cls, df: pd.DataFrame, source: str = "table") -> "GraspSet":
+    def from_frame(cls, df: pd.DataFrame, source: str = "table") -> GraspSet:
         """Inverse of :meth:`to_frame`; ``source`` names the table in error messages."""
         missing = [c for c in GRASPNET_COLUMNS + PROVENANCE_COLUMNS if c not in df.columns]
         if missing:
@@ -195,7 +195,7 @@ class GraspSet:
         )
 
     # ------------------------------------------------------------------ operations
-    def subset(self, index: np.ndarray | Sequence[int]) -> "GraspSet":
+    def subset(self, index: np.ndarray | Sequence[int]) -> GraspSet:
         """Rows selected by an integer index array or a boolean mask, in that order."""
         idx = np.asarray(index)
         if idx.dtype == bool:
@@ -207,11 +207,11 @@ class GraspSet:
             extra={k: v[idx] for k, v in self.extra.items()},
         )
 
-    def sorted_by_score(self) -> "GraspSet":
+    def sorted_by_score(self) -> GraspSet:
         """Rows in descending score order (stable, so ties keep their input order)."""
         return self.subset(np.argsort(-self.score, kind="stable"))
 
-    def with_extra(self, **columns: np.ndarray | object) -> "GraspSet":
+    def with_extra(self, **columns: np.ndarray | object) -> GraspSet:
         """A copy with extra columns added or replaced (scalars are broadcast)."""
         extra = dict(self.extra)
         for k, v in columns.items():
@@ -219,7 +219,7 @@ class GraspSet:
             extra[k] = np.full(len(self), v, dtype=object if isinstance(v, str) else None) if a.ndim == 0 else a
         return GraspSet(**{**self._fields(), "extra": extra})
 
-    def transformed(self, T: np.ndarray) -> "GraspSet":
+    def transformed(self, T: np.ndarray) -> GraspSet:
         """The same grasps expressed in another frame: ``T`` (4, 4) maps this set's frame to the new one."""
         T = np.asarray(T, dtype=np.float64)
         R = T[:3, :3]

@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -36,19 +36,19 @@ from nvsgrasp.geometry import is_rotation
 from nvsgrasp.grasps import GraspSet, concat
 
 __all__ = [
-    "SETS",
     "BRANCHES",
-    "split_sets",
-    "postprocess",
+    "SETS",
+    "ClusterResult",
     "close_pairs",
+    "cluster_filter",
+    "cluster_grasps",
     "greedy_leaders",
     "leader_labels",
     "nms_indices",
     "pose_nms",
-    "ClusterResult",
-    "cluster_grasps",
-    "cluster_filter",
+    "postprocess",
     "raw",
+    "split_sets",
 ]
 
 #: The three grasp sets of the experiment, in report order.
