@@ -120,3 +120,23 @@ def test_table_round_trips_through_parquet(tmp_path: Path):
     back = pd.read_parquet(tmp_path / "eval.parquet")
     pd.testing.assert_frame_equal(back, res.table)
     pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "summary.parquet"), res.summary)
+
+
+def test_every_branch_output_evaluates_row_for_row():
+    from nvsgrasp.config import PostprocessConfig
+    from nvsgrasp.grasps import GraspSet
+    from nvsgrasp.postprocess import BRANCHES, postprocess
+
+    rng = np.random.default_rng(2)
+    n = 60
+    R = np.stack([frame(DOWN, (np.cos(a), np.sin(a), 0)) for a in rng.uniform(np.pi / 2 - 0.3, np.pi / 2 + 0.3, n)])
+    t = np.array([0, 0, 0.05]) + rng.normal(scale=0.004, size=(n, 3))
+    det = GraspSet.create(rotation=R, translation=t, width=0.08, score=rng.random(n), view_id=rng.integers(0, 4, n),
+                          view_kind=np.where(rng.random(n) < 0.5, "real", "novel").astype(object))
+    for branch in BRANCHES:
+        post = postprocess(det, branch, PostprocessConfig())
+        res = evaluate_grasps(post, two_boxes(), EvaluateConfig())
+        assert list(res.table.set) == list(post.extra["set"])
+        counts = res.table.groupby("set").size()
+        assert res.summary.set_index("set").n_grasps.to_dict() == {s: int(counts.get(s, 0)) for s in res.summary.set}
+        assert res.table.fc.all()  # every closing line crosses the cube between its ±y faces, < 18° off
