@@ -243,11 +243,14 @@ def leader_labels(
     return labels
 
 
-def _check_rotations(rotation: np.ndarray) -> None:
+def _check_inputs(translation: np.ndarray, rotation: np.ndarray, score: np.ndarray) -> None:
     # The candidate search goes through quaternions, which is exact only for true rotations.
     ok = is_rotation(np.asarray(rotation).reshape(-1, 3, 3), atol=1e-4) if len(rotation) else np.ones(0, bool)
     if not np.all(ok):
         raise ValueError(f"grasps.rotation: {int((~np.asarray(ok)).sum())} matrix(es) are not rotations (orthonormal, det +1)")
+    for name, arr in (("translation", translation), ("score", score)):
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"grasps.{name}: contains non-finite values")
 
 
 def _score_order(score: np.ndarray) -> np.ndarray:
@@ -278,7 +281,7 @@ def nms_indices(
         raise ValueError(
             f"NMS thresholds must be > 0, got translation {translation_thresh_m} m, rotation {rotation_thresh_rad} rad"
         )
-    _check_rotations(rotation)
+    _check_inputs(translation, rotation, score)
     order = _score_order(score)
     labels = leader_labels(translation[order], rotation[order], translation_thresh_m, rotation_thresh_rad)
     return order[labels == np.arange(len(order))]
@@ -319,7 +322,7 @@ def cluster_grasps(grasps: GraspSet, cfg: PostprocessConfig) -> ClusterResult:
     3. Per (cluster, view_id): the best-scoring member.
     4. Per cluster: the best of step 3 (with score as the ranking this is the leader).
     """
-    _check_rotations(grasps.rotation)
+    _check_inputs(grasps.translation, grasps.rotation, grasps.score)
     n = len(grasps)
     n_top = min(n, math.ceil(cfg.cluster_top_fraction * n - 1e-9))
     order = _score_order(grasps.score)[:n_top]

@@ -137,6 +137,9 @@ def test_nms_rejects_bad_input():
     g = GraspSet.create(rotation=[np.eye(3) * 2], translation=[[0, 0, 0]])
     with pytest.raises(ValueError, match="not rotations"):
         pose_nms(g, PostprocessConfig())
+    nan = GraspSet.create(rotation=[np.eye(3)], translation=[[np.nan, 0, 0]])
+    with pytest.raises(ValueError, match="grasps.translation: contains non-finite"):
+        pose_nms(nan, PostprocessConfig())
     with pytest.raises(ValueError, match="thresholds must be > 0"):
         nms_indices(np.zeros((1, 3)), np.eye(3)[None], np.ones(1), 0.0, 0.1)
 
