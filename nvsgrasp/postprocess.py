@@ -375,6 +375,13 @@ def postprocess(grasps: GraspSet, branch: str, cfg: PostprocessConfig) -> GraspS
 
     Raises:
         ValueError: unknown branch, bad view_kind, or the input already has a ``set`` column.
+
+    Example:
+        >>> g = GraspSet.create(rotation=np.tile(np.eye(3), (2, 1, 1)), translation=[[0, 0, 0], [0.01, 0, 0]],
+        ...                     score=[0.9, 0.5], view_kind=np.array(["real", "novel"], dtype=object))
+        >>> out = postprocess(g, "nms", PostprocessConfig())
+        >>> list(out.extra["set"]), out.score.tolist()
+        (['real', 'nvs', 'real+nvs'], [0.9, 0.5, 0.9])
     """
     if branch not in BRANCHES:
         raise ValueError(f"branch: unknown post-processing branch {branch!r}; choose one of {sorted(BRANCHES)}")
