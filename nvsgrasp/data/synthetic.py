@@ -298,6 +298,30 @@ def _write_models(root: Path, library: Sequence[LibraryObject]) -> None:
         _rename_into_place(tmp, final)
 
 
+def _remove_stale_temporaries(root: Path) -> None:
+    """Delete temporary scene/model folders left by runs that were killed (their pid is gone)."""
+    for d in (root / "scenes", root / "models"):
+        if not d.is_dir():
+            continue
+        for p in d.glob(".tmp-*"):
+            try:
+                pid = int(p.name.rsplit("-", 1)[1])
+            except (IndexError, ValueError):
+                continue
+            if pid != os.getpid() and not _pid_alive(pid):
+                shutil.rmtree(p, ignore_errors=True)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # signal 0: existence check only
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def _rename_into_place(tmp: Path, final: Path) -> None:
     try:
         os.rename(tmp, final)
@@ -502,6 +526,7 @@ def generate_dataset(
     if not todo:
         say(f"{root}: all {num_scenes} scene(s) already complete")
         return ids
+    _remove_stale_temporaries(root)
     _write_models(root, library)
     (root / "scenes").mkdir(exist_ok=True)
     for n, sid in enumerate(todo, 1):

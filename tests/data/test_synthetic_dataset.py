@@ -280,13 +280,13 @@ def test_idempotent_resumable_and_parameter_mismatch(tmp_path):
 
     # A killed run: scene 1 half-written under its temporary name, the finished folder absent.
     shutil.rmtree(root / "scenes" / "scene_0001")
-    partial = root / "scenes" / ".tmp-scene_0001-12345" / "realsense" / "rgb"
+    dead_pid = 2**22 + 12345  # above Linux's pid_max: no such process
+    partial = root / "scenes" / f".tmp-scene_0001-{dead_pid}" / "realsense" / "rgb"
     partial.mkdir(parents=True)
     (partial / "0000.png").write_bytes(b"half")
     assert list_scenes(root) == [0], "a half-written scene must not look like a scene"
     generate_dataset(root, num_scenes=2, **kw)
-    after = {k: v for k, v in _tree(root).items() if ".tmp-" not in k}
-    assert after == before, "the resumed scene is the same, byte for byte"
+    assert _tree(root) == before, "the resumed scene is the same, byte for byte; the dead run's leftovers are gone"
 
     # More scenes later: the old ones stay, one is added.
     assert generate_dataset(root, num_scenes=3, **kw) == [0, 1, 2]
