@@ -79,6 +79,52 @@ class SplatConfig(_Stage):
     """Seed for initialisation sub-sampling and frame sampling."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Torch device for fitting and rendering."""
+    iterations_first_view: int | None = Field(None, ge=0)
+    """Iterations mapped on the first view alone before the next view is densified in; the rest of
+    ``iterations`` is split evenly over the later views (SplaTAM maps frame by frame). ``None`` =
+    ``iterations`` // number of views (equal shares)."""
+    init_scale_stride: bool = True
+    """Initial σ = z / mean focal × ``init_stride`` (covers the gaps of a subsampled grid); ``False``
+    = SplaTAM's one-pixel footprint z / mean focal (specs.md §6.2) at any stride."""
+    lr_means: float = Field(1e-4, ge=0)
+    """Adam learning rate of the means, m (SplaTAM mapping: 1e-4); multiplied by ``lr_scale``."""
+    lr_colors: float = Field(2.5e-3, ge=0)
+    """Adam learning rate of the RGB colours in [0, 1] (SplaTAM: 2.5e-3); multiplied by ``lr_scale``."""
+    lr_quats: float = Field(1e-3, ge=0)
+    """Adam learning rate of the unnormalised quaternions (SplaTAM: 1e-3); multiplied by ``lr_scale``."""
+    lr_opacity_logits: float = Field(0.05, ge=0)
+    """Adam learning rate of the opacity logits (SplaTAM: 0.05); not multiplied by ``lr_scale``."""
+    lr_log_scales: float = Field(1e-3, ge=0)
+    """Adam learning rate of the log-scales (SplaTAM: 1e-3); multiplied by ``lr_scale``."""
+    weight_color: float = Field(0.5, ge=0)
+    """Loss weight of the colour term (SplaTAM ``loss_weights.im`` 0.5)."""
+    weight_depth: float = Field(1.0, ge=0)
+    """Loss weight of the depth L1 term, per m (SplaTAM ``loss_weights.depth`` 1.0)."""
+    ssim_fraction: float = Field(0.2, ge=0, le=1)
+    """Colour term = (1 − this)·L1 + this·(1 − SSIM) (SplaTAM mapping: 0.2)."""
+    densify: bool = True
+    """Add Gaussians before mapping each later view only where the model is weak (specs.md §6.3);
+    ``False`` = every later view adds its whole ``init_stride`` grid."""
+    densify_silhouette: float = Field(0.5, gt=0, le=1)
+    """Densify where the rendered silhouette is below this (SplaTAM: 0.5)."""
+    densify_depth_error_factor: float = Field(50.0, gt=0)
+    """... or where the model is behind the GT by more than this × the median depth error (SplaTAM: 50)."""
+    prune_opacity: float = Field(0.005, ge=0, lt=1)
+    """Prune Gaussians whose opacity falls below this (SplaTAM pruning_dict final threshold 0.005)."""
+    prune_big_fraction: float = Field(0.1, gt=0)
+    """Prune Gaussians whose largest σ exceeds this × the scene radius (SplaTAM: 0.1)."""
+    scene_radius_depth_ratio: float = Field(3.0, gt=0)
+    """Scene radius = max depth of the first view / this (SplaTAM Replica/ScanNet: 3)."""
+    prune_every: int = Field(20, ge=1)
+    """Prune at every ``prune_every``-th iteration of each view's mapping loop ... (SplaTAM: 20)."""
+    prune_until: int = Field(20, ge=0)
+    """... up to and including this iteration of the loop (SplaTAM ``stop_after`` 20)."""
+    near_m: float = Field(0.01, gt=0)
+    """Near plane: Gaussians closer to the camera are not rendered, m (gsplat: 0.01; Inria: 0.2)."""
+    tile_size: Literal[4, 8, 16] = 8
+    """Tile edge of the pure-PyTorch rasterizer, px (8: measured optimum for σ₂D ≈ 2 px)."""
+    valid_alpha: float = Field(0.5, gt=0, lt=1)
+    """A rendered pixel is valid (has depth) where the silhouette Σwᵢ exceeds this (SplaTAM's 0.5)."""
 
 
 class DetectConfig(_Stage):
@@ -133,6 +179,9 @@ class DetectConfig(_Stage):
     """antipodal: neighbourhood radius of the open3d normal estimation (at most 30 neighbours), m."""
     antipodal_min_width_m: float = Field(0.005, ge=0.0)
     """antipodal: contact pairs closer than this are rejected, m."""
+    antipodal_min_normal_consistency: float = Field(0.95, ge=0.0, le=1.0)
+    """antipodal: contacts need mean |n·n_j| over their 10 nearest neighbours >= this (rejects
+    edges and corners, where estimated normals are blurred; our choice)."""
 
 
 class PostprocessConfig(_Stage):

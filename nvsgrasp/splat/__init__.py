@@ -1,0 +1,28 @@
+"""Gaussian splatting on a CPU: model, pure-PyTorch rasterizer, optional gsplat backend, fit, render, metrics.
+
+Public entry points (numpy in, numpy out):
+
+* :func:`fit_splat` -> :class:`FitResult` (SplaTAM-style mapping with known poses)
+* :func:`render_splat` -> :class:`RenderResult` (colour, depth, validity at any poses)
+* :func:`image_metrics` (PSNR, MS-SSIM, LPIPS (None), depth L1; SplaTAM's definitions)
+* :func:`rasterize` (differentiable torch rasterizer, one view)
+
+See docs/splat.md.
+"""
+
+from nvsgrasp.splat.fit import FitResult, fit_splat
+from nvsgrasp.splat.metrics import image_metrics
+from nvsgrasp.splat.model import PARAM_KEYS, init_gaussians
+from nvsgrasp.splat.rasterize import rasterize
+from nvsgrasp.splat.render import RenderResult, render_splat
+
+__all__ = [
+    "FitResult",
+    "RenderResult",
+    "PARAM_KEYS",
+    "fit_splat",
+    "image_metrics",
+    "init_gaussians",
+    "rasterize",
+    "render_splat",
+]

@@ -1,0 +1,132 @@
+"""Image metrics of a render against ground truth, with SplaTAM's definitions (specs.md §6.8).
+
+* Mask: valid = GT depth > 0. The rendered and GT colour images and the rendered depth are
+  multiplied by it (masked pixels count as zero error but stay in the denominators).
+* PSNR: per colour channel 20·log10(1 / √MSE_c) over all H·W pixels of the masked images, then the
+  mean of the three channel PSNRs (SplaTAM's ``calc_psnr``), dB. A channel with MSE 0 gives +inf.
+* MS-SSIM: ``pytorch_msssim.ms_ssim(pred, gt, data_range=1, size_average=True)`` on the masked
+  images (11-px Gaussian window, σ 1.5, 5 scales). Five scales need a short side > 160 px; on smaller
+  images the number of scales is the largest L with short side > 10·2^(L−1), the first L of the
+  standard weights renormalised to sum 1, computed with pytorch_msssim's own per-scale SSIM; the
+  scales used are returned as ``ms_ssim_levels``. Below 11 px it is None.
+* Depth L1: Σ_valid |rendered − GT| / #valid, m.
+* LPIPS: None. SplaTAM uses AlexNet-LPIPS (torchmetrics); its backbone weights come from
+  torchvision's download server, which no PyPI package ships, so it cannot be had offline here.
+  It is reported as unavailable, never approximated.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+#: pytorch_msssim's default per-scale weights (Wang et al. 2003).
+MS_SSIM_WEIGHTS = (0.0448, 0.2856, 0.3001, 0.2363, 0.1333)
+_WIN = 11
+_WIN_SIGMA = 1.5
+
+
+def _as_unit_rgb(img: np.ndarray, name: str) -> np.ndarray:
+    a = np.asarray(img)
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"{name}: expected (H, W, 3), got shape {a.shape}")
+    if a.dtype == np.uint8:
+        return a.astype(np.float64) / 255.0
+    if not np.issubdtype(a.dtype, np.floating):
+        raise ValueError(f"{name}: expected uint8 or float in [0, 1], got dtype {a.dtype}")
+    return a.astype(np.float64)
+
+
+def ms_ssim_levels(height: int, width: int) -> int:
+    """Scales of MS-SSIM usable at this image size (5 when the short side > 160 px, 0 below 11 px)."""
+    side = min(height, width)
+    levels = 0
+    while levels < len(MS_SSIM_WEIGHTS) and side > (_WIN - 1) * 2**levels:
+        levels += 1
+    return levels
+
+
+def ms_ssim(pred: np.ndarray, gt: np.ndarray) -> tuple[float | None, int]:
+    """MS-SSIM of two (H, W, 3) float images in [0, 1]; returns (value or None, scales used)."""
+    import importlib
+
+    import pytorch_msssim
+
+    # The package's module (its __init__ re-exports a function under the same name ``ssim``).
+    _ssim_mod = importlib.import_module("pytorch_msssim.ssim")
+
+    H, W = pred.shape[:2]
+    levels = ms_ssim_levels(H, W)
+    X = torch.as_tensor(pred, dtype=torch.float64).permute(2, 0, 1)[None]
+    Y = torch.as_tensor(gt, dtype=torch.float64).permute(2, 0, 1)[None]
+    if levels == len(MS_SSIM_WEIGHTS):
+        return float(pytorch_msssim.ms_ssim(X, Y, data_range=1.0, size_average=True)), levels
+    if levels == 0:
+        return None, 0
+    # Fewer scales: the package's per-scale SSIM with the same window, truncated renormalised weights.
+    weights = torch.tensor(MS_SSIM_WEIGHTS[:levels], dtype=torch.float64)
+    weights = weights / weights.sum()
+    win = _ssim_mod._fspecial_gauss_1d(_WIN, _WIN_SIGMA).repeat([3, 1, 1, 1])
+    mcs = []
+    for i in range(levels):
+        ssim_pc, cs = _ssim_mod._ssim(X, Y, data_range=1.0, win=win, size_average=False)
+        if i < levels - 1:
+            mcs.append(torch.relu(cs))
+            pad = [s % 2 for s in X.shape[2:]]
+            X = torch.nn.functional.avg_pool2d(X, kernel_size=2, padding=pad)
+            Y = torch.nn.functional.avg_pool2d(Y, kernel_size=2, padding=pad)
+    vals = torch.stack(mcs + [torch.relu(ssim_pc)], dim=0)
+    return float(torch.prod(vals ** weights.view(-1, 1, 1), dim=0).mean()), levels
+
+
+def image_metrics(
+    rgb_pred: np.ndarray, depth_pred: np.ndarray, rgb_gt: np.ndarray, depth_gt: np.ndarray
+) -> dict[str, float | int | None]:
+    """PSNR, MS-SSIM, LPIPS and depth L1 of one rendered view against its ground truth.
+
+    Args:
+        rgb_pred, rgb_gt: (H, W, 3) uint8 (or float in [0, 1]) colour images.
+        depth_pred, depth_gt: (H, W) depth, m; 0 = none. GT depth > 0 defines the evaluated pixels.
+
+    Returns:
+        dict with ``psnr`` (dB), ``ms_ssim`` (None below 11 px), ``ms_ssim_levels`` (scales used),
+        ``lpips`` (always None, see the module docstring), ``depth_l1`` (m; None if no GT depth)
+        and ``valid_fraction`` (share of pixels with GT depth).
+
+    Raises:
+        ValueError: shapes that do not match or are not images (naming the argument).
+
+    Example:
+        >>> m = image_metrics(render.rgb[0], render.depth[0], scene.rgb(126), scene.depth(126))
+        >>> round(m["psnr"], 1), m["lpips"]
+        (29.3, None)
+    """
+    p = _as_unit_rgb(rgb_pred, "rgb_pred")
+    g = _as_unit_rgb(rgb_gt, "rgb_gt")
+    if p.shape != g.shape:
+        raise ValueError(f"rgb_pred {p.shape} and rgb_gt {g.shape} differ in shape")
+    dp = np.asarray(depth_pred, dtype=np.float64)
+    dg = np.asarray(depth_gt, dtype=np.float64)
+    for name, d in (("depth_pred", dp), ("depth_gt", dg)):
+        if d.shape != p.shape[:2]:
+            raise ValueError(f"{name}: expected shape {p.shape[:2]} (the images' H, W), got {d.shape}")
+    valid = np.isfinite(dg) & (dg > 0)
+    m = valid[..., None].astype(np.float64)
+    pm, gm = p * m, g * m
+    mse = ((pm - gm) ** 2).reshape(-1, 3).mean(axis=0)
+    psnr_c = [math.inf if e == 0 else 20.0 * math.log10(1.0 / math.sqrt(e)) for e in mse]
+    psnr = float(np.mean(psnr_c))
+    msv, levels = ms_ssim(pm, gm)
+    n_valid = int(valid.sum())
+    dpm = np.where(valid, np.nan_to_num(dp), 0.0)
+    depth_l1 = float(np.abs(dpm - np.where(valid, dg, 0.0)).sum() / n_valid) if n_valid else None
+    return {
+        "psnr": psnr,
+        "ms_ssim": msv,
+        "ms_ssim_levels": levels,
+        "lpips": None,
+        "depth_l1": depth_l1,
+        "valid_fraction": n_valid / valid.size,
+    }

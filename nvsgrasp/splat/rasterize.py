@@ -1,0 +1,449 @@
+"""Pure-PyTorch differentiable Gaussian rasterizer, fast on a CPU (tiled, hand-written compositing backward).
+
+The pipeline per view (specs.md §7):
+
+1. :func:`project_gaussians` (autograd): scene -> camera transform, EWA 2D covariance
+   Σ₂ = J Σ_c Jᵀ + 0.3·I (Zwicker et al. 2002; x/z, y/z clamped to the frustum + 30 % as in gsplat),
+   conic Σ₂⁻¹, opacity-aware support radius ceil(√(2 ln(255·o)) · √λmax) (gsplat's rule without the
+   3.33 cap: exactly the pixels with α ≥ 1/255 lie inside it), culling behind ``near`` and off-image.
+2. Tile binning: each Gaussian is listed in every ``tile`` × ``tile`` block its support box touches;
+   lists are ordered front to back by the camera z of the Gaussian centre (one global sort).
+3. Compositing (:class:`_Composite`, a ``torch.autograd.Function``): tiles are grouped into chunks
+   padded to the chunk's longest list; per chunk log α is one small GEMM of a 6-term polynomial basis
+   in tile-centred pixel coordinates with per-(tile, Gaussian) coefficients; α = min(0.99, o·e^{-σ}),
+   α < 1/255 skipped; T = cumprod(1 − α); a pixel stops before the Gaussian that would take T to
+   1e-4 or below (Inria's early stop); weights w = α·T_before; output = w @ [r, g, b, z, 1]. The backward
+   uses dL/dlog α_k = s_k − α_k/(1−α_k)·Σ_{j>k} s_j with s = w·dL/dw, so only w and α/(1−α) are saved.
+   As in the Inria rasterizer the 0.99 clamp is not differentiated.
+
+Outputs per pixel: colour Σ wᵢcᵢ (black background), depth Σ wᵢzᵢ (un-normalised, as SplaTAM),
+alpha Σ wᵢ = 1 − T_final (the silhouette).
+
+Pixel convention: pixel (row i, column j) is sampled at image coordinates (x = j, y = i), the same
+convention as :func:`nvsgrasp.geometry.backproject` (GraspNet: u = fx·X/Z + cx with integer u).
+
+Performance notes (rasterizer-probe.md): exponents are clamped at −30 before ``exp`` (float32
+underflow takes a ~80× slower path), chunks stay below ~4 M elements (large temporaries page-fault
+on every use; chunks of 512 k elements stay in cache), the cumulative products run along a dimension of 64 contiguous pixels.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+#: Inria / SplaTAM constants (specs.md §7.2–7.3).
+ALPHA_MAX = 0.99
+"""Upper clamp on α (Inria; gsplat uses 0.999)."""
+ALPHA_MIN = 1.0 / 255.0
+"""Pairs with α below this are skipped (Inria and gsplat)."""
+T_STOP = 1e-4
+"""A pixel stops before the Gaussian that would take its transmittance below this (Inria and gsplat)."""
+EPS2D = 0.3
+"""Low-pass added to the 2D covariance, px² (Inria and gsplat)."""
+_LOG_ALPHA_FLOOR = -30.0  # exp below about -87 takes float32's slow denormal path; -30 is far under 1/255
+_CLAMP_FOV = 1.3  # x/z, y/z clamped to the frustum widened by 30 % (Inria: 1.3·tan(fov/2), gsplat: +0.3·tan)
+
+
+@dataclass(frozen=True)
+class Projected:
+    """Per-Gaussian screen-space quantities of the visible Gaussians of one view (autograd tensors).
+
+    Attributes:
+        index: (P,) int64 index into the model's Gaussians, sorted front to back (ascending z).
+        mean2d: (P, 2) pixel coordinates (x = column, y = row) of the centres.
+        conic: (P, 3) (a, b, c) of Σ₂⁻¹ = [[a, b], [b, c]], px⁻².
+        cov2d: (P, 3) (Σxx, Σxy, Σyy) of Σ₂, px².
+        opacity: (P,) in (0, 1).
+        depth: (P,) camera-frame z of the centres, m.
+        radius: (P,) int64 support radius, px (no gradient).
+    """
+
+    index: torch.Tensor
+    mean2d: torch.Tensor
+    conic: torch.Tensor
+    cov2d: torch.Tensor
+    opacity: torch.Tensor
+    depth: torch.Tensor
+    radius: torch.Tensor
+
+
+def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices of (N, 4) quaternions (w, x, y, z), normalised first; returns (N, 3, 3)."""
+    q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    w, x, y, z = q.unbind(-1)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(-1, 3, 3)
+
+
+def project_gaussians(
+    means: torch.Tensor,
+    log_scales: torch.Tensor,
+    quats: torch.Tensor,
+    opacity_logits: torch.Tensor,
+    T_cam_scene: torch.Tensor,
+    K: torch.Tensor,
+    width: int,
+    height: int,
+    near: float = 0.01,
+) -> Projected:
+    """EWA-project Gaussians into one camera and cull the invisible ones (specs.md §7.2).
+
+    Args:
+        means: (N, 3) centres, scene frame, m.
+        log_scales: (N, 1) isotropic or (N, 3) per-axis log standard deviations, log m.
+        quats: (N, 4) rotations (w, x, y, z), need not be normalised (unused when isotropic).
+        opacity_logits: (N,) logits of the opacity.
+        T_cam_scene: (4, 4) world-to-camera transform (OpenCV camera).
+        K: (3, 3) pinhole intrinsics, px.
+        width, height: image size, px.
+        near: Gaussians with camera z below this are culled, m.
+
+    Returns:
+        The visible Gaussians' :class:`Projected` quantities, sorted front to back.
+    """
+    R = T_cam_scene[:3, :3].to(means.dtype)
+    t = T_cam_scene[:3, 3].to(means.dtype)
+    fx, fy, cx, cy = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    with torch.no_grad():
+        z_all = means.detach() @ R[2] + t[2]
+        keep = torch.nonzero(z_all > near).squeeze(1)
+    pc = means[keep] @ R.T + t
+    x, y, z = pc.unbind(-1)
+    inv_z = 1.0 / z
+    tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
+    # Clamp the Jacobian's x/z like gsplat (asymmetric frustum + 30 %), with our pixel-centre convention.
+    lo_x, hi_x = -(cx + 0.5) / fx - (_CLAMP_FOV - 1) * tan_x, (width - 0.5 - cx) / fx + (_CLAMP_FOV - 1) * tan_x
+    lo_y, hi_y = -(cy + 0.5) / fy - (_CLAMP_FOV - 1) * tan_y, (height - 0.5 - cy) / fy + (_CLAMP_FOV - 1) * tan_y
+    ux = (x * inv_z).clamp(lo_x, hi_x)
+    uy = (y * inv_z).clamp(lo_y, hi_y)
+    # J = [[fx/z, 0, -fx·ux/z], [0, fy/z, -fy·uy/z]]
+    j00, j02 = fx * inv_z, -fx * ux * inv_z
+    j11, j12 = fy * inv_z, -fy * uy * inv_z
+    ls = log_scales[keep]
+    if ls.shape[1] == 1:
+        s2 = torch.exp(2.0 * ls[:, 0])
+        # Σ_c = s² I (rotation invariant): Σ₂ = s² J Jᵀ
+        sxx = s2 * (j00 * j00 + j02 * j02)
+        sxy = s2 * (j02 * j12)
+        syy = s2 * (j11 * j11 + j12 * j12)
+    else:
+        Rq = quat_to_rotmat(quats[keep])
+        M = R @ Rq * torch.exp(ls)[:, None, :]  # camera-frame R_cam·R_q·diag(s), (P, 3, 3)
+        Sc = M @ M.transpose(1, 2)
+        # rows of J: (j00, 0, j02) and (0, j11, j12)
+        a0 = j00[:, None] * Sc[:, 0, :] + j02[:, None] * Sc[:, 2, :]  # J[0] Σ_c
+        a1 = j11[:, None] * Sc[:, 1, :] + j12[:, None] * Sc[:, 2, :]  # J[1] Σ_c
+        sxx = a0[:, 0] * j00 + a0[:, 2] * j02
+        sxy = a0[:, 1] * j11 + a0[:, 2] * j12
+        syy = a1[:, 1] * j11 + a1[:, 2] * j12
+    sxx = sxx + EPS2D
+    syy = syy + EPS2D
+    det = sxx * syy - sxy * sxy
+    mx = fx * x * inv_z + cx
+    my = fy * y * inv_z + cy
+    opac = torch.sigmoid(opacity_logits[keep])
+    with torch.no_grad():
+        mid = 0.5 * (sxx + syy)
+        lam = mid + torch.sqrt(torch.clamp(mid * mid - det, min=0.1))
+        ext = torch.sqrt(2.0 * torch.log(torch.clamp(opac * 255.0, min=1.0)))
+        rad = torch.ceil(ext * torch.sqrt(lam))
+        vis = (
+            (det > 0)
+            & (opac > ALPHA_MIN)
+            & (mx + rad >= -0.5)
+            & (mx - rad <= width - 0.5)
+            & (my + rad >= -0.5)
+            & (my - rad <= height - 0.5)
+        )
+        sel = torch.nonzero(vis).squeeze(1)
+        order = torch.argsort(z.detach()[sel], stable=True)
+        sel = sel[order]
+    det_s = det[sel]
+    conic = torch.stack([syy[sel] / det_s, -sxy[sel] / det_s, sxx[sel] / det_s], dim=-1)
+    return Projected(
+        index=keep[sel],
+        mean2d=torch.stack([mx[sel], my[sel]], dim=-1),
+        conic=conic,
+        cov2d=torch.stack([sxx[sel], sxy[sel], syy[sel]], dim=-1),
+        opacity=opac[sel],
+        depth=z[sel],
+        radius=rad[sel].long(),
+    )
+
+
+@dataclass
+class _Plan:
+    """Tile lists of one view, chunked for padded dense compositing (no gradients)."""
+
+    tile: int
+    tiles_x: int
+    tiles_y: int
+    chunks: list[tuple[torch.Tensor, torch.Tensor]]  # (tile ids (B,), padded Gaussian lists (B, K), pad = P)
+    pairs: int  # tile-Gaussian pairs
+    elements: int  # padded dense elements over all chunks (pixels × list entries)
+
+
+def _plan_tiles(mean2d: torch.Tensor, radius: torch.Tensor, width: int, height: int, tile: int,
+                chunk_elements: int) -> _Plan:
+    P = mean2d.shape[0]
+    tiles_x, tiles_y = -(-width // tile), -(-height // tile)
+    if P == 0:
+        return _Plan(tile, tiles_x, tiles_y, [], 0, 0)
+    m = mean2d.detach()
+    r = radius.to(m.dtype)
+    tx0 = torch.floor((m[:, 0] - r + 0.5) / tile).clamp(0, tiles_x - 1).long()
+    tx1 = torch.floor((m[:, 0] + r + 0.5) / tile).clamp(0, tiles_x - 1).long()
+    ty0 = torch.floor((m[:, 1] - r + 0.5) / tile).clamp(0, tiles_y - 1).long()
+    ty1 = torch.floor((m[:, 1] + r + 0.5) / tile).clamp(0, tiles_y - 1).long()
+    nx, ny = tx1 - tx0 + 1, ty1 - ty0 + 1
+    cnt = nx * ny
+    total = int(cnt.sum())
+    gid = torch.repeat_interleave(torch.arange(P), cnt)
+    start = torch.cumsum(cnt, 0) - cnt
+    local = torch.arange(total) - torch.repeat_interleave(start, cnt)
+    nxg = nx[gid]
+    tid = (ty0[gid] + local // nxg) * tiles_x + tx0[gid] + local % nxg
+    # Gaussians are already front to back, so a stable sort by tile keeps depth order inside each tile.
+    tid, perm = torch.sort(tid, stable=True)
+    gid = gid[perm]
+    n_tiles = tiles_x * tiles_y
+    counts = torch.bincount(tid, minlength=n_tiles)
+    tstart = torch.cumsum(counts, 0) - counts
+    order = torch.argsort(counts, descending=True, stable=True)
+    counts_sorted = counts[order].tolist()
+    px = tile * tile
+    chunks = []
+    elements = 0
+    i = 0
+    while i < n_tiles and counts_sorted[i] > 0:
+        k = counts_sorted[i]
+        b = max(1, min(n_tiles - i, chunk_elements // (k * px)))
+        tiles = order[i : i + b]
+        c = counts[tiles]
+        nz = int((c > 0).sum())
+        tiles, c = tiles[:nz], c[:nz]
+        col = torch.arange(k)
+        valid = col[None, :] < c[:, None]
+        idx = tstart[tiles][:, None] + col[None, :]
+        lists = torch.where(valid, gid[idx.clamp(max=total - 1)], torch.full_like(idx, P))
+        chunks.append((tiles, lists))
+        elements += nz * k * px
+        i += b
+    return _Plan(tile, tiles_x, tiles_y, chunks, total, elements)
+
+
+def _tile_basis(tile: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """(6, tile²) basis [1, x, y, x², xy, y²] of tile-centred pixel coordinates, and the pixel offsets (tile², 2)."""
+    o = torch.arange(tile, dtype=torch.float64) - 0.5 * (tile - 1)
+    yy, xx = torch.meshgrid(o, o, indexing="ij")
+    x, y = xx.reshape(-1), yy.reshape(-1)
+    basis = torch.stack([torch.ones_like(x), x, y, x * x, x * y, y * y])
+    return basis.to(dtype), torch.stack([x, y], dim=1)
+
+
+def _coefficients(tab: torch.Tensor, tiles: torch.Tensor, tiles_x: int, tile: int):
+    """Per-(tile, Gaussian) polynomial coefficients of log α.
+
+    Args:
+        tab: (B, K, 6) gathered (mx, my, a, b, c, log o) per list entry, global pixel coordinates.
+        tiles: (B,) tile ids.
+
+    Returns:
+        coef (B, 6, K) for the basis [1, x, y, x², xy, y²] and the tile-centred centres mx, my (B, K).
+    """
+    half = 0.5 * (tile - 1)
+    tcx = (tiles % tiles_x).to(tab.dtype) * tile + half
+    tcy = (tiles // tiles_x).to(tab.dtype) * tile + half
+    mx = tab[..., 0] - tcx[:, None]
+    my = tab[..., 1] - tcy[:, None]
+    a, b, c, lo = tab[..., 2], tab[..., 3], tab[..., 4], tab[..., 5]
+    c1 = a * mx + b * my
+    c2 = b * mx + c * my
+    c0 = lo - 0.5 * (mx * c1 + my * c2)
+    coef = torch.stack([c0, c1, c2, -0.5 * a, -b, -0.5 * c], dim=1)
+    return coef, mx, my
+
+
+class _Composite(torch.autograd.Function):
+    """Front-to-back compositing over the tile plan with a hand-written backward.
+
+    Inputs are the per-Gaussian table (P, 6) = (mx, my, a, b, c, log o) and features (P, C); the
+    output is the (H, W, C) image Σ wᵢ fᵢ. Per chunk the dense arrays are laid out (tiles, pixels, K)
+    so that the scans along K run over contiguous memory (2× faster than along a strided dimension).
+    """
+
+    @staticmethod
+    def forward(ctx, geom, feats, plan: _Plan, height: int, width: int):
+        P, C = feats.shape
+        tile = plan.tile
+        px = tile * tile
+        dtype = feats.dtype
+        basis, _ = _tile_basis(tile, dtype)
+        basis_t = basis.T.contiguous()  # (px, 6)
+        # One padding row (index P): log-opacity -100 (clamped to the floor, so α = 0), features 0.
+        pad = geom.new_zeros(1, 6)
+        pad[0, 5] = -100.0
+        table = torch.cat([torch.cat([geom, pad]), torch.cat([feats, feats.new_zeros(1, C)])], dim=1)
+        n_tiles = plan.tiles_x * plan.tiles_y
+        out_tiles = feats.new_zeros(n_tiles, C, px)
+        saved = []
+        need_grad = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
+        log_amax = math.log(ALPHA_MAX)
+        for tiles, lists in plan.chunks:
+            B, Kc = lists.shape
+            tab = table.index_select(0, lists.reshape(-1)).reshape(B, Kc, 6 + C)
+            coef, _, _ = _coefficients(tab[..., :6], tiles, plan.tiles_x, tile)
+            la = torch.bmm(basis_t.expand(B, px, 6), coef)  # (B, px, K) log α before clamps
+            la.clamp_(min=_LOG_ALPHA_FLOOR, max=log_amax)
+            alpha = la.exp_()
+            torch.threshold_(alpha, ALPHA_MIN, 0.0)
+            onem = torch.sub(1.0, alpha)
+            T = torch.cumprod(onem, dim=2)
+            # Early stop: the Gaussian that would take T to T_STOP or below, and all behind it, get no
+            # weight. Zeroing those T and using w = α/(1−α)·T_incl (= α·T_excl where kept) needs no mask.
+            torch.threshold_(T, T_STOP, 0.0)
+            q = alpha.div_(onem)  # α/(1−α) ≤ 99; also what the backward needs
+            del onem
+            w = T.mul_(q)
+            del T
+            out_tiles[tiles] = torch.bmm(tab[..., 6:].transpose(1, 2), w.transpose(1, 2))  # (B, C, px)
+            if need_grad:
+                # q of dropped pairs is not zeroed: their s and suffix terms are zero, so it never counts.
+                saved.append((w, q))
+        ctx.plan = plan
+        ctx.saved_chunks = saved
+        ctx.save_for_backward(table)
+        return _untile(out_tiles, plan, height, width)
+
+    @staticmethod
+    def backward(ctx, grad_img):
+        (table,) = ctx.saved_tensors
+        plan = ctx.plan
+        tile = plan.tile
+        dtype = table.dtype
+        D = table.shape[1]
+        basis, _ = _tile_basis(tile, dtype)
+        g_tiles = _tile(grad_img, plan)  # (n_tiles, C, px)
+        d_table = torch.zeros_like(table)
+        # q of a pair clamped at ALPHA_MAX (the clamp value rounded in this dtype); such pairs get no α gradient.
+        amax = torch.tensor(math.log(ALPHA_MAX), dtype=dtype).exp()
+        qmax = float(amax / (1 - amax)) * (1 - 1e-6)
+        log_omax = math.log(ALPHA_MAX) - 1e-6
+        for (tiles, lists), (w, q) in zip(plan.chunks, ctx.saved_chunks):
+            B, Kc = lists.shape
+            flat = lists.reshape(-1)
+            tab = table.index_select(0, flat).reshape(B, Kc, D)
+            g = g_tiles[tiles]  # (B, C, px)
+            d_f = torch.bmm(g, w)  # (B, C, K)
+            s = torch.bmm(g.transpose(1, 2), tab[..., 6:].transpose(1, 2))  # dL/dw (B, px, K)
+            s.mul_(w)
+            suffix = torch.cumsum(s, dim=2)
+            torch.sub(suffix[:, :, -1:], suffix, out=suffix)  # Σ_{j>k} s_j
+            suffix.mul_(q)
+            s.sub_(suffix)  # dL/dlog α
+            del suffix
+            # The 0.99 clamp is not differentiated (Inria convention); only opacities ≥ 0.99 can reach it.
+            if float(tab[..., 5].max()) >= log_omax:
+                s.masked_fill_(q >= qmax, 0.0)
+            dcoef = torch.matmul(basis, s)  # (B, 6, K)
+            del s
+            _, mx, my = _coefficients(tab[..., :6], tiles, plan.tiles_x, tile)
+            a, b, c = tab[..., 2], tab[..., 3], tab[..., 4]
+            g0, g1, g2, g3, g4, g5 = dcoef.unbind(1)
+            c1 = a * mx + b * my
+            c2 = b * mx + c * my
+            dmx = -g0 * c1 + g1 * a + g2 * b
+            dmy = -g0 * c2 + g1 * b + g2 * c
+            da = -0.5 * g0 * mx * mx + g1 * mx - 0.5 * g3
+            db = -g0 * mx * my + g1 * my + g2 * mx - g4
+            dc = -0.5 * g0 * my * my + g2 * my - 0.5 * g5
+            d_tab = torch.cat([torch.stack([dmx, dmy, da, db, dc, g0], dim=-1), d_f.transpose(1, 2)], dim=-1)
+            d_table.index_add_(0, flat, d_tab.reshape(-1, D))
+        ctx.saved_chunks = None
+        return d_table[:-1, :6], d_table[:-1, 6:], None, None, None
+
+
+def _untile(out_tiles: torch.Tensor, plan: _Plan, height: int, width: int) -> torch.Tensor:
+    """(n_tiles, C, t²) tile outputs -> (H, W, C) image."""
+    t, C = plan.tile, out_tiles.shape[1]
+    img = out_tiles.reshape(plan.tiles_y, plan.tiles_x, C, t, t).permute(0, 3, 1, 4, 2)
+    return img.reshape(plan.tiles_y * t, plan.tiles_x * t, C)[:height, :width]
+
+
+def _tile(img: torch.Tensor, plan: _Plan) -> torch.Tensor:
+    """(H, W, C) image -> (n_tiles, C, t²), zero-padded to whole tiles."""
+    t = plan.tile
+    H, W, C = img.shape
+    full = img.new_zeros(plan.tiles_y * t, plan.tiles_x * t, C)
+    full[:H, :W] = img
+    return full.reshape(plan.tiles_y, t, plan.tiles_x, t, C).permute(0, 2, 4, 1, 3).reshape(-1, C, t * t)
+
+
+@dataclass
+class RasterOutput:
+    """One view's render (autograd tensors).
+
+    Attributes:
+        rgb: (H, W, 3) Σ wᵢcᵢ, black background.
+        depth: (H, W) Σ wᵢzᵢ, un-normalised accumulated camera z, m (SplaTAM's depth channel).
+        alpha: (H, W) Σ wᵢ = 1 − T_final (silhouette).
+        projected: the visible Gaussians (for densification statistics).
+        pairs: tile-Gaussian pairs of the plan; elements: padded dense elements composited.
+    """
+
+    rgb: torch.Tensor
+    depth: torch.Tensor
+    alpha: torch.Tensor
+    projected: Projected
+    pairs: int
+    elements: int
+
+
+def rasterize(
+    means: torch.Tensor,
+    log_scales: torch.Tensor,
+    quats: torch.Tensor,
+    opacity_logits: torch.Tensor,
+    colors: torch.Tensor,
+    T_cam_scene: torch.Tensor,
+    K: torch.Tensor,
+    width: int,
+    height: int,
+    near: float = 0.01,
+    tile: int = 8,
+    chunk_elements: int = 1 << 19,
+) -> RasterOutput:
+    """Render colour, accumulated depth and silhouette of one view; differentiable w.r.t. all Gaussian tensors.
+
+    Args:
+        means: (N, 3) centres, scene frame, m.
+        log_scales: (N, 1) or (N, 3) log standard deviations, log m.
+        quats: (N, 4) rotations (w, x, y, z).
+        opacity_logits: (N,) opacity logits.
+        colors: (N, 3) RGB in [0, 1] (used as is: no activation, as SplaTAM).
+        T_cam_scene: (4, 4) world-to-camera (OpenCV).
+        K: (3, 3) intrinsics, px.
+        width, height: image size, px.
+        near: near-plane cull, m.
+        tile: tile edge, px (8 is the measured optimum for σ₂D ≈ 2 px; 4 for 1-px Gaussians).
+        chunk_elements: padded dense elements per compositing chunk (bounds temporaries).
+
+    Returns:
+        :class:`RasterOutput`.
+    """
+    proj = project_gaussians(means, log_scales, quats, opacity_logits, T_cam_scene, K, width, height, near)
+    plan = _plan_tiles(proj.mean2d, proj.radius, width, height, tile, chunk_elements)
+    idx = proj.index
+    feats = torch.cat([colors[idx], proj.depth[:, None], torch.ones_like(proj.depth)[:, None]], dim=1)
+    geom = torch.cat([proj.mean2d, proj.conic, torch.log(proj.opacity)[:, None]], dim=1)
+    img = _Composite.apply(geom, feats, plan, height, width)
+    return RasterOutput(img[..., :3], img[..., 3], img[..., 4], proj, plan.pairs, plan.elements)

@@ -1,0 +1,158 @@
+"""Render a fitted splat at any list of poses: colour (uint8), depth (float32 m) and a validity mask.
+
+Validity: a pixel is valid where the silhouette (accumulated opacity Σwᵢ = 1 − T_final) exceeds
+``SplatConfig.valid_alpha`` (0.5, SplaTAM's silhouette threshold). Depth there is the expected
+depth Σwᵢzᵢ / Σwᵢ (gsplat's "ED"), 0 elsewhere. Colour is Σwᵢcᵢ on a black background (as SplaTAM
+renders), clipped to [0, 1] and rounded to uint8; it is kept at invalid pixels too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from nvsgrasp.config import SplatConfig
+from nvsgrasp.geometry import as_pose, invert
+from nvsgrasp.splat.model import PARAM_KEYS, validate_params
+from nvsgrasp.splat.rasterize import rasterize
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    """Renders of V views.
+
+    Attributes:
+        rgb: (V, H, W, 3) uint8.
+        depth: (V, H, W) float32 expected depth, m; 0 where not valid.
+        valid: (V, H, W) bool, silhouette > ``valid_alpha``.
+        alpha: (V, H, W) float32 silhouette Σwᵢ in [0, 1].
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    valid: np.ndarray
+    alpha: np.ndarray
+
+
+def resolve_device(cfg: SplatConfig) -> torch.device:
+    """``cfg.device`` with ``auto`` = CUDA when available, else CPU.
+
+    Raises:
+        ValueError: ``device = cuda`` without CUDA.
+    """
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("splat.device = 'cuda' but torch sees no CUDA device")
+    if cfg.device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(cfg.device)
+
+
+def resolve_backend(cfg: SplatConfig, device: torch.device) -> str:
+    """``torch`` or ``gsplat`` for this config and device (``auto`` = gsplat on CUDA when it imports).
+
+    Raises:
+        ValueError: ``backend = gsplat`` where gsplat cannot run (no CUDA device or not installed).
+    """
+    from nvsgrasp.splat.gsplat_backend import gsplat_available
+
+    if cfg.backend == "gsplat":
+        if device.type != "cuda" or not gsplat_available():
+            raise ValueError(
+                "splat.backend = 'gsplat' needs a CUDA device and the gsplat package (extra 'gpu'); "
+                f"device is {device.type}, gsplat available: {gsplat_available()}"
+            )
+        return "gsplat"
+    if cfg.backend == "auto" and device.type == "cuda" and gsplat_available():
+        return "gsplat"
+    return "torch"
+
+
+def render_view(
+    tensors: dict[str, torch.Tensor],
+    T_cam_scene: torch.Tensor,
+    K: torch.Tensor,
+    width: int,
+    height: int,
+    cfg: SplatConfig,
+    backend: str = "torch",
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One view with the chosen backend: rgb (H, W, 3), accumulated depth Σwz (H, W) m, alpha (H, W)."""
+    args = [tensors[k] for k in PARAM_KEYS]
+    if backend == "gsplat":
+        from nvsgrasp.splat.gsplat_backend import rasterize_gsplat
+
+        return rasterize_gsplat(*args, T_cam_scene, K, width, height, near=cfg.near_m)
+    out = rasterize(*args, T_cam_scene, K, width, height, near=cfg.near_m, tile=cfg.tile_size)
+    return out.rgb, out.depth, out.alpha
+
+
+def params_to_tensors(params: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
+    """Parameter dict (numpy) -> float32 tensors on ``device`` (validated)."""
+    validate_params(params)
+    return {k: torch.as_tensor(np.asarray(params[k], dtype=np.float32), device=device) for k in PARAM_KEYS}
+
+
+def _check_camera(poses: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim == 2:
+        poses = poses[None]
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"poses: expected (V, 4, 4) T_scene<-cam, got shape {poses.shape}")
+    for i in range(len(poses)):
+        as_pose(poses[i], name=f"poses[{i}]")
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"K: expected (3, 3) intrinsics with positive focal lengths, got {K.tolist()}")
+    if int(width) < 1 or int(height) < 1:
+        raise ValueError(f"width/height: expected positive image size, got {width}x{height}")
+    return poses, K
+
+
+def render_splat(
+    params: dict[str, np.ndarray],
+    poses: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    cfg: SplatConfig,
+) -> RenderResult:
+    """Render colour, depth and validity of a splat at V camera poses.
+
+    Args:
+        params: parameter dict (see :mod:`nvsgrasp.splat.model`), e.g. ``FitResult.params``.
+        poses: (V, 4, 4) T_scene←cam (OpenCV), float64.
+        K: (3, 3) intrinsics for a ``width`` × ``height`` image, px.
+        width, height: image size, px.
+        cfg: splat stage config (device, backend, near plane, tile size, validity threshold).
+
+    Returns:
+        :class:`RenderResult` with V images.
+
+    Raises:
+        ValueError: a malformed parameter dict, pose or intrinsics (the message names which).
+
+    Example:
+        >>> res = render_splat(fit.params, scene.poses[[120, 136]], scene.K, 320, 180, SplatConfig())
+        >>> res.rgb.shape, res.depth.dtype
+        ((2, 180, 320, 3), dtype('float32'))
+    """
+    poses, K = _check_camera(poses, K, width, height)
+    device = resolve_device(cfg)
+    backend = resolve_backend(cfg, device)
+    tensors = params_to_tensors(params, device)
+    V = len(poses)
+    rgb = np.zeros((V, height, width, 3), np.uint8)
+    depth = np.zeros((V, height, width), np.float32)
+    alpha = np.zeros((V, height, width), np.float32)
+    Kt = torch.as_tensor(K)
+    with torch.no_grad():
+        for v in range(V):
+            T_cam_scene = torch.as_tensor(invert(poses[v]), device=device)
+            c, d, a = render_view(tensors, T_cam_scene, Kt, width, height, cfg, backend)
+            rgb[v] = (c.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+            ed = d / a.clamp_min(1e-10)
+            depth[v] = torch.where(a > cfg.valid_alpha, ed, torch.zeros_like(ed)).cpu().numpy()
+            alpha[v] = a.cpu().numpy()
+    return RenderResult(rgb=rgb, depth=depth, valid=alpha > cfg.valid_alpha, alpha=alpha)

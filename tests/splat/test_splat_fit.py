@@ -1,0 +1,142 @@
+"""Fit on a tiny synthetic GraspNet-layout scene, render API, determinism, input validation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from nvsgrasp.config import PROFILES, SplatConfig, build_config
+from nvsgrasp.data.graspnet import load_scene
+from nvsgrasp.data.synthetic import generate_dataset
+from nvsgrasp.splat import fit_splat, image_metrics, init_gaussians, render_splat
+from nvsgrasp.splat.fit import _densify_mask
+
+torch.set_num_threads(2)
+
+REAL = [126, 128, 130]
+HELD_OUT = [127, 129]
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    generate_dataset(root, num_scenes=1, seed=0, width=64, height=36)
+    sc = load_scene(root, 0)
+    return {
+        "scene": sc,
+        "rgbs": np.stack([sc.rgb(i) for i in REAL]),
+        "depths": np.stack([sc.depth(i) for i in REAL]),
+        "poses": sc.poses[REAL],
+        "held_rgb": [sc.rgb(i) for i in HELD_OUT],
+        "held_depth": [sc.depth(i) for i in HELD_OUT],
+    }
+
+
+def _held_out_psnr(params, s, cfg):
+    sc = s["scene"]
+    r = render_splat(params, sc.poses[HELD_OUT], sc.K, sc.width, sc.height, cfg)
+    ms = [image_metrics(r.rgb[j], r.depth[j], s["held_rgb"][j], s["held_depth"][j]) for j in range(len(HELD_OUT))]
+    return float(np.mean([m["psnr"] for m in ms])), float(np.mean([m["depth_l1"] for m in ms]))
+
+
+def test_fit_improves_held_out_psnr(scene):
+    cfg = SplatConfig(device="cpu", iterations=90, init_stride=1, lr_scale=4.0)
+    init = fit_splat(scene["rgbs"], scene["depths"], scene["poses"], scene["scene"].K, cfg.model_copy(update={"iterations": 0}))
+    fit = fit_splat(scene["rgbs"], scene["depths"], scene["poses"], scene["scene"].K, cfg)
+    p0, d0 = _held_out_psnr(init.params, scene, cfg)
+    p1, d1 = _held_out_psnr(fit.params, scene, cfg)
+    assert p1 > p0 + 2.0, (p0, p1)
+    assert d1 < d0, (d0, d1)
+    h = fit.history
+    assert h["loss"].shape == (90,) and np.all(np.isfinite(h["loss"]))
+    assert h["loss"][-10:].mean() < h["loss"][:10].mean()
+    assert np.all(np.diff(h["elapsed_s"]) > 0)
+    assert h["num_gaussians"][-1] == len(fit.params["means"])
+    assert set(h["view"]) <= {0, 1, 2}
+    assert h["num_added"][0] == int((scene["depths"][0] > 0).sum())  # one Gaussian per valid pixel
+    assert h["view_start_iteration"].tolist() == [0, 30, 60]
+
+
+def test_fit_is_deterministic_and_savable(scene, tmp_path):
+    cfg = SplatConfig(device="cpu", iterations=6, init_stride=2, seed=3)
+    a = fit_splat(scene["rgbs"], scene["depths"], scene["poses"], scene["scene"].K, cfg)
+    b = fit_splat(scene["rgbs"], scene["depths"], scene["poses"], scene["scene"].K, cfg)
+    for k in a.params:
+        np.testing.assert_array_equal(a.params[k], b.params[k])
+    np.testing.assert_array_equal(a.history["view"], b.history["view"])
+    np.savez(tmp_path / "splat.npz", **a.params, **{f"history_{k}": v for k, v in a.history.items()})
+    loaded = np.load(tmp_path / "splat.npz")
+    np.testing.assert_array_equal(loaded["means"], a.params["means"])
+
+
+def test_anisotropic_fit_runs(scene):
+    cfg = SplatConfig(device="cpu", iterations=4, init_stride=3, isotropic=False)
+    fit = fit_splat(scene["rgbs"], scene["depths"], scene["poses"], scene["scene"].K, cfg)
+    assert fit.params["log_scales"].shape[1] == 3
+    assert not np.allclose(fit.params["quats"], [1, 0, 0, 0])  # rotations are optimised
+
+
+def test_pruning_removes_transparent_gaussians(scene):
+    cfg = SplatConfig(device="cpu", iterations=1, init_stride=2, prune_opacity=0.6)  # init opacity 0.5
+    fit = fit_splat(scene["rgbs"][:1], scene["depths"][:1], scene["poses"][:1], scene["scene"].K, cfg)
+    assert len(fit.params["means"]) == 0
+
+
+def test_render_outputs_and_validity(scene):
+    sc = scene["scene"]
+    cfg = SplatConfig(device="cpu")
+    params = init_gaussians(scene["rgbs"][1], scene["depths"][1], scene["poses"][1], sc.K, stride=1)
+    r = render_splat(params, sc.poses[[128, 0]], sc.K, sc.width, sc.height, cfg)
+    assert r.rgb.shape == (2, 36, 64, 3) and r.rgb.dtype == np.uint8
+    assert r.depth.dtype == np.float32 and r.valid.dtype == bool
+    assert np.array_equal(r.valid, r.alpha > cfg.valid_alpha)
+    assert np.all(r.depth[~r.valid] == 0) and np.all(r.depth[r.valid] > 0)
+    # At its own pose the init reproduces the depth image where it is valid. At 64×36 a pixel spans
+    # about 1.5 cm of the slanted table and compositing favours the nearer neighbours, hence 3 cm.
+    gt = scene["depths"][1]
+    both = r.valid[0] & (gt > 0)
+    assert both.mean() > 0.9
+    assert np.median(np.abs(r.depth[0][both] - gt[both])) < 0.03
+    # Elsewhere (view 0, far from view 128) much of the image is not covered by this one view.
+    assert r.valid[1].mean() < r.valid[0].mean()
+
+
+def test_densify_mask_known_answer():
+    n = 9
+    alpha = np.full((1, n), 0.9)
+    depth_acc = np.ones((1, n))
+    gt = np.ones((1, n))
+    alpha[0, 0] = 0.2  # weak silhouette -> densify
+    gt[0, 1] = 0.0  # no GT depth -> never
+    alpha[0, 1] = 0.0
+    depth_acc[0, 2] = 3.0  # model far behind the GT surface (error 2 > 50 × median 0) -> densify
+    depth_acc[0, 3] = 0.2  # model in front of the GT: not a densification cue
+    expect = [True, False, True] + [False] * (n - 3)
+    assert _densify_mask(alpha, depth_acc, gt, SplatConfig()).tolist() == [expect]
+
+
+def test_bad_inputs_name_the_argument(scene):
+    sc, cfg = scene["scene"], SplatConfig(device="cpu", iterations=1)
+    with pytest.raises(ValueError, match="rgbs: expected"):
+        fit_splat(scene["rgbs"].astype(np.float32), scene["depths"], scene["poses"], sc.K, cfg)
+    with pytest.raises(ValueError, match="depths: expected shape"):
+        fit_splat(scene["rgbs"], scene["depths"][:2], scene["poses"], sc.K, cfg)
+    with pytest.raises(ValueError, match=r"poses\[1\]"):
+        bad = scene["poses"].copy()
+        bad[1, :3, :3] *= 2
+        fit_splat(scene["rgbs"], scene["depths"], bad, sc.K, cfg)
+    with pytest.raises(ValueError, match="depths\\[0\\]: the first view has no valid depth"):
+        fit_splat(scene["rgbs"], np.zeros_like(scene["depths"]), scene["poses"], sc.K, cfg)
+    with pytest.raises(ValueError, match="K: expected"):
+        render_splat(init_gaussians(scene["rgbs"][0], scene["depths"][0], scene["poses"][0], sc.K), sc.poses[:1], np.eye(2), 64, 36, cfg)
+    with pytest.raises(ValueError, match="params: missing key"):
+        render_splat({"means": np.zeros((1, 3))}, sc.poses[:1], sc.K, 64, 36, cfg)
+    with pytest.raises(ValueError, match="gsplat"):
+        render_splat(init_gaussians(scene["rgbs"][0], scene["depths"][0], scene["poses"][0], sc.K, stride=8),
+                     sc.poses[:1], sc.K, 64, 36, SplatConfig(device="cpu", backend="gsplat"))
+
+
+def test_profiles_validate():
+    for name in PROFILES:
+        build_config(name)

@@ -1,0 +1,105 @@
+"""Image metrics on image pairs whose answers are known on paper."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import pytorch_msssim
+import torch
+
+from nvsgrasp.splat.metrics import image_metrics, ms_ssim, ms_ssim_levels
+
+
+def _gray(h, w, v):
+    return np.full((h, w, 3), v, dtype=np.float64)
+
+
+def test_identical_images():
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (54, 96, 3), dtype=np.uint8)
+    depth = rng.uniform(0.3, 1.0, (54, 96)).astype(np.float32)
+    m = image_metrics(rgb, depth, rgb, depth)
+    assert m["psnr"] == math.inf
+    assert m["ms_ssim"] == pytest.approx(1.0)
+    assert m["depth_l1"] == 0.0
+    assert m["lpips"] is None
+    assert m["valid_fraction"] == 1.0
+
+
+def test_psnr_of_a_known_offset_is_20_db():
+    gt = _gray(20, 30, 0.5)
+    pred = gt + 0.1  # MSE 0.01 in every channel -> 20·log10(1/0.1) = 20 dB
+    depth = np.ones((20, 30))
+    assert image_metrics(pred, depth, gt, depth)["psnr"] == pytest.approx(20.0)
+
+
+def test_psnr_is_the_mean_of_channel_psnrs_and_masked_by_gt_depth():
+    gt = _gray(10, 10, 0.0)
+    pred = gt.copy()
+    pred[..., 0] = 0.1  # channel 0: MSE 0.01 (20 dB) where evaluated
+    pred[..., 1] = 0.01  # channel 1: MSE 1e-4 (40 dB)
+    pred[..., 2] = 0.001  # channel 2: MSE 1e-6 (60 dB)
+    depth_gt = np.ones((10, 10))
+    assert image_metrics(pred, depth_gt, gt, depth_gt)["psnr"] == pytest.approx(40.0)
+    # Half the pixels without GT depth: they count as zero error but stay in the denominator,
+    # so every channel MSE halves (+10·log10(2) dB).
+    depth_gt[:, 5:] = 0
+    assert image_metrics(pred, depth_gt, gt, depth_gt)["psnr"] == pytest.approx(40.0 + 10 * math.log10(2))
+
+
+def test_depth_l1_over_valid_gt_pixels():
+    rgb = np.zeros((4, 4, 3), np.uint8)
+    gt = np.full((4, 4), 1.0)
+    gt[0] = 0.0  # 12 valid pixels
+    pred = np.full((4, 4), 1.0)
+    pred[1, :2] = 1.3  # two pixels 0.3 m off
+    pred[0] = 5.0  # ignored: no GT depth
+    pred[3, 3] = 0.0  # not rendered: error 1 m
+    m = image_metrics(rgb, pred, rgb, gt)
+    assert m["depth_l1"] == pytest.approx((0.3 * 2 + 1.0) / 12)
+
+
+def test_ms_ssim_is_pytorch_msssim_on_large_images():
+    rng = np.random.default_rng(1)
+    gt = rng.uniform(size=(170, 200, 3))
+    pred = np.clip(gt + rng.normal(0, 0.1, gt.shape), 0, 1)
+    val, levels = ms_ssim(pred, gt)
+    X = torch.tensor(pred).permute(2, 0, 1)[None]
+    Y = torch.tensor(gt).permute(2, 0, 1)[None]
+    assert levels == 5
+    assert val == pytest.approx(float(pytorch_msssim.ms_ssim(X, Y, data_range=1.0)))
+    assert 0 < val < 1
+
+
+def test_ms_ssim_scales_on_small_images():
+    assert ms_ssim_levels(180, 320) == 5
+    assert ms_ssim_levels(161, 400) == 5
+    assert ms_ssim_levels(160, 400) == 4
+    assert ms_ssim_levels(54, 96) == 3
+    assert ms_ssim_levels(11, 11) == 1
+    assert ms_ssim_levels(10, 64) == 0
+    rng = np.random.default_rng(2)
+    gt = rng.uniform(size=(54, 96, 3))
+    noisy = np.clip(gt + rng.normal(0, 0.2, gt.shape), 0, 1)
+    v_noisy, levels = ms_ssim(noisy, gt)
+    v_less, _ = ms_ssim(np.clip(gt + rng.normal(0, 0.05, gt.shape), 0, 1), gt)
+    assert levels == 3 and 0 < v_noisy < v_less < 1
+    # one scale = plain SSIM of the package
+    g = rng.uniform(size=(12, 40, 3))
+    p = np.clip(g + 0.1, 0, 1)
+    one, levels = ms_ssim(p, g)
+    X, Y = (torch.tensor(a).permute(2, 0, 1)[None] for a in (p, g))
+    assert levels == 1 and one == pytest.approx(float(pytorch_msssim.ssim(X, Y, data_range=1.0)))
+    assert image_metrics(_gray(8, 8, 0.5), np.ones((8, 8)), _gray(8, 8, 0.5), np.ones((8, 8)))["ms_ssim"] is None
+
+
+def test_bad_shapes_are_named():
+    rgb = np.zeros((4, 4, 3), np.uint8)
+    with pytest.raises(ValueError, match="rgb_pred: expected"):
+        image_metrics(np.zeros((4, 4)), np.ones((4, 4)), rgb, np.ones((4, 4)))
+    with pytest.raises(ValueError, match="differ in shape"):
+        image_metrics(np.zeros((4, 5, 3), np.uint8), np.ones((4, 4)), rgb, np.ones((4, 4)))
+    with pytest.raises(ValueError, match="depth_gt: expected shape"):
+        image_metrics(rgb, np.ones((4, 4)), rgb, np.ones((3, 4)))

@@ -1,0 +1,153 @@
+"""Tiled rasterizer vs the dense reference (images, gradients), known answers, plane depth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from nvsgrasp.splat.dense import rasterize_dense
+from nvsgrasp.splat.rasterize import ALPHA_MAX, EPS2D, project_gaussians, rasterize
+
+torch.set_num_threads(2)
+
+
+def _camera(W: int, H: int, f: float) -> torch.Tensor:
+    return torch.tensor([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]], dtype=torch.float64)
+
+
+def _random_scene(N, W, H, aniso, dtype, seed, stack=False):
+    """Random Gaussians in the view frustum; ``stack`` adds opaque layers so pixels stop early."""
+    g = torch.Generator().manual_seed(seed)
+    f = 0.8 * W
+    z = 1 + torch.rand(N, generator=g)
+    x = (torch.rand(N, generator=g) - 0.5) * 1.3 * z * W / f
+    y = (torch.rand(N, generator=g) - 0.5) * 1.3 * z * H / f
+    means = torch.stack([x, y, z], 1)
+    log_scales = torch.log(0.005 + 0.04 * torch.rand(N, 3 if aniso else 1, generator=g))
+    quats = torch.randn(N, 4, generator=g)
+    logits = torch.randn(N, generator=g) * 2
+    if stack:
+        logits = logits.abs() + 3.0  # opacities 0.95..1: many pixels reach T < 1e-4 and the 0.99 clamp
+    colors = torch.rand(N, 3, generator=g)
+    params = [t.to(dtype).requires_grad_() for t in (means, log_scales, quats, logits, colors)]
+    # Camera slightly rotated and moved so the scene -> camera transform is exercised.
+    c, s = math.cos(0.05), math.sin(0.05)
+    T = torch.tensor([[c, 0, s, 0.02], [0, 1, 0, -0.01], [-s, 0, c, 0.03], [0, 0, 0, 1]], dtype=torch.float64)
+    return params, T, _camera(W, H, f)
+
+
+def _image(out):
+    return torch.cat([out.rgb, out.depth[..., None], out.alpha[..., None]], dim=-1)
+
+
+CASES = [
+    pytest.param(False, False, id="isotropic"),
+    pytest.param(True, False, id="anisotropic"),
+    pytest.param(False, True, id="isotropic-opaque-stack"),
+    pytest.param(True, True, id="anisotropic-opaque-stack"),
+]
+
+
+@pytest.mark.parametrize("aniso,stack", CASES)
+@pytest.mark.parametrize("tile", [8, 4])
+def test_images_match_dense_reference(aniso, stack, tile):
+    W, H = 48, 32
+    params, T, K = _random_scene(400, W, H, aniso, torch.float32, seed=1, stack=stack)
+    with torch.no_grad():
+        ours = _image(rasterize(*params, T, K, W, H, tile=tile, chunk_elements=1 << 14))
+        ref = rasterize_dense(*[p.double() for p in params], T, K, W, H)
+    assert ref[..., 4].max() > 0.9  # the scene covers the image
+    if stack:
+        # the early stop and the 0.99 clamp are exercised
+        assert float(ref[..., 4].max()) > 1 - 1e-3
+    assert (ours.double() - ref).abs().max().item() <= 1e-4
+
+
+@pytest.mark.parametrize("aniso,stack", CASES)
+def test_handwritten_backward_matches_autograd_on_dense(aniso, stack):
+    W, H = 40, 30
+    params, T, K = _random_scene(250, W, H, aniso, torch.float64, seed=2, stack=stack)
+    ours = _image(rasterize(*params, T, K, W, H, chunk_elements=1 << 13))
+    weights = torch.randn(ours.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    g_ours = torch.autograd.grad((ours * weights).sum(), params, allow_unused=True, materialize_grads=True)
+    ref = rasterize_dense(*params, T, K, W, H)
+    g_ref = torch.autograd.grad((ref * weights).sum(), params, allow_unused=True, materialize_grads=True)
+    names = ["means", "log_scales", "quats", "opacity_logits", "colors"]
+    for name, a, b in zip(names, g_ours, g_ref):
+        if not aniso and name == "quats":
+            assert float(b.abs().max()) == 0.0  # rotation does not matter for isotropic Gaussians
+            continue
+        scale = float(b.abs().max())
+        assert scale > 0, name
+        assert float((a - b).abs().max()) <= 1e-8 * scale, name
+
+
+def test_single_gaussian_known_answer():
+    """An isotropic Gaussian at camera point (X, Y, Z) renders o·exp(−½ d²/σ₂²) around (fX/Z + cx, fY/Z + cy)."""
+    W, H, f = 64, 48, 50.0
+    K = _camera(W, H, f)
+    X, Y, Z, sigma, o = 0.1, -0.05, 2.0, 0.05, 0.8
+    means = torch.tensor([[X, Y, Z]], dtype=torch.float64)
+    log_scales = torch.tensor([[math.log(sigma)]], dtype=torch.float64)
+    quats = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64)
+    logits = torch.tensor([math.log(o / (1 - o))], dtype=torch.float64)
+    colors = torch.tensor([[1.0, 0.5, 0.25]], dtype=torch.float64)
+    out = rasterize(means, log_scales, quats, logits, colors, torch.eye(4, dtype=torch.float64), K, W, H)
+    u0, v0 = f * X / Z + float(K[0, 2]), f * Y / Z + float(K[1, 2])
+    # Full EWA Jacobian: Σ₂ = σ² J Jᵀ + 0.3 I with J = [[f/Z, 0, −fX/Z²], [0, f/Z, −fY/Z²]].
+    J = np.array([[f / Z, 0, -f * X / Z**2], [0, f / Z, -f * Y / Z**2]])
+    cov = sigma**2 * J @ J.T + EPS2D * np.eye(2)
+    inv = np.linalg.inv(cov)
+    vv, uu = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    d = np.stack([uu - u0, vv - v0], -1)
+    alpha = np.minimum(ALPHA_MAX, o * np.exp(-0.5 * np.einsum("...i,ij,...j->...", d, inv, d)))
+    alpha[alpha < 1 / 255] = 0
+    np.testing.assert_allclose(out.alpha.numpy(), alpha, atol=1e-12)
+    np.testing.assert_allclose(out.rgb.numpy(), alpha[..., None] * [1.0, 0.5, 0.25], atol=1e-12)
+    np.testing.assert_allclose(out.depth.numpy(), alpha * Z, atol=1e-12)
+    peak = np.unravel_index(np.argmax(out.alpha.numpy()), (H, W))
+    assert peak == (round(v0), round(u0))
+
+
+def test_fronto_parallel_plane_depth():
+    """A dense grid of Gaussians on the plane z = 0.8 renders expected depth 0.8 wherever it is opaque."""
+    W, H, f, z = 64, 48, 60.0, 0.8
+    K = _camera(W, H, f)
+    step = z / f  # one Gaussian per pixel footprint
+    xs = np.arange(-40, 41) * step
+    ys = np.arange(-30, 31) * step
+    gx, gy = np.meshgrid(xs, ys)
+    n = gx.size
+    means = torch.tensor(np.stack([gx.ravel(), gy.ravel(), np.full(n, z)], 1))
+    log_scales = torch.full((n, 1), math.log(step))
+    quats = torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1).double()
+    logits = torch.zeros(n, dtype=torch.float64)
+    colors = torch.rand(n, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    out = rasterize(means, log_scales.double(), quats, logits, colors, torch.eye(4, dtype=torch.float64), K, W, H)
+    alpha = out.alpha.numpy()
+    assert alpha.min() > 0.99  # the plane covers every pixel
+    np.testing.assert_allclose(out.depth.numpy() / alpha, z, atol=1e-9)
+
+
+def test_projection_culls_behind_and_off_image():
+    K = _camera(32, 24, 30.0)
+    means = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [5.0, 0.0, 1.0], [0.0, 0.0, 0.005]])
+    n = len(means)
+    proj = project_gaussians(
+        means, torch.full((n, 1), math.log(0.01)), torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+        torch.zeros(n), torch.eye(4), K, 32, 24, near=0.01,
+    )
+    assert proj.index.tolist() == [0]
+
+
+def test_empty_view_renders_black():
+    K = _camera(16, 12, 10.0)
+    means = torch.tensor([[0.0, 0.0, -1.0]], requires_grad=True)
+    out = rasterize(
+        means, torch.zeros(1, 1), torch.tensor([[1.0, 0, 0, 0]]), torch.zeros(1), torch.ones(1, 3),
+        torch.eye(4), K, 16, 12,
+    )
+    assert out.rgb.shape == (12, 16, 3) and float(out.alpha.abs().max()) == 0.0
