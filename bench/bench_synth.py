@@ -61,7 +61,7 @@ def main() -> None:
             times: list[float] = []
             last = [time.perf_counter()]
 
-            def tick(msg: str) -> None:
+            def tick(msg: str, times: list[float] = times, last: list[float] = last) -> None:
                 now = time.perf_counter()
                 times.append(now - last[0])
                 last[0] = now

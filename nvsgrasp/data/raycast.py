@@ -21,9 +21,9 @@ Image model (DESIGN.md §3, specs.md §1.8):
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Callable, Sequence
 
 import numpy as np
 import open3d as o3d
@@ -32,17 +32,17 @@ import trimesh
 from nvsgrasp.data.shapes import table_albedo as _default_table_albedo
 
 __all__ = [
-    "RenderResult",
-    "DepthNoiseModel",
-    "LIGHT_DIR_TABLE",
     "AMBIENT",
+    "LIGHT_DIR_TABLE",
     "TABLE_HALF_EXTENT_M",
-    "pixel_rays_cam",
-    "render_scene_views",
+    "DepthNoiseModel",
     "PreparedScene",
-    "prepare_scene",
-    "render_views",
+    "RenderResult",
     "add_depth_noise",
+    "pixel_rays_cam",
+    "prepare_scene",
+    "render_scene_views",
+    "render_views",
 ]
 
 #: Direction towards the light in the table frame (unit): from above, a little to the side, so

@@ -14,27 +14,28 @@ a pattern when they have no colours, and quasi-static resting poses (:func:`stab
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
+from itertools import pairwise
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import trimesh
-from scipy.spatial import ConvexHull
+from scipy.spatial import ConvexHull, QhullError
 
 __all__ = [
+    "MIN_SUPPORT_MARGIN_M",
+    "TEXTURE_EDGE_M",
+    "USER_MESH_SUFFIXES",
     "LibraryObject",
     "StablePoses",
-    "TEXTURE_EDGE_M",
-    "MIN_SUPPORT_MARGIN_M",
-    "USER_MESH_SUFFIXES",
-    "procedural_library",
     "load_user_meshes",
-    "stable_poses",
+    "procedural_library",
     "revolve",
-    "value_noise",
+    "stable_poses",
     "table_albedo",
+    "value_noise",
 ]
 
 #: Longest edge of a textured mesh, metres: the vertex-colour patterns below have features of
@@ -290,7 +291,7 @@ def _mug(R: float = 0.041, H: float = 0.095, wall: float = 0.004, base: float = 
     end rings are exactly the boundary loops of the two holes, so the result is one closed surface.
     """
     dz = 0.0025
-    n_wall = int(round(H / dz))
+    n_wall = round(H / dz)
     sections = 96
     bottom = _resample(np.array([[0.0, 0.0], [R, 0.0]]), TEXTURE_EDGE_M)[:-1]
     outer = np.c_[np.full(n_wall + 1, R), np.arange(n_wall + 1) * dz]
@@ -306,8 +307,8 @@ def _mug(R: float = 0.041, H: float = 0.095, wall: float = 0.004, base: float = 
     keep = [i for i, c in enumerate(cells) if c not in hole]
     f = f[keep]
 
-    ring = lambda k: k * sections - (sections - 1) * min(k, 1)  # noqa: E731 (pole at k = 0 is one vertex)
-    vid = lambda k, j: ring(k) + (j % sections)  # noqa: E731
+    ring = lambda k: k * sections - (sections - 1) * min(k, 1)
+    vid = lambda k, j: ring(k) + (j % sections)
     jc = [sections - 2, sections - 1, 0, 1, 2]  # column vertex indices spanning the 4 hole columns
 
     def loop(k0: int, k1: int, flip: bool) -> list[int]:
@@ -340,7 +341,7 @@ def _mug(R: float = 0.041, H: float = 0.095, wall: float = 0.004, base: float = 
         nv += len(pts)
     rings.append(loop_b)
     tube = []
-    for a, b in zip(rings[:-1], rings[1:]):
+    for a, b in pairwise(rings):
         for i in range(len(a)):
             i1 = (i + 1) % len(a)
             tube += [(a[i], a[i1], b[i1]), (a[i], b[i1], b[i])]
@@ -391,7 +392,7 @@ def _support_margin(points2d: np.ndarray, q: np.ndarray) -> float:
     """Signed distance of ``q`` (2,) inside the convex hull of ``points2d`` (M, 2) (negative = outside)."""
     try:
         hull = ConvexHull(points2d)
-    except Exception:  # collinear support (a knife edge): no area, not a rest
+    except QhullError:  # collinear support (a knife edge): no area, not a rest
         return -np.inf
     eq = hull.equations  # rows (nx, ny, c): n·x + c <= 0 inside, |n| = 1
     return float(-np.max(eq[:, :2] @ q + eq[:, 2]))
@@ -541,7 +542,7 @@ def load_user_meshes(meshes_dir: str | Path) -> list[LibraryObject]:
     for i, f in enumerate(files):
         try:
             mesh = trimesh.load(f, force="mesh", process=True)
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 (trimesh's loaders raise many types; report any)
             raise ValueError(f"{f}: cannot read mesh ({exc})") from None
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
             raise ValueError(f"{f}: has no triangles")

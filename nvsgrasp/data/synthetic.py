@@ -28,10 +28,10 @@ import json
 import os
 import shutil
 import time
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 from xml.sax.saxutils import escape
 
 import fcl
@@ -51,19 +51,19 @@ from nvsgrasp.data.shapes import LibraryObject, load_user_meshes, procedural_lib
 from nvsgrasp.geometry import invert, look_at, matrix_to_quat_wxyz
 
 __all__ = [
-    "REALSENSE_K_1280x720",
-    "SWEEP_RADIUS_M",
-    "SWEEP_ELEVATION_DEG",
-    "SWEEP_AZIMUTH_DEG",
+    "CLEARANCE_M",
     "OBJECTS_PER_SCENE",
     "PLACEMENT_RADIUS_M",
-    "CLEARANCE_M",
+    "SWEEP_AZIMUTH_DEG",
+    "SWEEP_ELEVATION_DEG",
+    "SWEEP_RADIUS_M",
+    "SYNTHETIC_JSON",
     "Placement",
+    "REALSENSE_K_1280x720",
+    "generate_dataset",
+    "place_objects",
     "scaled_realsense_K",
     "sweep_camera_poses",
-    "place_objects",
-    "generate_dataset",
-    "SYNTHETIC_JSON",
 ]
 
 #: GraspNet-1Billion's RealSense D435 intrinsics at 1280×720 (specs.md §1.7).
@@ -136,7 +136,7 @@ def sweep_camera_poses(
     V = int(num_views)
     if V < 1:
         raise ValueError(f"num_views: must be >= 1, got {num_views}")
-    rows = max(1, int(round(np.sqrt(V / 4.0))))
+    rows = max(1, round(np.sqrt(V / 4.0)))
     counts = [V // rows + (1 if r < V % rows else 0) for r in range(rows)]
     elev = np.radians(np.linspace(*elevation_deg, rows) if rows > 1 else [np.mean(elevation_deg)])
     poses = []
@@ -419,7 +419,7 @@ def _hash_meshes(meshes_dir: Path) -> str:
 
 def _check_int(name: str, value: object, lo: int, hi: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name}: expected an integer, got {value!r}")
+        raise ValueError(f"{name}: expected an integer, got {value!r}")  # noqa: TRY004 (one error type for bad parameters)
     if not lo <= int(value) <= hi:
         raise ValueError(f"{name}: must be in [{lo}, {hi}], got {value}")
     return int(value)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import inspect
 import json
-import os
 import shutil
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -255,7 +254,7 @@ def _tree(root: Path) -> dict[str, bytes]:
 
 
 def test_same_seed_same_bytes_other_seed_other_scene(tmp_path):
-    kw = dict(num_scenes=1, width=32, height=18, num_views=3)
+    kw = {"num_scenes": 1, "width": 32, "height": 18, "num_views": 3}
     generate_dataset(tmp_path / "a", seed=5, **kw)
     generate_dataset(tmp_path / "b", seed=5, **kw)
     generate_dataset(tmp_path / "c", seed=6, **kw)
@@ -267,7 +266,7 @@ def test_same_seed_same_bytes_other_seed_other_scene(tmp_path):
 
 def test_idempotent_resumable_and_parameter_mismatch(tmp_path):
     root = tmp_path / "ds"
-    kw = dict(seed=1, width=32, height=18, num_views=3)
+    kw = {"seed": 1, "width": 32, "height": 18, "num_views": 3}
     generate_dataset(root, num_scenes=2, **kw)
     before = _tree(root)
     stamps = {p: p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file()}

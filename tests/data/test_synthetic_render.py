@@ -9,8 +9,8 @@ import trimesh
 from nvsgrasp.data import raycast
 from nvsgrasp.data.raycast import DepthNoiseModel, add_depth_noise, render_scene_views
 from nvsgrasp.data.synthetic import (
-    REALSENSE_K_1280x720,
     SWEEP_RADIUS_M,
+    REALSENSE_K_1280x720,
     scaled_realsense_K,
     sweep_camera_poses,
 )
@@ -127,7 +127,7 @@ def test_depth_noise_model():
     m = DepthNoiseModel(speckle_prob=0.0, edge_drop_prob=0.0)
     noisy = add_depth_noise(z, inc, rng, m)
     s05, s10 = (noisy[0] - z[0]).std(), (noisy[1] - z[1]).std()
-    sigma = lambda d: d * d * m.subpixel_rms_px / (m.focal_px * m.baseline_m)  # noqa: E731
+    sigma = lambda d: d * d * m.subpixel_rms_px / (m.focal_px * m.baseline_m)
     assert s05 == pytest.approx(sigma(0.5), rel=0.05) and s10 == pytest.approx(sigma(1.0), rel=0.05)
     # Grazing surfaces and the band left of a near edge lose depth; out of range reads 0.
     inc2 = np.ones((1, 20, 20), np.float32)
