@@ -4,7 +4,9 @@ Algorithm (deterministic for a given seed):
 
 1. Voxel-downsample the cloud (``cfg.antipodal_voxel_m``) and estimate normals with open3d
    (hybrid radius / 30-neighbour search). Normals are treated as unoriented lines: a single
-   view does not tell inside from outside reliably.
+   view does not tell inside from outside reliably. Points whose normal disagrees with its 10
+   nearest neighbours' (mean |n·n_j| < ``cfg.antipodal_min_normal_consistency``: edges,
+   corners, noise) are not used as contacts.
 2. Pick ``cfg.antipodal_num_seeds`` surface points at random (seeded) as first contacts p.
 3. For each p, candidate second contacts q within ``cfg.max_width_m − 2·width_margin_m``: the
    contact line d = (q − p)/|q − p| must lie inside the friction cone of both normals,
@@ -69,8 +71,17 @@ class AntipodalDetector:
         P, Nrm = estimate_normals(pts, cfg.antipodal_voxel_m, cfg.antipodal_normal_radius_m)
         ok_n = np.linalg.norm(Nrm, axis=1) > 0.5
         P, Nrm = P[ok_n], Nrm[ok_n]
-        if len(P) < 2:
+        if len(P) < 11:
             return GraspSet.empty()
+        tree = cKDTree(P)
+        # Normals are blurred across edges and corners: keep only points whose normal agrees with
+        # its neighbours' (mean |n·n_j| over the 10 nearest).
+        _, knn = tree.query(P, k=11)
+        consistency = np.abs(np.einsum("nkj,nj->nk", Nrm[knn[:, 1:]], Nrm)).mean(1)
+        flat = consistency >= cfg.antipodal_min_normal_consistency
+        if flat.sum() < 2:
+            return GraspSet.empty()
+        P, Nrm = P[flat], Nrm[flat]
         rng = np.random.default_rng(cfg.seed)
         seeds = rng.choice(len(P), size=min(cfg.antipodal_num_seeds, len(P)), replace=False)
         seeds.sort()  # deterministic processing order

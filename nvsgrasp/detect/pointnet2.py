@@ -81,7 +81,8 @@ class BallQuery:
             in-ball count are padded with the centre's self-loop point (``i``) if ``self_loop``
             is set, else with the first neighbour; duplicates do not change a max-pool.
         valid: list, per radius, of (M, k + self_loop) bool; False marks padded slots.
-        count: list, per radius, of (M,) int64 in-ball counts before the cap at ``k``.
+        count: list, per radius, of (M,) int64 in-ball counts; with ``order="index"`` the search
+            stops early, so a count >= ``k`` only means "at least k".
     """
 
     def __init__(self, index: list[torch.Tensor], valid: list[torch.Tensor], count: list[torch.Tensor]):
@@ -96,6 +97,7 @@ def ball_query(
     self_loop: bool = True,
     order: str = "index",
     chunk: int = 256,
+    block: int = 4096,
 ) -> BallQuery:
     """Radius neighbourhoods of ``centres`` (M, 3) among ``src`` (N, 3), for every radius at once.
 
@@ -108,7 +110,8 @@ def ball_query(
         order: ``index`` keeps the first ``k`` in-ball points in source-index order (what the
             weights were trained with); ``nearest`` keeps the ``k`` nearest (only for tests that
             show the difference matters).
-        chunk: centres per distance block (bounds memory at chunk × N floats).
+        chunk: centres per distance block of the ``nearest`` variant (memory: chunk × N floats).
+        block: sources per distance block of the ``index`` rule (memory: M × block floats).
 
     Returns:
         :class:`BallQuery` with one entry per radius, in the order given.
@@ -118,56 +121,87 @@ def ball_query(
     m, n = centres.shape[0], src.shape[0]
     if self_loop and m > n:
         raise ValueError(f"self_loop needs at most as many centres as sources, got {m} > {n}")
+    if order == "nearest":
+        return _ball_query_nearest(src, centres, radii, k, self_loop, chunk)
     dev = src.device
-    r_max = float(max(radii))
-    # Candidates by the fast matmul distance with a small margin; membership is then decided on
-    # the exact float32 squared difference, like torch_cluster's kernel computes it.
-    r_cand = (r_max + 1e-4) ** 2
+    R = len(radii)
+    width = k + (1 if self_loop else 0)
+    idx = torch.full((R, m, width), -1, dtype=torch.long, device=dev)
+    count = torch.zeros((R, m), dtype=torch.long, device=dev)
+    for j, r in enumerate(radii):
+        # Candidates by the fast matmul distance with a small margin; membership is then decided
+        # on the exact float32 squared difference, like torch_cluster's kernel computes it.
+        r2, r_cand = float(r) ** 2, (float(r) + 1e-4) ** 2
+        active = torch.arange(m, device=dev)
+        # Walk the sources in index order, block by block; a centre leaves once it has its first
+        # k points (dense balls finish after a block or two, sparse ones have short lists).
+        for start in range(0, n, block):
+            if len(active) == 0:
+                break
+            blk = src[start : start + block]
+            c = centres[active]
+            rr, cc = torch.nonzero(squared_distances(c, blk) < r_cand, as_tuple=True)  # row-major
+            diff = blk[cc] - c[rr]
+            sel = (diff * diff).sum(1) < r2
+            rr, cc = rr[sel], cc[sel]
+            g = active[rr]
+            rank = torch.arange(len(rr), device=dev) - torch.searchsorted(rr, rr) + count[j, g]
+            keep = rank < k
+            idx[j, g[keep], rank[keep]] = cc[keep] + start
+            count[j] += torch.bincount(g, minlength=m)
+            active = active[count[j, active] < k]
+    ar = torch.arange(m, device=dev)
+    index, valid, counts = [], [], []
+    for j in range(R):
+        val = idx[j] >= 0
+        pad = ar if self_loop else torch.where(val[:, 0], idx[j, :, 0], torch.zeros_like(ar))
+        out = torch.where(val, idx[j], pad[:, None])
+        if self_loop:
+            out[:, k] = ar
+            val[:, k] = True
+        index.append(out)
+        valid.append(val)
+        counts.append(count[j])
+    return BallQuery(index, valid, counts)
+
+
+def _ball_query_nearest(src, centres, radii, k, self_loop, chunk) -> BallQuery:
+    """The k *nearest* in-ball points (not what the weights expect; for tests of that)."""
+    m = centres.shape[0]
+    dev = src.device
     rows_l, cols_l, d2_l = [], [], []
+    r_cand = (float(max(radii)) + 1e-4) ** 2
     for s in range(0, m, chunk):
         c = centres[s : s + chunk]
-        approx = squared_distances(c, src)
-        rr, cc = torch.nonzero(approx < r_cand, as_tuple=True)  # row-major: source-index order per row
+        rr, cc = torch.nonzero(squared_distances(c, src) < r_cand, as_tuple=True)
         diff = src[cc] - c[rr]
         rows_l.append(rr + s)
         cols_l.append(cc)
         d2_l.append((diff * diff).sum(1))
-    rows = torch.cat(rows_l)
-    cols = torch.cat(cols_l)
-    d2 = torch.cat(d2_l)
-    index, valid, count = [], [], []
+    rows, cols, d2 = torch.cat(rows_l), torch.cat(cols_l), torch.cat(d2_l)
     ar = torch.arange(m, device=dev)
+    width = k + (1 if self_loop else 0)
+    index, valid, count = [], [], []
     for r in radii:
         sel = d2 < r * r
         rr, cc, dd = rows[sel], cols[sel], d2[sel]
-        if order == "nearest":
-            # Sort by (row, distance): stable sort on distance, then on row.
-            o = torch.argsort(dd, stable=True)
-            rr, cc, dd = rr[o], cc[o], dd[o]
-            o = torch.argsort(rr, stable=True)
-            rr, cc = rr[o], cc[o]
-        first = torch.searchsorted(rr, rr)  # start of each row's run (rr is sorted)
-        rank = torch.arange(len(rr), device=dev) - first
+        o = torch.argsort(dd, stable=True)
+        rr, cc = rr[o], cc[o]
+        o = torch.argsort(rr, stable=True)
+        rr, cc = rr[o], cc[o]
+        rank = torch.arange(len(rr), device=dev) - torch.searchsorted(rr, rr)
         keep = rank < k
-        cnt = torch.bincount(rr, minlength=m)
-        width = k + (1 if self_loop else 0)
-        idx = torch.empty((m, width), dtype=torch.long, device=dev)
-        if self_loop:
-            idx[:] = ar[:, None]
-        else:
-            # Pad with the first neighbour (or 0 for an empty ball: then the whole row is invalid).
-            first_nb = torch.zeros(m, dtype=torch.long, device=dev)
-            has = cnt > 0
-            starts = torch.cumsum(cnt, 0) - cnt
-            first_nb[has] = cc[starts[has]]
-            idx[:] = first_nb[:, None]
+        idx = torch.full((m, width), -1, dtype=torch.long, device=dev)
         idx[rr[keep], rank[keep]] = cc[keep]
-        val = torch.arange(width, device=dev)[None, :] < cnt.clamp(max=k)[:, None]
+        val = idx >= 0
+        pad = ar if self_loop else torch.where(val[:, 0], idx[:, 0], torch.zeros_like(ar))
+        idx = torch.where(val, idx, pad[:, None])
         if self_loop:
+            idx[:, k] = ar
             val[:, k] = True
         index.append(idx)
         valid.append(val)
-        count.append(cnt)
+        count.append(torch.bincount(rr, minlength=m))
     return BallQuery(index, valid, count)
 
 

@@ -1,0 +1,113 @@
+"""Input preparation, multi-view detection and the CLI entry point on a ray-cast synthetic scene."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nvsgrasp.config import DetectConfig
+from nvsgrasp.detect import DETECTORS, detect_cloud, detect_views, get_detector, prepare_view_cloud
+from nvsgrasp.geometry import backproject, is_rotation, transform_points
+
+from conftest import object_signed_distance
+
+VIEWS = [0, 8]
+
+
+def test_registry_and_unknown_name():
+    assert set(DETECTORS) == {"contact_graspnet", "antipodal", "graspnet_baseline"}
+    with pytest.raises(ValueError, match="unknown detector 'nope'; choose one of"):
+        get_detector("nope")
+
+
+def test_prepare_view_cloud_crops_and_samples(synthetic_scene):
+    sc = synthetic_scene
+    v = VIEWS[0]
+    rgb, depth = sc.rgb(v), sc.depth(v)
+    cfg = DetectConfig(detector="antipodal", num_points=5000, seed=1)
+    pts, cols = prepare_view_cloud(rgb, depth, sc.K, sc.poses[v], cfg)
+    assert pts.shape == (5000, 3) and pts.dtype == np.float32 and cols.shape == (5000, 3)
+    assert np.all(pts[:, 2] > cfg.workspace_min_height_m)  # the table top is cut away
+    assert np.all(np.abs(pts[:, :2]) <= cfg.workspace_half_extent_m)
+    assert 0.0 <= cols.min() and cols.max() <= 1.0
+    # Seeded: the same seed gives the same sample; points are real back-projected pixels.
+    again, _ = prepare_view_cloud(rgb, depth, sc.K, sc.poses[v], cfg)
+    np.testing.assert_array_equal(pts, again)
+    full = transform_points(sc.poses[v], backproject(depth, sc.K)[0])
+    assert np.isin(pts.view([("", pts.dtype)] * 3), full.astype(np.float32).view([("", np.float32)] * 3)).all()
+    # Contact-GraspNet keeps the table top (it was trained with it in view).
+    cg, _ = prepare_view_cloud(rgb, depth, sc.K, sc.poses[v], cfg.model_copy(update={"detector": "contact_graspnet"}))
+    assert np.mean(np.abs(cg[:, 2]) < 0.003) > 0.3
+    with pytest.raises(ValueError, match="rgb: expected shape"):
+        prepare_view_cloud(rgb[:-1], depth, sc.K, sc.poses[v], cfg)
+    with pytest.raises(ValueError, match="T_scene_cam: last row"):
+        prepare_view_cloud(rgb, depth, sc.K, np.zeros((4, 4)), cfg)
+
+
+@pytest.fixture(scope="module", params=["antipodal", "contact_graspnet"])
+def detected(request, synthetic_scene):
+    if request.param == "contact_graspnet":
+        request.getfixturevalue("cgn")  # skips without the weights
+    sc = synthetic_scene
+    rgbs = np.stack([sc.rgb(v) for v in VIEWS])
+    depths = np.stack([sc.depth(v) for v in VIEWS])
+    cfg = DetectConfig(detector=request.param, device="cpu")
+    gs = detect_views(rgbs, depths, sc.K, sc.poses[VIEWS], np.array(VIEWS), ["real", "novel"], cfg)
+    return request.param, cfg, gs
+
+
+def test_detect_views_provenance_and_validity(detected):
+    name, cfg, gs = detected
+    assert len(gs) > 20
+    gs.validate(max_width_m=0.1)
+    assert np.all(is_rotation(gs.rotation))
+    assert set(gs.view_id.tolist()) == set(VIEWS)
+    assert dict(zip(gs.view_id.tolist(), gs.view_kind.tolist())) == {VIEWS[0]: "real", VIEWS[1]: "novel"}
+    assert set(gs.detector.tolist()) == {name}
+    assert all(np.sum(gs.view_id == v) <= cfg.max_grasps_per_view for v in VIEWS)
+    frame = gs.to_frame()
+    assert list(frame.columns[:17])[0] == "score" and {"view_id", "view_kind", "detector"} <= set(frame.columns)
+
+
+def test_grasp_centres_lie_on_the_objects(detected, synthetic_scene):
+    # The closing-line centre (translation + depth·approach) must be inside an object or within
+    # 1 cm of its surface, for most grasps: against the true meshes, not the observed cloud.
+    name, _, gs = detected
+    sd = object_signed_distance(synthetic_scene, gs.tip_centers)
+    frac = float(np.mean(sd < 0.01))
+    print(f"{name}: {len(gs)} grasps, {frac:.2f} centred on an object")
+    assert frac >= 0.8
+
+
+def test_detect_cloud_in_camera_frame_matches_scene_frame(synthetic_scene):
+    sc = synthetic_scene
+    v = VIEWS[1]
+    pts_cam, _ = backproject(sc.depth(v), sc.K)
+    pts_scene = transform_points(sc.poses[v], pts_cam)
+    keep = pts_scene[:, 2] > 0.005
+    cfg = DetectConfig(detector="antipodal", seed=4)
+    a = detect_cloud(pts_cam[keep], cfg, T_scene_cam=sc.poses[v])
+    b = detect_cloud(pts_scene[keep].astype(np.float32), cfg)
+    assert len(a) > 0 and np.all(a.view_id == -1) and np.all(a.detector == "antipodal")
+    np.testing.assert_allclose(a.translation, b.translation, atol=1e-4)
+    with pytest.raises(ValueError, match=r"points: expected an \(N, 3\) array"):
+        detect_cloud(np.zeros((10, 2)), cfg)
+    with pytest.raises(ValueError, match="non-finite"):
+        detect_cloud(np.full((10, 3), np.nan), cfg)
+
+
+def test_contact_graspnet_is_translation_equivariant(cgn, synthetic_scene):
+    # The network sees the mean-centred cloud, so moving the input moves the grasps with it.
+    sc = synthetic_scene
+    cfg = DetectConfig(device="cpu")
+    pts, cols = prepare_view_cloud(sc.rgb(VIEWS[0]), sc.depth(VIEWS[0]), sc.K, sc.poses[VIEWS[0]], cfg)
+    det = get_detector("contact_graspnet")
+    a = det.detect(pts, cols, cfg)
+    shift = np.array([0.25, -0.125, 0.0], np.float32)  # exact in float32, keeps the table at z = 0
+    b = det.detect(pts + shift, cols, cfg)
+    assert len(a) > 0 and abs(len(a) - len(b)) <= 0.1 * len(a)
+    # Float rounding of the shifted input can flip a few near-tie FPS choices, so compare as sets.
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(a.translation).query(b.translation - shift)
+    assert np.mean(d < 2e-3) >= 0.9
