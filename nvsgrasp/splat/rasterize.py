@@ -211,7 +211,19 @@ def _plan_tiles(mean2d: torch.Tensor, radius: torch.Tensor, width: int, height: 
     start = torch.cumsum(cnt, 0) - cnt
     local = torch.arange(total) - torch.repeat_interleave(start, cnt)
     nxg = nx[gid]
-    tid = (ty0[gid] + local // nxg) * tiles_x + tx0[gid] + local % nxg
+    txi = tx0[gid] + local % nxg
+    tyi = ty0[gid] + local // nxg
+    # Drop tiles of the support box that the support circle misses: the α ≥ 1/255 region lies within
+    # radius r of the centre, so a tile whose pixel-centre rectangle is farther than r is empty.
+    mg, rg = m[gid], r[gid]
+    ddx = torch.clamp(torch.maximum(txi * tile - mg[:, 0], mg[:, 0] - (txi * tile + tile - 1)), min=0)
+    ddy = torch.clamp(torch.maximum(tyi * tile - mg[:, 1], mg[:, 1] - (tyi * tile + tile - 1)), min=0)
+    hit = torch.nonzero(ddx * ddx + ddy * ddy <= rg * rg).squeeze(1)
+    gid = gid[hit]
+    tid = tyi[hit] * tiles_x + txi[hit]
+    total = int(gid.numel())
+    if total == 0:
+        return _Plan(tile, tiles_x, tiles_y, [], 0, 0)
     # Gaussians are already front to back, so a stable sort by tile keeps depth order inside each tile.
     tid, perm = torch.sort(tid, stable=True)
     gid = gid[perm]
@@ -348,8 +360,7 @@ class _Composite(torch.autograd.Function):
             s.mul_(w)
             suffix = torch.cumsum(s, dim=2)
             torch.sub(suffix[:, :, -1:], suffix, out=suffix)  # Σ_{j>k} s_j
-            suffix.mul_(q)
-            s.sub_(suffix)  # dL/dlog α
+            s.addcmul_(q, suffix, value=-1.0)  # dL/dlog α = s − q·suffix
             del suffix
             # The 0.99 clamp is not differentiated (Inria convention); only opacities ≥ 0.99 can reach it.
             if float(tab[..., 5].max()) >= log_omax:
