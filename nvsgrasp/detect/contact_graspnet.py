@@ -290,6 +290,8 @@ class FastContactGraspNet:
         if message_order not in ("features_first", "xyz_first") or block_order not in ("relu_bn", "bn_relu"):
             raise ValueError(f"unknown message_order {message_order!r} or block_order {block_order!r}")
         self.device = torch.device(device)
+        #: messages per MLP chunk on the CPU (about 4 MB per 64-channel activation); one chunk on CUDA.
+        self.chunk_rows = 16384 if self.device.type == "cpu" else 1 << 30
         self.sa: list[dict] = []
         with torch.no_grad():
             for level, modules in enumerate(model.set_abstract_msg):
@@ -357,14 +359,22 @@ class FastContactGraspNet:
         for s, (width, rest) in enumerate(zip(e["splits"], e["rest"])):
             idx = bq.index[s]
             m, kk = idx.shape
-            h = a_src[:, o0 : o0 + width].index_select(0, idx.reshape(-1)).view(m, kk, width)
-            h = h.sub_(a_ctr[:, None, o0 : o0 + width]).relu_().view(m * kk, width)
+            a_s = a_src[:, o0 : o0 + width].contiguous()
+            a_c = a_ctr[:, o0 : o0 + width]
             o0 += width
             layers = rest["layers"]
-            for W, b in layers[:-1]:
-                h = torch.addmm(b, h, W).relu_()
-            W, b = layers[-1]
-            z = torch.addmm(b, h, W).view(m, kk, -1).amax(1)
+            z = torch.empty((m, layers[-1][0].shape[1]), device=self.device)
+            # Centres in chunks of ~CHUNK_ROWS messages: the elementwise passes then stay in cache
+            # (memory traffic, not arithmetic, dominates these small-K matmuls on a CPU).
+            step = max(1, self.chunk_rows // kk)
+            for c0 in range(0, m, step):
+                c1 = min(m, c0 + step)
+                h = a_s.index_select(0, idx[c0:c1].reshape(-1)).view(c1 - c0, kk, width)
+                h = h.sub_(a_c[c0:c1, None, :]).relu_().view(-1, width)
+                for W, b in layers[:-1]:
+                    h = torch.addmm(b, h, W).relu_()
+                W, b = layers[-1]
+                torch.amax(torch.addmm(b, h, W).view(c1 - c0, kk, -1), 1, out=z[c0:c1])
             # Undo the sign flip, then relu and the last BN.
             outs.append(torch.relu(z * rest["sign"]) * rest["s"] + rest["t"])
         tm["mlps"] = tm.get("mlps", 0.0) + time.perf_counter() - t1

@@ -97,7 +97,7 @@ def ball_query(
     self_loop: bool = True,
     order: str = "index",
     chunk: int = 256,
-    block: int = 4096,
+    block: int = 2048,
 ) -> BallQuery:
     """Radius neighbourhoods of ``centres`` (M, 3) among ``src`` (N, 3), for every radius at once.
 
@@ -128,28 +128,38 @@ def ball_query(
     width = k + (1 if self_loop else 0)
     idx = torch.full((R, m, width), -1, dtype=torch.long, device=dev)
     count = torch.zeros((R, m), dtype=torch.long, device=dev)
-    for j, r in enumerate(radii):
+    r2 = [float(r) ** 2 for r in radii]
+    r_t = torch.tensor([float(r) for r in radii], device=dev)
+    full = torch.zeros((R, m), dtype=torch.bool, device=dev)
+    # Walk the sources in index order, block by block; a centre leaves a radius once it has that
+    # radius' first k points, and leaves the walk when all its radii are full (dense balls finish
+    # after a block or two; the candidate radius shrinks as the large balls fill up).
+    for start in range(0, n, block):
+        todo = ~full
+        live = todo.any(0)
+        if not bool(live.any()):
+            break
+        active = torch.nonzero(live, as_tuple=True)[0]
+        blk = src[start : start + block]
+        c = centres[active]
         # Candidates by the fast matmul distance with a small margin; membership is then decided
         # on the exact float32 squared difference, like torch_cluster's kernel computes it.
-        r2, r_cand = float(r) ** 2, (float(r) + 1e-4) ** 2
-        active = torch.arange(m, device=dev)
-        # Walk the sources in index order, block by block; a centre leaves once it has its first
-        # k points (dense balls finish after a block or two, sparse ones have short lists).
-        for start in range(0, n, block):
-            if len(active) == 0:
-                break
-            blk = src[start : start + block]
-            c = centres[active]
-            rr, cc = torch.nonzero(squared_distances(c, blk) < r_cand, as_tuple=True)  # row-major
-            diff = blk[cc] - c[rr]
-            sel = (diff * diff).sum(1) < r2
-            rr, cc = rr[sel], cc[sel]
-            g = active[rr]
-            rank = torch.arange(len(rr), device=dev) - torch.searchsorted(rr, rr) + count[j, g]
+        # Per centre, the largest radius that still needs points; |c - p|² < r² is tested as
+        # |p|² - 2 c·p < r² - |c|² (one matmul with the |p|² row as its bias, no clamp).
+        r_open = (todo[:, active].float() * (r_t[:, None] + 1e-4)).amax(0) ** 2
+        lhs = torch.addmm((blk * blk).sum(1)[None, :], c, blk.T, alpha=-2.0)
+        rr, cc = torch.nonzero(lhs < (r_open - (c * c).sum(1))[:, None], as_tuple=True)  # row-major
+        diff = blk[cc] - c[rr]
+        d2 = (diff * diff).sum(1)
+        for j in range(R):
+            g_all = active[rr]
+            sel = (d2 < r2[j]) & todo[j, g_all]
+            rj, cj, g = rr[sel], cc[sel], g_all[sel]
+            rank = torch.arange(len(rj), device=dev) - torch.searchsorted(rj, rj) + count[j, g]
             keep = rank < k
-            idx[j, g[keep], rank[keep]] = cc[keep] + start
+            idx[j, g[keep], rank[keep]] = cj[keep] + start
             count[j] += torch.bincount(g, minlength=m)
-            active = active[count[j, active] < k]
+        full = count >= k
     ar = torch.arange(m, device=dev)
     index, valid, counts = [], [], []
     for j in range(R):

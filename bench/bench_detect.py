@@ -1,0 +1,98 @@
+"""Detection speed: contact_graspnet per 20 k-point view (with a phase breakdown) and antipodal.
+
+Run: ``.venv/bin/python -m bench.bench_detect [--repeats N] [--threads T]``. Prints figures and the
+machine line (with its load average: on a shared box, medians under load are far above the best).
+Targets (issue 4): contact_graspnet <= 0.8 s per view on 2 threads; antipodal <= 0.2 s per view.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bench._machine import describe
+
+
+def _synthetic_view_cloud(detector: str, num_points: int):
+    from nvsgrasp.config import DetectConfig
+    from nvsgrasp.data.graspnet import load_scene
+    from nvsgrasp.data.synthetic import generate_dataset
+    from nvsgrasp.detect import prepare_view_cloud
+
+    root = Path(tempfile.mkdtemp(prefix="bench-detect-"))
+    generate_dataset(root, num_scenes=1, seed=0, width=640, height=360, num_views=16)
+    sc = load_scene(root, 0)
+    cfg = DetectConfig(detector=detector, num_points=num_points, device="cpu")
+    return prepare_view_cloud(sc.rgb(0), sc.depth(0), sc.K, sc.poses[0], cfg), cfg
+
+
+def bench_contact_graspnet(repeats: int) -> None:
+    from nvsgrasp.detect import get_detector
+    from nvsgrasp.detect.contact_graspnet import load_model
+    from nvsgrasp.detect.weights import load_sample, sample_paths
+
+    t0 = time.perf_counter()
+    _, fast = load_model("cpu")
+    print(f"contact_graspnet: weight load + fold {time.perf_counter() - t0:.2f} s")
+    clouds = {"bundled sample 002330": load_sample(sample_paths()[0])["points"][0]}
+    (pts, cols), cfg = _synthetic_view_cloud("contact_graspnet", 20000)
+    clouds["synthetic view 0 (640x360)"] = pts - pts.mean(0)
+    for name, cloud in clouds.items():
+        x = torch.from_numpy(np.ascontiguousarray(cloud, np.float32))
+        fast(x, rng=np.random.default_rng(0))  # warm-up
+        walls, phases = [], []
+        for r in range(repeats):
+            t = time.perf_counter()
+            raw = fast(x, rng=np.random.default_rng(r))
+            walls.append(time.perf_counter() - t)
+            phases.append(raw.timings)
+        best = int(np.argmin(walls))
+        brk = ", ".join(f"{k} {v:.3f}" for k, v in phases[best].items())
+        print(f"contact_graspnet network, {name}, {len(cloud)} points: best {min(walls):.3f} s, "
+              f"median {statistics.median(walls):.3f} s over {repeats}; best run: {brk} s")
+    det = get_detector("contact_graspnet")
+    det.detect(pts, cols, cfg)
+    walls = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        gs = det.detect(pts, cols, cfg)
+        walls.append(time.perf_counter() - t)
+    print(f"contact_graspnet detect() incl. conversion + width re-estimation, synthetic view: best "
+          f"{min(walls):.3f} s, median {statistics.median(walls):.3f} s, {len(gs)} grasps")
+
+
+def bench_antipodal(repeats: int) -> None:
+    from nvsgrasp.detect import get_detector
+
+    (pts, cols), cfg = _synthetic_view_cloud("antipodal", 20000)
+    det = get_detector("antipodal")
+    det.detect(pts, cols, cfg)
+    walls = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        gs = det.detect(pts, cols, cfg)
+        walls.append(time.perf_counter() - t)
+    print(f"antipodal detect(), synthetic view 0, {len(pts)} points: best {min(walls):.3f} s, "
+          f"median {statistics.median(walls):.3f} s over {repeats}, {len(gs)} grasps")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    print(describe())
+    bench_contact_graspnet(args.repeats)
+    bench_antipodal(args.repeats)
+    print(describe())
+
+
+if __name__ == "__main__":
+    main()
