@@ -19,10 +19,10 @@ import numpy as np
 from bench._machine import describe
 
 
-def _render_only(width: int, height: int, views: int) -> float:
-    """Seconds to ray-cast one scene's views (no files), scene 0 of seed 0."""
+def _render_only(width: int, height: int, views: int) -> tuple[float, float]:
+    """Seconds to (build the ray-casting scene, ray-cast and shade all views) of scene 0, seed 0, no files."""
     from nvsgrasp.data import synthetic as S
-    from nvsgrasp.data.raycast import render_scene_views
+    from nvsgrasp.data.raycast import prepare_scene, render_views
     from nvsgrasp.data.shapes import procedural_library
 
     lib = procedural_library()
@@ -33,10 +33,12 @@ def _render_only(width: int, height: int, views: int) -> float:
     T = S.sweep_camera_poses(views)
     batch = max(1, S.PIXELS_PER_BATCH // (width * height))
     t0 = time.perf_counter()
+    prep = prepare_scene([lib[p.object_id].mesh for p in pl], np.stack([p.pose for p in pl]),
+                         labels=[p.object_id + 1 for p in pl])
+    t1 = time.perf_counter()
     for v0 in range(0, views, batch):
-        render_scene_views([lib[p.object_id].mesh for p in pl], np.stack([p.pose for p in pl]), K, width, height,
-                           T[v0 : v0 + batch], labels=[p.object_id + 1 for p in pl])
-    return time.perf_counter() - t0
+        render_views(prep, K, width, height, T[v0 : v0 + batch])
+    return t1 - t0, time.perf_counter() - t1
 
 
 def main() -> None:
@@ -71,11 +73,11 @@ def main() -> None:
             generate_dataset(root, num_scenes=args.scenes, width=w, height=h, num_views=args.views, progress=tick)
             total = time.perf_counter() - t_all
             size_mb = sum(p.stat().st_size for p in (root / "scenes").rglob("*") if p.is_file()) / 2**20 / args.scenes
-        render = _render_only(w, h, args.views)
+        prep_s, render = _render_only(w, h, args.views)
         print(f"{w}x{h}, {args.views} views: per scene " + ", ".join(f"{t:.1f} s" for t in times)
               + f" (mean {np.mean(times):.1f} s; first includes writing the models); total {total:.1f} s; "
-              f"{size_mb:.0f} MiB per scene on disk; ray casting + shading alone {render:.1f} s per scene, "
-              f"{args.views * w * h / render / 1e6:.1f} M rays/s")
+              f"{size_mb:.0f} MiB per scene on disk; of one scene: BVH {prep_s:.2f} s, ray casting + shading "
+              f"{render:.1f} s ({args.views * w * h / render / 1e6:.1f} M rays/s)")
     print(describe())
 
 
