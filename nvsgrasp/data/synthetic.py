@@ -47,7 +47,7 @@ from nvsgrasp.data.raycast import (
     prepare_scene,
     render_views,
 )
-from nvsgrasp.data.shapes import LibraryObject, load_user_meshes, procedural_library
+from nvsgrasp.data.shapes import USER_MESH_SUFFIXES, LibraryObject, load_user_meshes, procedural_library
 from nvsgrasp.geometry import invert, look_at, matrix_to_quat_wxyz
 
 __all__ = [
@@ -364,13 +364,36 @@ def _render_and_write_scene(
     tmp = scenes / f".tmp-scene_{scene_id:04d}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     cam_dir = tmp / CAMERA
-    for sub in ("rgb", "depth", "label", "meta", "annotations"):
-        (cam_dir / sub).mkdir(parents=True)
-    np.save(cam_dir / "camK.npy", K)
-    np.save(cam_dir / "camera_poses.npy", camera_poses)
-    np.save(cam_dir / "cam0_wrt_table.npy", cam0)
-    (tmp / "object_id_list.txt").write_text("".join(f"{i}\n" for i in ids))
+    try:
+        for sub in ("rgb", "depth", "label", "meta", "annotations"):
+            (cam_dir / sub).mkdir(parents=True)
+        np.save(cam_dir / "camK.npy", K)
+        np.save(cam_dir / "camera_poses.npy", camera_poses)
+        np.save(cam_dir / "cam0_wrt_table.npy", cam0)
+        (tmp / "object_id_list.txt").write_text("".join(f"{i}\n" for i in ids))
+        _render_views_to(cam_dir, meshes, T_objs, ids, names, K, width, height, T_table_cam,
+                         noise_rng if depth_noise else None)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # a failed scene leaves nothing behind
+        raise
+    _rename_into_place(tmp, final)
+    return len(ids)
 
+
+def _render_views_to(
+    cam_dir: Path,
+    meshes: Sequence,
+    T_objs: np.ndarray,
+    ids: Sequence[int],
+    names: Sequence[str],
+    K: np.ndarray,
+    width: int,
+    height: int,
+    T_table_cam: np.ndarray,
+    noise_rng: np.random.Generator | None,
+) -> None:
+    """Render every view in batches and write its rgb/depth/label PNGs, meta .mat and annotation XML."""
+    num_views = len(T_table_cam)
     batch = max(1, PIXELS_PER_BATCH // (width * height))
     cls = np.array(ids, dtype=np.int64) + 1
     prep = prepare_scene(meshes, T_objs, labels=cls)
@@ -380,7 +403,7 @@ def _render_and_write_scene(
             Tc = T_table_cam[v0 : v0 + batch]
             res = render_views(prep, K, width, height, Tc)
             depth = res.depth
-            if depth_noise:
+            if noise_rng is not None:
                 depth = add_depth_noise(depth, res.incidence_cos, noise_rng, DepthNoiseModel())
             mm = np.round(depth.astype(np.float64) * FACTOR_DEPTH)
             depth_png = np.where(mm <= np.iinfo(np.uint16).max, mm, 0).astype(np.uint16)
@@ -403,15 +426,13 @@ def _render_and_write_scene(
                     _mat_bytes(np.transpose(T_cam_obj[:, :3, :], (1, 2, 0)), cls, K))
         for f in pending:
             f.result()
-    _rename_into_place(tmp, final)
-    return len(ids)
 
 
 # ---------------------------------------------------------------------------- the dataset
 def _hash_meshes(meshes_dir: Path) -> str:
     h = hashlib.sha256()
     for p in sorted(meshes_dir.iterdir()):
-        if p.is_file():
+        if p.is_file() and p.suffix.lower() in USER_MESH_SUFFIXES:
             h.update(p.name.encode())
             h.update(hashlib.sha256(p.read_bytes()).digest())
     return h.hexdigest()

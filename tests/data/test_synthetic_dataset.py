@@ -386,3 +386,23 @@ def test_depth_noise_option(tmp_path, dataset):
     assert (exact != noisy).mean() > 0.2
     assert ((exact > 0) & (noisy == 0)).sum() > 0, "holes"
     assert np.median(np.abs(exact[both] - noisy[both])) <= 3.0  # mm
+
+
+def test_failed_scene_leaves_nothing(tmp_path, monkeypatch):
+    import nvsgrasp.data.synthetic as synth
+
+    calls = []
+
+    def failing_png(path, arr):
+        calls.append(path)
+        if len(calls) == 5:
+            raise OSError("disk full")
+        Image.fromarray(arr).save(path)
+
+    monkeypatch.setattr(synth, "_save_png", failing_png)
+    with pytest.raises(OSError, match="disk full"):
+        generate_dataset(tmp_path, num_scenes=1, width=32, height=18, num_views=3)
+    assert list((tmp_path / "scenes").iterdir()) == [], "neither a scene nor a temporary folder"
+    monkeypatch.undo()
+    assert generate_dataset(tmp_path, num_scenes=1, width=32, height=18, num_views=3) == [0]
+    assert list_scenes(tmp_path) == [0]
