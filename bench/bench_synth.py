@@ -20,7 +20,10 @@ from bench._machine import describe
 
 
 def _render_only(width: int, height: int, views: int) -> tuple[float, float]:
-    """Seconds to (build the ray-casting scene, ray-cast and shade all views) of scene 0, seed 0, no files."""
+    """Seconds to (set up the ray-casting scene, ray-cast and shade all views) of scene 0, seed 0, no files.
+
+    open3d builds its BVH lazily, on the first cast, so that cost lands in the second figure.
+    """
     from nvsgrasp.data import synthetic as S
     from nvsgrasp.data.raycast import prepare_scene, render_views
     from nvsgrasp.data.shapes import procedural_library
@@ -76,7 +79,7 @@ def main() -> None:
         prep_s, render = _render_only(w, h, args.views)
         print(f"{w}x{h}, {args.views} views: per scene " + ", ".join(f"{t:.1f} s" for t in times)
               + f" (mean {np.mean(times):.1f} s; first includes writing the models); total {total:.1f} s; "
-              f"{size_mb:.0f} MiB per scene on disk; of one scene: BVH {prep_s:.2f} s, ray casting + shading "
+              f"{size_mb:.0f} MiB per scene on disk; of one scene: scene setup {prep_s:.2f} s, ray casting + shading "
               f"{render:.1f} s ({args.views * w * h / render / 1e6:.1f} M rays/s)")
     print(describe())
 
