@@ -46,16 +46,19 @@ def bench_contact_graspnet(repeats: int) -> None:
     for name, cloud in clouds.items():
         x = torch.from_numpy(np.ascontiguousarray(cloud, np.float32))
         fast(x, rng=np.random.default_rng(0))  # warm-up
-        walls, phases = [], []
+        walls, cpus, phases = [], [], []
         for r in range(repeats):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             raw = fast(x, rng=np.random.default_rng(r))
             walls.append(time.perf_counter() - t)
+            cpus.append(time.process_time() - c)
             phases.append(raw.timings)
         best = int(np.argmin(walls))
         brk = ", ".join(f"{k} {v:.3f}" for k, v in phases[best].items())
-        print(f"contact_graspnet network, {name}, {len(cloud)} points: best {min(walls):.3f} s, "
-              f"median {statistics.median(walls):.3f} s over {repeats}; best run: {brk} s")
+        # CPU seconds (all threads summed) are less sensitive to other jobs on a shared box than wall time.
+        print(f"contact_graspnet network, {name}, {len(cloud)} points: wall best {min(walls):.3f} s, "
+              f"median {statistics.median(walls):.3f} s over {repeats}; process CPU best {min(cpus):.3f} s; "
+              f"best run (wall): {brk} s")
     det = get_detector("contact_graspnet")
     det.detect(pts, cols, cfg)
     walls = []
