@@ -12,11 +12,11 @@ Entry points: :func:`detect_views` (pipeline), :func:`detect_cloud` (CLI), :func
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 from nvsgrasp.detect.base import Detector, detect_cloud, detect_views, prepare_view_cloud
 
-__all__ = ["DETECTORS", "Detector", "get_detector", "detect_views", "detect_cloud", "prepare_view_cloud"]
+__all__ = ["DETECTORS", "Detector", "detect_cloud", "detect_views", "get_detector", "prepare_view_cloud"]
 
 
 def _contact_graspnet() -> Detector:

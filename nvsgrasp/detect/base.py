@@ -29,10 +29,10 @@ from nvsgrasp.grasps import VIEW_KINDS, GraspSet, concat
 __all__ = [
     "Detector",
     "check_points",
-    "sample_points",
-    "resolve_device",
-    "view_seed",
     "prepare_view_cloud",
+    "resolve_device",
+    "sample_points",
+    "view_seed",
     "with_provenance",
 ]
 

@@ -29,6 +29,7 @@ import threading
 import time
 import warnings
 from dataclasses import dataclass, field
+from itertools import pairwise
 
 import numpy as np
 import torch
@@ -39,15 +40,15 @@ from nvsgrasp.grasps import GraspSet
 
 __all__ = [
     "GRIPPER_DEPTH_M",
+    "ContactGraspNetDetector",
     "ContactGraspNetModel",
     "FastContactGraspNet",
     "RawPrediction",
-    "load_model",
     "assemble_panda_poses",
+    "load_model",
     "panda_to_graspnet",
     "reestimate_width_centre",
     "surface_components",
-    "ContactGraspNetDetector",
 ]
 
 #: Distance from the Panda hand base to the contact (finger-tip) plane, m. The value the
@@ -78,7 +79,7 @@ BN_EPS = 1e-5
 def _mlp(dims: tuple[int, ...] | list[int]) -> nn.Sequential:
     """Blocks Linear → ReLU → BatchNorm1d; keys ``{block}.0`` (Linear) and ``{block}.2`` (BN)."""
     return nn.Sequential(
-        *[nn.Sequential(nn.Linear(a, b), nn.ReLU(), nn.BatchNorm1d(b, eps=BN_EPS)) for a, b in zip(dims[:-1], dims[1:])]
+        *[nn.Sequential(nn.Linear(a, b), nn.ReLU(), nn.BatchNorm1d(b, eps=BN_EPS)) for a, b in pairwise(dims)]
     )
 
 

@@ -28,6 +28,7 @@ elevation (documented choice; the network was trained on real camera frames).
 
 from __future__ import annotations
 
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -39,12 +40,12 @@ from nvsgrasp.grasps import GraspSet
 
 __all__ = [
     "GraspNetBaseline",
+    "GraspNetBaselineDetector",
+    "decode",
     "expected_state_dict_shapes",
     "grasp_views",
-    "viewpoint_to_matrix",
-    "decode",
     "load_checkpoint",
-    "GraspNetBaselineDetector",
+    "viewpoint_to_matrix",
 ]
 
 NUM_VIEW, NUM_ANGLE, NUM_DEPTH = 300, 12, 4
@@ -82,7 +83,7 @@ class _SharedMLP(nn.Sequential):
 
     def __init__(self, dims):
         super().__init__()
-        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+        for i, (a, b) in enumerate(pairwise(dims)):
             self.add_module(f"layer{i}", _ConvBNReLU(a, b))
 
 
@@ -264,7 +265,7 @@ def expected_state_dict_shapes() -> dict[str, tuple[int, ...]]:
         out[f"{prefix}.num_batches_tracked"] = ()
 
     def shared(prefix, dims):
-        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+        for i, (a, b) in enumerate(pairwise(dims)):
             out[f"{prefix}.layer{i}.conv.weight"] = (b, a, 1, 1)
             bn(f"{prefix}.layer{i}.bn.bn", b)
 
@@ -342,7 +343,7 @@ def decode(heads: dict) -> GraspSet:
     h = {k: (v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else np.asarray(v)) for k, v in heads.items()}
     score, ang, width, tol = h["score"], h["angle_logits"], h["width"], h["tolerance"]  # (12, S, 4)
     a_cls = ang.argmax(0)  # (S, 4)
-    pick = lambda arr, ix: np.take_along_axis(arr, ix[None], 0)[0]  # noqa: E731
+    pick = lambda arr, ix: np.take_along_axis(arr, ix[None], 0)[0]
     sc, wd, tl = pick(score, a_cls), pick(width, a_cls), pick(tol, a_cls)  # (S, 4)
     d_cls = sc.argmax(1)  # (S,)
     rows = np.arange(len(d_cls))

@@ -22,7 +22,7 @@ import numpy as np
 from nvsgrasp.detect.contact_graspnet import GRIPPER_DEPTH_M
 from nvsgrasp.geometry import quat_wxyz_to_matrix
 
-__all__ = ["CONTROL_POINTS", "pose_distance_to_set", "match_fraction", "table_height", "random_rotations"]
+__all__ = ["CONTROL_POINTS", "match_fraction", "pose_distance_to_set", "random_rotations", "table_height"]
 
 #: (5, 3) gripper points in the Panda frame (x closing, z approach), metres; our own choice.
 CONTROL_POINTS = np.array(

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["farthest_point_sample", "ball_query", "BallQuery", "knn_interpolate", "squared_distances"]
+__all__ = ["BallQuery", "ball_query", "farthest_point_sample", "knn_interpolate", "squared_distances"]
 
 
 def farthest_point_sample(points: np.ndarray | torch.Tensor, num: int, start: int = 0) -> np.ndarray:

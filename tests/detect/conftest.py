@@ -40,7 +40,7 @@ def synthetic_scene(tmp_path_factory):
     from nvsgrasp.data.synthetic import generate_dataset
 
     root = tmp_path_factory.mktemp("synth")
-    generate_dataset(root, num_scenes=1, seed=0, width=640, height=360, num_views=16)
+    generate_dataset(root, num_scenes=1, seed=0, width=640, height=360, num_views=10)
     return load_scene(root, 0)
 
 

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import object_signed_distance
 
 from nvsgrasp.config import DetectConfig
 from nvsgrasp.detect import DETECTORS, detect_cloud, detect_views, get_detector, prepare_view_cloud
 from nvsgrasp.geometry import backproject, is_rotation, transform_points
-
-from conftest import object_signed_distance
 
 VIEWS = [0, 8]
 
@@ -66,7 +65,7 @@ def test_detect_views_provenance_and_validity(detected):
     assert set(gs.detector.tolist()) == {name}
     assert all(np.sum(gs.view_id == v) <= cfg.max_grasps_per_view for v in VIEWS)
     frame = gs.to_frame()
-    assert list(frame.columns[:17])[0] == "score" and {"view_id", "view_kind", "detector"} <= set(frame.columns)
+    assert frame.columns[0] == "score" and {"view_id", "view_kind", "detector"} <= set(frame.columns)
 
 
 def test_grasp_centres_lie_on_the_objects(detected, synthetic_scene):
