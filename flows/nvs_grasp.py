@@ -287,7 +287,7 @@ def rebuild_report(artifacts: str = "./artifacts", run_key: str | None = None) -
             failed[sid] = entry["error"]
     meta = {"run": doc["run_key"], "dataset": doc["dataset"], "profile": doc["profile"]}
     out = _write(store.root, doc["run_key"], completed, failed, {k: v for k, v in inputs.items() if v}, _branches(),
-                 meta)
+                 meta, force=True)
     return out["report_md"]
 
 

@@ -18,7 +18,7 @@ import os
 from typing import Any, Mapping
 
 from storage.keys import hash_key, validate_file_name, validate_key, validate_scene_id, validate_stage
-from storage.store import ArtifactError, ArtifactStore
+from storage.store import ArtifactError, ArtifactStore, sha256_hex
 
 RUN_JSON = "run.json"
 REPORT_DIR = "report"
@@ -97,17 +97,61 @@ def list_runs(store: ArtifactStore) -> list[dict]:
     return sorted(out, key=lambda d: d.get("created", ""))
 
 
-def write_report_files(store: ArtifactStore, run_key: str, files: Mapping[str, bytes]) -> dict[str, str]:
-    """Write report files under ``runs/<run_key>/report/``; names may have '/'-separated safe parts.
+REPORT_MANIFEST = "manifest.json"
+
+
+def write_report_files(
+    store: ArtifactStore, run_key: str, files: Mapping[str, bytes], report_key: str | None = None
+) -> dict[str, str]:
+    """Write the report under ``runs/<run_key>/report/``, then its manifest.json last.
+
+    Names may have '/'-separated safe parts (``scenes/0000/grasps_nms.png``). Files of an earlier
+    report that this one does not have are removed, so the folder always holds one report.
+
+    Args:
+        report_key: hash of everything the report was built from; :func:`current_report` compares it.
 
     Returns:
         relative name -> path (or URL) written.
     """
     base = report_dir(store, run_key)
+    if REPORT_MANIFEST in files:
+        raise ValueError(f"report file name {REPORT_MANIFEST!r} is reserved")
     out = {}
     for rel, data in files.items():
         parts = [validate_file_name(p) for p in rel.split("/")]
         path = os.path.join(base, *parts) if store.local else "/".join([base, *parts])
         store.write_file(path, data)
         out[rel] = store.uri_of(path)
+    prefix = base.rstrip("/") + "/"
+    for existing in store.fs.find(base):
+        rel = existing[len(prefix):] if existing.startswith(prefix) else None
+        if rel is not None and rel not in files and rel != REPORT_MANIFEST:
+            store.fs.rm_file(existing)
+    manifest = {"report_key": report_key,
+                "files": {rel: {"size": len(b), "sha256": sha256_hex(b)} for rel, b in files.items()}}
+    mpath = os.path.join(base, REPORT_MANIFEST) if store.local else f"{base}/{REPORT_MANIFEST}"
+    store.write_file(mpath, json.dumps(manifest, indent=2, sort_keys=True).encode())
+    return out
+
+
+def current_report(store: ArtifactStore, run_key: str, report_key: str) -> dict[str, bytes] | None:
+    """The report's files (relative name -> bytes) if it was built from ``report_key`` and is intact, else None."""
+    base = report_dir(store, run_key)
+    sep = os.sep if store.local else "/"
+    try:
+        manifest = json.loads(store.fs.cat_file(f"{base}{sep}{REPORT_MANIFEST}"))
+    except (FileNotFoundError, ValueError):
+        return None
+    if manifest.get("report_key") != report_key:
+        return None
+    out = {}
+    for rel, meta in manifest.get("files", {}).items():
+        try:
+            data = store.fs.cat_file(sep.join([base, *rel.split("/")]))
+        except FileNotFoundError:
+            return None
+        if sha256_hex(data) != meta.get("sha256"):
+            return None
+        out[rel] = data
     return out

@@ -8,6 +8,7 @@ the histograms as inline PNG (data URIs), the report as markdown, the per-scene 
 from __future__ import annotations
 
 import base64
+import os
 import re
 from typing import Any, Mapping
 
@@ -16,14 +17,16 @@ from prefect import task
 from prefect.artifacts import create_image_artifact, create_markdown_artifact, create_table_artifact
 
 from nvsgrasp import report as rp
-from storage import ArtifactRef, ArtifactStore, codecs
-from storage.runs import REPORT_DIR, report_dir, write_report_files
+from storage import ArtifactRef, ArtifactStore, codecs, hash_key
+from storage.runs import REPORT_DIR, current_report, report_dir, write_report_files
 from tasks.common import STAGE_TASK_OPTIONS, SceneInput, logger
 
 #: Novel views shown per scene in the render-vs-dataset check.
 VISUAL_VIEWS = 3
 #: Branch whose final grasps are drawn on a view (falls back to the first branch).
 VISUAL_BRANCH = "nms"
+#: Bump when the report's content or layout changes, so that current reports are rebuilt.
+REPORT_VERSION = 1
 
 
 def _scene_visuals(
@@ -79,20 +82,36 @@ def write_report(
     inputs: Mapping[str, SceneInput],
     branches: list[str],
     meta: Mapping[str, str] | None = None,
+    force: bool = False,
 ) -> dict[str, Any]:
     """Build and write ``runs/<run_key>/report/`` from the finished scenes' artifacts.
+
+    The report is rebuilt only when what it is made of changed: its key hashes the artifact keys
+    of every finished scene, the failed scenes' errors, the branches, the header and
+    :data:`REPORT_VERSION`; an intact report with that key is read back instead (``force``
+    rebuilds anyway).
 
     Args:
         completed: scene -> stage -> ref, for the scenes that finished.
         failed: scene -> error text, for the scenes that did not.
         inputs: scene -> where its dataset files are (for the visual checks).
         branches: post-processing branches in display order.
+        force: rebuild even if the report on disk is current.
 
     Returns:
         report_dir, report_md (paths), files (relative name -> path), the report's tables as
         records (counts, contributions, reconstruction) and ``figures`` (histogram name -> PNG bytes).
     """
     store = ArtifactStore(artifacts)
+    report_key = hash_key({
+        "version": REPORT_VERSION, "branches": list(branches), "meta": dict(meta or {}), "failed": dict(failed),
+        "completed": {s: {st: r.key for st, r in refs.items()} for s, refs in completed.items()},
+        "visual": [VISUAL_VIEWS, VISUAL_BRANCH],
+    })
+    cached = None if force else current_report(store, run_key, report_key)
+    if cached is not None:
+        logger().info("report of run %s is current (report key %s): reusing it", run_key, report_key)
+        return _result(store, run_key, cached)
     results = []
     visuals: dict[str, bytes] = {}
     for scene in sorted(completed):
@@ -110,14 +129,22 @@ def write_report(
     files.update(report.figures)
     files.update(visuals)
     files["report.md"] = report.markdown.encode()
-    written = write_report_files(store, run_key, files)
+    write_report_files(store, run_key, files, report_key=report_key)
+    return _result(store, run_key, files)
+
+
+def _result(store: ArtifactStore, run_key: str, files: Mapping[str, bytes]) -> dict[str, Any]:
+    """write_report's return value from the report's files (as written or as read back)."""
+    base = report_dir(store, run_key)
+    sep = os.sep if store.local else "/"
     return {
-        "report_dir": store.uri_of(report_dir(store, run_key)),
-        "report_md": written["report.md"],
-        "files": written,
-        "markdown": report.markdown,
-        "tables": {k: v.to_dict("records") for k, v in report.tables.items()},
-        "figures": report.figures,
+        "report_dir": store.uri_of(base),
+        "report_md": store.uri_of(f"{base}{sep}report.md"),
+        "files": {rel: store.uri_of(sep.join([base, *rel.split("/")])) for rel in files},
+        "markdown": files["report.md"].decode(),
+        "tables": {rel[:-len(".parquet")]: codecs.decode_table(data, rel).to_dict("records")
+                   for rel, data in files.items() if rel.endswith(".parquet")},
+        "figures": {rel: data for rel, data in files.items() if rel.startswith("fig") and rel.endswith(".png")},
     }
 
 

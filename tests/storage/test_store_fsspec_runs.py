@@ -7,7 +7,7 @@ import pytest
 
 import storage
 from storage import ArtifactError, ArtifactStore
-from storage.runs import make_run_key, read_run, validate_run, write_report_files, write_run
+from storage.runs import current_report, make_run_key, read_run, validate_run, write_report_files, write_run
 
 K1, K2, K3 = "1111111111111111", "2222222222222222", "3333333333333333"
 
@@ -93,3 +93,22 @@ def test_gc_keeps_what_recent_runs_use(tmp_path):
     assert storage.gc(tmp_path, keep_runs=1) == []
     with pytest.raises(ValueError, match="keep_runs"):
         storage.gc(tmp_path, keep_runs=-1)
+
+
+@pytest.mark.parametrize("root_kind", ["local", "memory"])
+def test_report_is_current_only_when_key_and_files_match(tmp_path, root_kind):
+    root = str(tmp_path) if root_kind == "local" else f"memory://rep-{uuid.uuid4().hex[:8]}"
+    store = ArtifactStore(root)
+    rk = K1
+    write_report_files(store, rk, {"report.md": b"# a", "scenes/0000/x.png": b"png"}, report_key="k1")
+    assert current_report(store, rk, "k1") == {"report.md": b"# a", "scenes/0000/x.png": b"png"}
+    assert current_report(store, rk, "k2") is None
+    # a new report replaces the old one entirely: the stale PNG goes
+    write_report_files(store, rk, {"report.md": b"# b"}, report_key="k2")
+    assert current_report(store, rk, "k2") == {"report.md": b"# b"}
+    assert not store.fs.exists(store.uri_of(f"{store.root_path}/runs/{rk}/report/scenes/0000/x.png"))
+    # a damaged report file makes the report stale
+    md = store.fs.unstrip_protocol(f"{store.root_path}/runs/{rk}/report/report.md") if not store.local \
+        else str(tmp_path / "runs" / rk / "report" / "report.md")
+    store.fs.pipe_file(md, b"# tampered")
+    assert current_report(store, rk, "k2") is None
