@@ -161,3 +161,14 @@ def test_wrong_variants_of_the_fast_path_match_the_reference(cgn, samples):
         # The wrong variants blow the logits up to ~1e7, so compare the decisions, not the values.
         flips = ((raw.score_logit > 0) != (ref.score_logit > 0)).float().mean().item()
         assert flips <= 0.01, (kw, flips)
+
+
+def test_out_of_distribution_input_warns(cgn, samples):
+    # The health check (reference §7): a z-up cloud lying on its side (x and z swapped, so
+    # "up" is wrong) saturates the scores; the detector says so instead of staying silent.
+    from nvsgrasp.config import DetectConfig
+    from nvsgrasp.detect.contact_graspnet import ContactGraspNetDetector
+
+    pts = samples["002330"]["points"][0][:, [2, 1, 0]].copy()
+    with pytest.warns(UserWarning, match="out of distribution"):
+        ContactGraspNetDetector().detect(pts, None, DetectConfig(device="cpu", table_height_m=None))
