@@ -96,9 +96,9 @@ def _fwd(tensors, T, K, W, H):
     return run
 
 
-def section_fit(sc, profile: str, every: int) -> None:
-    cfg = build_config(profile).splat.model_copy(update={"device": "cpu"})
-    vc = build_config(profile).views.model_copy(update={"num_novel": 16})
+def section_fit(sc, profile: str, every: int, sets: list[str]) -> None:
+    cfg = build_config(profile, sets=sets).splat.model_copy(update={"device": "cpu"})
+    vc = build_config(profile, sets=sets).views.model_copy(update={"num_novel": 16})
     rid = real_view_ids(sc.num_views, vc)
     nid = novel_dataset_view_ids(sc.poses, rid, vc)
     print(f"\n## fit ({profile} profile splat config): {cfg.model_dump()}")
@@ -111,7 +111,15 @@ def section_fit(sc, profile: str, every: int) -> None:
 
     def evaluate(params):
         r = render_splat(params, sc.poses[nid], sc.K, sc.width, sc.height, cfg)
-        return [image_metrics(r.rgb[j], r.depth[j], n_rgb[j], n_dep[j]) for j in range(len(nid))]
+        out = []
+        for j in range(len(nid)):
+            m = image_metrics(r.rgb[j], r.depth[j], n_rgb[j], n_dep[j])
+            # "covered": the same metrics on the GT-valid pixels the render also covers (valid), which
+            # separates fit quality from pixels no real view sees (those render black, depth 0).
+            c = image_metrics(r.rgb[j], r.depth[j], n_rgb[j], n_dep[j] * r.valid[j])
+            m.update({"cov_psnr": c["psnr"], "cov_depth_l1": c["depth_l1"], "covered": c["valid_fraction"] / max(m["valid_fraction"], 1e-12)})
+            out.append(m)
+        return out
 
     def cb(it, params):
         ms = evaluate(params)
@@ -121,21 +129,24 @@ def section_fit(sc, profile: str, every: int) -> None:
     fit = fit_splat(rgbs, deps, sc.poses[rid], sc.K, cfg, callback=cb, callback_every=every)
     h = fit.history
     print(f"(wall incl. evaluation {time.perf_counter() - t0:.1f} s, process CPU {time.process_time() - c0:.1f} s)")
-    print("iterations | fit s | gaussians | novel PSNR dB | MS-SSIM | depth L1 mm")
+    print("iterations | fit s | gaussians | novel PSNR dB | MS-SSIM | depth L1 mm | covered: PSNR dB | depth L1 mm | fraction")
     for it, n, ms in rows:
         el = 0.0 if it == 0 else float(h["elapsed_s"][it - 1])
         print(
             f"{it:10d} | {el:5.1f} | {n:9d} | {np.mean([m['psnr'] for m in ms]):13.2f} | "
-            f"{np.mean([m['ms_ssim'] for m in ms]):7.4f} | {1000 * np.mean([m['depth_l1'] for m in ms]):11.2f}"
+            f"{np.mean([m['ms_ssim'] for m in ms]):7.4f} | {1000 * np.mean([m['depth_l1'] for m in ms]):11.2f} | "
+            f"{np.mean([m['cov_psnr'] for m in ms]):16.2f} | {1000 * np.mean([m['cov_depth_l1'] for m in ms]):11.2f} | "
+            f"{np.mean([m['covered'] for m in ms]):.3f}"
         )
     it_t = h["iter_time_s"]
     if len(it_t):
         print(f"iteration time: median {np.median(it_t):.3f} s, mean {it_t.mean():.3f} s; "
               f"fit total {h['elapsed_s'][-1]:.1f} s (init {h['init_time_s'][0]:.2f} s); "
               f"Gaussians added per view {h['num_added'].tolist()}")
-    print("per novel view (final): view_id | PSNR dB | MS-SSIM | depth L1 mm | GT-valid fraction")
+    print("per novel view (final): view_id | PSNR dB | MS-SSIM | depth L1 mm | covered PSNR dB | covered fraction")
     for vid, m in zip(nid, rows[-1][2]):
-        print(f"{vid:7d} | {m['psnr']:7.2f} | {m['ms_ssim']:7.4f} | {1000 * m['depth_l1']:11.2f} | {m['valid_fraction']:.3f}")
+        print(f"{vid:7d} | {m['psnr']:7.2f} | {m['ms_ssim']:7.4f} | {1000 * m['depth_l1']:11.2f} | "
+              f"{m['cov_psnr']:15.2f} | {m['covered']:.3f}")
     print(f"peak RSS of this process after the fit: {_peak_rss_mb():.0f} MB")
     print(describe())
 
@@ -191,6 +202,7 @@ def main() -> None:
     ap.add_argument("--section", choices=["fit", "raster", "scale", "all"], default="all")
     ap.add_argument("--profile", default="demo", help="config profile whose splat settings the fit uses")
     ap.add_argument("--data", default="/tmp/nvsgrasp-bench-synthetic", help="synthetic dataset cache folder")
+    ap.add_argument("--set", dest="sets", action="append", default=[], help="config override section.field=value")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=7, help="timed repetitions per rasterizer figure")
     ap.add_argument("--every", type=int, default=25, help="evaluate the novel views every this many iterations")
@@ -200,7 +212,7 @@ def main() -> None:
     print("note: a shared machine; wall times grow with the load average printed above")
     sc = _dataset(Path(args.data))
     if args.section in ("fit", "all"):
-        section_fit(sc, args.profile, args.every)
+        section_fit(sc, args.profile, args.every, args.sets)
     if args.section in ("raster", "all"):
         section_raster(sc, args.reps)
     if args.section in ("scale", "all"):

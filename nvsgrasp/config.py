@@ -79,6 +79,10 @@ class SplatConfig(_Stage):
     """Seed for initialisation sub-sampling and frame sampling."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Torch device for fitting and rendering."""
+    mapping: Literal["sequential", "joint"] = "sequential"
+    """``sequential``: SplaTAM's frame-by-frame mapping (each view densified in, then its share of the
+    iterations over the views so far); ``joint``: densify every view in first (same masks, against
+    the untrained model), then all ``iterations`` draw from all views (known poses make this possible)."""
     iterations_first_view: int | None = Field(None, ge=0)
     """Iterations mapped on the first view alone before the next view is densified in; the rest of
     ``iterations`` is split evenly over the later views (SplaTAM maps frame by frame). ``None`` =
@@ -275,12 +279,16 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     # The README demo on the synthetic dataset: minutes on a laptop.
     "demo": {
         "dataset": {"synthetic_scenes": 3},
+        # bench_splat (320x180, 3 views): joint mapping, stride-2 init (~15 k Gaussians), SplaTAM's
+        # learning rates x4; 150 iterations ~ 0.1-0.2 s each on 2 cores. Novel-view PSNR ~23 dB over
+        # all GT pixels (capped by pixels no real view sees), ~28 dB over the covered ones; docs/splat.md.
+        "splat": {"iterations": 150, "init_stride": 2, "mapping": "joint", "lr_scale": 4.0},
     },
     # Tiny images, few iterations: seconds per scene, for tests.
     "smoke": {
         "dataset": {"synthetic_scenes": 2, "synthetic_width": 96, "synthetic_height": 54},
         "views": {"num_novel": 4},
-        "splat": {"iterations": 20, "init_stride": 2},
+        "splat": {"iterations": 20, "init_stride": 2, "mapping": "joint", "lr_scale": 4.0},
         "detect": {"detector": "antipodal", "num_points": 2048, "max_grasps_per_view": 200},
     },
 }

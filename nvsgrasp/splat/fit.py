@@ -1,7 +1,8 @@
 """SplaTAM-style mapping with known poses, no tracking (Keetha et al., CVPR 2024; specs.md §6.2–6.6).
 
 .. note::
-    Frame by frame, as SplaTAM's mapping loop with every frame a keyframe:
+    Frame by frame, as SplaTAM's mapping loop with every frame a keyframe (``mapping = "joint"``:
+    all views are densified in first, then every iteration draws from all views):
 
     1. View 0: one Gaussian per valid pixel of the ``init_stride`` grid (:func:`init_gaussians`).
     2. Each later view t: render it with the current model and add Gaussians at the grid pixels with
@@ -86,6 +87,8 @@ def _iteration_shares(cfg: SplatConfig, M: int) -> list[int]:
     total = cfg.iterations
     if M == 1:
         return [total]
+    if cfg.mapping == "joint":
+        return [0] * (M - 1) + [total]
     first = total // M if cfg.iterations_first_view is None else min(cfg.iterations_first_view, total)
     rest = total - first
     shares = [first] + [rest // (M - 1)] * (M - 1)

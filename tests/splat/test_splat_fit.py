@@ -10,7 +10,7 @@ from nvsgrasp.config import PROFILES, SplatConfig, build_config
 from nvsgrasp.data.graspnet import load_scene
 from nvsgrasp.data.synthetic import generate_dataset
 from nvsgrasp.splat import fit_splat, image_metrics, init_gaussians, render_splat
-from nvsgrasp.splat.fit import _densify_mask
+from nvsgrasp.splat.fit import _densify_mask, _iteration_shares
 
 torch.set_num_threads(2)
 
@@ -135,6 +135,21 @@ def test_bad_inputs_name_the_argument(scene):
     with pytest.raises(ValueError, match="gsplat"):
         render_splat(init_gaussians(scene["rgbs"][0], scene["depths"][0], scene["poses"][0], sc.K, stride=8),
                      sc.poses[:1], sc.K, 64, 36, SplatConfig(device="cpu", backend="gsplat"))
+
+
+def test_iteration_shares():
+    assert _iteration_shares(SplatConfig(iterations=100), 3) == [33, 33, 34]
+    assert _iteration_shares(SplatConfig(iterations=100, iterations_first_view=10), 3) == [10, 45, 45]
+    assert _iteration_shares(SplatConfig(iterations=100, mapping="joint"), 3) == [0, 0, 100]
+    assert _iteration_shares(SplatConfig(iterations=7), 1) == [7]
+
+
+def test_joint_mapping_adds_every_view_before_optimising(scene):
+    # prune_big_fraction: at 64x36 a stride-2 footprint exceeds SplaTAM's 0.1 x scene radius
+    cfg = SplatConfig(device="cpu", iterations=3, init_stride=2, mapping="joint", prune_big_fraction=10.0)
+    fit = fit_splat(scene["rgbs"], scene["depths"], scene["poses"], scene["scene"].K, cfg)
+    assert fit.history["view_start_iteration"].tolist() == [0, 0, 0]
+    assert fit.history["num_gaussians"][0] == fit.history["num_added"].sum()
 
 
 def test_profiles_validate():
