@@ -148,6 +148,7 @@ def _png(fig) -> bytes:
 def histogram_png(values: Sequence[int], title: str, xlabel: str) -> bytes:
     """Histogram of integer values over scenes, one bar per integer (as the paper's Figs. 3/4)."""
     from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
 
     v = np.asarray(values, dtype=np.int64)
     fig = Figure(figsize=(5.0, 3.2))
@@ -162,6 +163,7 @@ def histogram_png(values: Sequence[int], title: str, xlabel: str) -> bytes:
     ax.set_title(title, fontsize=10)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("scenes")
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))  # counts of scenes
     fig.tight_layout()
     return _png(fig)
 
