@@ -26,7 +26,7 @@ VISUAL_VIEWS = 3
 #: Branch whose final grasps are drawn on a view (falls back to the first branch).
 VISUAL_BRANCH = "nms"
 #: Bump when the report's content or layout changes, so that current reports are rebuilt.
-REPORT_VERSION = 1
+REPORT_VERSION = 2
 
 
 def _scene_visuals(
