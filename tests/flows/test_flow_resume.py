@@ -198,3 +198,13 @@ def test_corrupt_input_fails_only_its_scene(base, smoke_dataset, tmp_path):
     md = Path(result["report"]).read_text()
     assert "Failed scenes" in md and "`0001`" in md
     assert json.loads(Path(result["run_json"]).read_text())["scenes"]["0001"]["status"] == "failed"
+
+
+def test_bad_parameters_fail_the_flow_with_their_names(prefect_api, tmp_path):
+    from nvsgrasp.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"detect\.bogus: unknown field"):
+        _run("synthetic", tmp_path / "a", config={"detect": {"bogus": 1}})
+    with pytest.raises(FileNotFoundError, match=r"dataset '/no/such/dir': no such folder"):
+        _run("/no/such/dir", tmp_path / "a")
+    assert not (tmp_path / "a" / "scenes").exists()

@@ -72,3 +72,15 @@ def test_flow_parameters_are_typed():
     assert props["profile"]["enum"] == ["paper", "demo", "smoke"] and props["profile"]["default"] == "demo"
     assert {"type": "integer"} == props["scenes"]["anyOf"][0]["items"]
     assert props["config"]["anyOf"][0]["type"] == "object" and props["num_scenes"]["default"] is None
+
+
+def test_scene_selection_errors(smoke_dataset):
+    from flows.nvs_grasp import _select_scenes
+
+    assert _select_scenes(str(smoke_dataset), None, None) == [0, 1]
+    assert _select_scenes(str(smoke_dataset), None, 1) == [0]
+    assert _select_scenes(str(smoke_dataset), [1, 1], None) == [1]
+    with pytest.raises(ValueError, match=r"scenes \[7\]: not in dataset .* \(has \[0, 1\]\)"):
+        _select_scenes(str(smoke_dataset), [0, 7], None)
+    with pytest.raises(ValueError, match="num_scenes must be >= 1"):
+        _select_scenes(str(smoke_dataset), None, 0)
