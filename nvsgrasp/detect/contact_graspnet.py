@@ -618,7 +618,8 @@ class ContactGraspNetDetector:
 
         pts = check_points(points)
         rng = np.random.default_rng(cfg.seed)
-        idx = sample_points(len(pts), cfg.num_points, rng, min_points=SA_CENTRES[0])
+        # At least the 2048 level-1 centres the heads are defined on.
+        idx = sample_points(len(pts), max(cfg.num_points, SA_CENTRES[0]), rng, min_points=SA_CENTRES[0])
         x = pts[idx]
         if len(x) == 0:
             return GraspSet.empty()

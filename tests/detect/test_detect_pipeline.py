@@ -110,3 +110,17 @@ def test_contact_graspnet_is_translation_equivariant(cgn, synthetic_scene):
 
     d, _ = cKDTree(a.translation).query(b.translation - shift)
     assert np.mean(d < 2e-3) >= 0.9
+
+
+@pytest.mark.filterwarnings("ignore:contact_graspnet. input looks out of distribution")
+def test_contact_graspnet_on_a_small_cloud(cgn):
+    # Fewer points than the 2048 level-1 centres: duplicates fill up, the output stays well-formed.
+    import trimesh
+
+    box = trimesh.creation.box(extents=(0.05, 0.05, 0.1))
+    box.apply_translation((0, 0, 0.05))
+    table = np.c_[np.random.default_rng(0).uniform(-0.2, 0.2, (800, 2)), np.zeros(800)]
+    pts = np.concatenate([trimesh.sample.sample_surface(box, 700, seed=0)[0], table]).astype(np.float32)
+    gs = get_detector("contact_graspnet").detect(pts, None, DetectConfig(device="cpu", num_points=1024))
+    gs.validate()
+    assert np.all(gs.tip_centers[:, 2] > 0)
