@@ -66,3 +66,23 @@ def test_knn_interpolate_inverse_square_weights():
     out = knn_interpolate(f, src, torch.zeros((1, 3)) + torch.tensor([0.5, 0, 0]), 3)
     w = 1 / np.array([0.25, 0.25, 4.25])
     assert out.item() == pytest.approx(float((w * [1, 2, 3]).sum() / w.sum()), rel=1e-5)
+
+
+def test_blocked_ball_query_equals_brute_force_on_a_multi_block_cloud():
+    # 20 k points in random order, with a dense cluster (balls fill in the first block) and a
+    # sparse spread (balls need every block): the block walk must give exactly the first 64
+    # in-ball indices of a plain scan.
+    rng = np.random.default_rng(7)
+    dense = rng.normal(scale=0.03, size=(12000, 3))
+    sparse = rng.uniform(-0.5, 0.5, size=(8000, 3))
+    src = np.concatenate([dense, sparse]).astype(np.float32)[rng.permutation(20000)]
+    centres_idx = rng.choice(20000, 300, replace=False)
+    radii = (0.02, 0.04, 0.08)
+    bq = ball_query(torch.from_numpy(src), torch.from_numpy(src[centres_idx]), radii, k=64, self_loop=False,
+                    block=2048)
+    for j, r in enumerate(radii):
+        for i, ci in enumerate(centres_idx):
+            d = src - src[ci]
+            inside = np.flatnonzero((d * d).sum(1) < np.float32(r) ** 2)[:64]
+            got = bq.index[j][i][bq.valid[j][i]].numpy()
+            np.testing.assert_array_equal(got, inside)
