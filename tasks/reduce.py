@@ -36,8 +36,6 @@ def _scene_visuals(
     from nvsgrasp.data.graspnet import DatasetError, load_scene
 
     out: dict[str, bytes] = {}
-    if "views" not in refs or "render" not in refs:
-        return out
     views = codecs.read_views(store, refs["views"])
     r = codecs.read_render(store, refs["render"])
     try:
@@ -117,9 +115,7 @@ def write_report(
     for scene in sorted(completed):
         refs = completed[scene]
         summaries = {b: codecs.read_eval(store, refs[f"eval-{b}"])[1] for b in branches}
-        metrics = codecs.read_metrics(store, refs["render"]) if "render" in refs else None
-        results.append(rp.SceneResult(scene, summaries, metrics) if metrics is not None
-                       else rp.SceneResult(scene, summaries))
+        results.append(rp.SceneResult(scene, summaries, codecs.read_metrics(store, refs["render"])))
         visuals.update(_scene_visuals(store, scene, refs, inputs.get(scene), branches))
     scene_figs: dict[str, list[str]] = {}
     for name in visuals:

@@ -43,28 +43,9 @@ def open_scene(si: SceneInput):
     return load_scene(si.dataset_root, si.scene_id, si.camera)
 
 
-def _views(store: ArtifactStore, views_ref: ArtifactRef) -> pd.DataFrame:
-    return codecs.read_views(store, views_ref)
-
-
-def _to_uint8(rgb: np.ndarray) -> np.ndarray:
-    """Rendered colour as uint8: floats in [0, 1] are scaled (renderers differ in what they return)."""
-    rgb = np.asarray(rgb)
-    if rgb.dtype == np.uint8:
-        return rgb
-    return np.clip(np.rint(np.asarray(rgb, np.float64) * 255.0), 0, 255).astype(np.uint8)
-
-
 def _opt_float(v: Any) -> float | None:
     """A metric value as float, None where the metric could not be computed (stored as null)."""
     return None if v is None else float(v)
-
-
-def _np(x: Any) -> np.ndarray:
-    """A torch tensor or array-like as a numpy array (the renderer may hand back tensors)."""
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)
 
 
 # ---------------------------------------------------------------------- load
@@ -124,18 +105,15 @@ def splat_task(
 
         set_torch_threads(torch_threads)
         sc = open_scene(si)
-        real = _views(store, views_ref).query("kind == 'real'")
+        real = codecs.read_views(store, views_ref).query("kind == 'real'")
         ids = real["view_id"].to_numpy(np.int64)
         rgbs = np.stack([sc.rgb(int(i)) for i in ids])
         depths = np.stack([sc.depth(int(i)) for i in ids])
         fit = fit_splat(rgbs, depths, codecs.column_to_poses(real["pose"]), sc.K, cfg)
-        params = {k: _np(v) for k, v in fit.params.items()}
-        history = {k: _np(v) for k, v in fit.history.items()}
-        n = len(next(iter(params.values()))) if params else 0
-        summary: dict[str, Any] = {"n_gaussians": int(n), "real_view_ids": ids.tolist()}
-        if "loss" in history and len(history["loss"]):
-            summary["final_loss"] = float(history["loss"][-1])
-        return codecs.encode_splat(params, history), summary
+        summary: dict[str, Any] = {"n_gaussians": len(fit.params["means"]), "real_view_ids": ids.tolist()}
+        if len(fit.history.get("loss", ())):
+            summary["final_loss"] = float(fit.history["loss"][-1])
+        return codecs.encode_splat(fit.params, fit.history), summary
 
     return run_stage(store, "splat", scene, config_to_dict(cfg), {"load": load_ref, "views": views_ref},
                      fingerprint_of(store, load_ref), compute)
@@ -155,12 +133,10 @@ def render_task(
 
         set_torch_threads(torch_threads)
         sc = open_scene(si)
-        views = _views(store, views_ref)
+        views = codecs.read_views(store, views_ref)
         params, _ = codecs.read_splat(store, splat_ref)
         out = render_splat(params, codecs.column_to_poses(views["pose"]), sc.K, sc.width, sc.height, cfg)
-        rgb, depth = _to_uint8(_np(out.rgb)), _np(out.depth).astype(np.float32)
-        valid = _np(out.valid) if getattr(out, "valid", None) is not None else None
-        alpha = _np(out.alpha).astype(np.float32) if getattr(out, "alpha", None) is not None else None
+        rgb, depth = out.rgb, out.depth
         rows = []
         for k, row in enumerate(views.itertuples(index=False)):
             if not row.has_gt:
@@ -174,7 +150,8 @@ def render_task(
                    for kind in ("real", "novel") for c in ("psnr", "ms_ssim", "depth_l1")
                    if (metrics["kind"] == kind).any()}
         summary["n_views"] = len(views)
-        files = codecs.encode_render(views["view_id"].to_numpy(np.int64), rgb, depth, valid, metrics, alpha=alpha)
+        files = codecs.encode_render(views["view_id"].to_numpy(np.int64), rgb, depth, out.valid, metrics,
+                                     alpha=out.alpha)
         return files, summary
 
     return run_stage(store, "render", scene, config_to_dict(cfg),
@@ -196,7 +173,7 @@ def detect_task(
 
         set_torch_threads(torch_threads)
         arrays, _ = codecs.read_scene(store, load_ref)
-        views = _views(store, views_ref)
+        views = codecs.read_views(store, views_ref)
         r = codecs.read_render(store, render_ref)
         if not np.array_equal(r["view_ids"], views["view_id"].to_numpy(np.int64)):
             raise ValueError(f"{render_ref.uri}: render view ids do not match the views table {views_ref.uri}")
