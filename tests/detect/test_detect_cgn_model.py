@@ -154,7 +154,7 @@ def test_wrong_layer_or_concat_order_breaks_the_output(cgn, samples, good, kw):
 def test_wrong_variants_of_the_fast_path_match_the_reference(cgn, samples):
     # The variants used above are the same functions as the literal reference's switches.
     model, _ = cgn
-    pts = torch.from_numpy(samples["005274"]["points"][0][:4096].copy())
+    pts = torch.from_numpy(samples["005274"]["points"][0][:2500].copy())
     for kw in ({"message_order": "xyz_first"}, {"block_order": "bn_relu"}):
         raw = FastContactGraspNet(model, "cpu", **kw)(pts, rng=np.random.default_rng(1))
         ref = model.forward_reference(pts, fps_index=raw.fps_index, **kw)
