@@ -87,7 +87,7 @@ def main() -> None:
         k, f = fresh.get(n, (0, 0.0))
         _, c = cached.get(n, (0, 0.0))
         print(f"{n:<8} {k:>5} {f:>9.2f} {c:>9.2f}")
-    print(f"{'flow wall':<14} {fresh_wall:>9.2f} {cached_wall:>9.2f}   (includes Prefect start-up in this process)")
+    print(f"{'flow wall':<14} {fresh_wall:>9.2f} {cached_wall:>9.2f}   (fresh includes starting Prefect's temporary server)")
     print(f"scenes: {len(result['scenes']) if isinstance(result, dict) else '?'}; "
           f"targets: fresh <= 300 s, cached <= 10 s")
 
