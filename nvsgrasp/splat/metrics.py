@@ -100,8 +100,8 @@ def image_metrics(
 
     Example:
         >>> m = image_metrics(render.rgb[0], render.depth[0], scene.rgb(126), scene.depth(126))
-        >>> round(m["psnr"], 1), m["lpips"]
-        (29.3, None)
+        >>> sorted(m)
+        ['depth_l1', 'lpips', 'ms_ssim', 'ms_ssim_levels', 'psnr', 'valid_fraction']
     """
     p = _as_unit_rgb(rgb_pred, "rgb_pred")
     g = _as_unit_rgb(rgb_gt, "rgb_gt")
