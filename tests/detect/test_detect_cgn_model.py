@@ -172,3 +172,18 @@ def test_out_of_distribution_input_warns(cgn, samples):
     pts = samples["002330"]["points"][0][:, [2, 1, 0]].copy()
     with pytest.warns(UserWarning, match="out of distribution"):
         ContactGraspNetDetector().detect(pts, None, DetectConfig(device="cpu", table_height_m=None))
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_fast_path_matches_cpu(cgn, samples):
+    from nvsgrasp.detect.contact_graspnet import load_model
+
+    _, fast_cpu = cgn
+    _, fast_gpu = load_model("cuda")
+    pts = torch.from_numpy(samples["002330"]["points"][0])
+    a = fast_cpu(pts, rng=np.random.default_rng(0))
+    b = fast_gpu(pts, rng=np.random.default_rng(0))
+    assert all(np.array_equal(x, y) for x, y in zip(a.fps_index, b.fps_index))
+    flips = ((a.score_logit > 0) != (b.score_logit.cpu() > 0)).sum().item()
+    assert flips <= 2 and (torch.sigmoid(a.score_logit) - torch.sigmoid(b.score_logit.cpu())).abs().max() < 1e-2
