@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from bench._machine import describe
-from nvsgrasp.config import ViewsConfig, build_config
+from nvsgrasp.config import build_config
 from nvsgrasp.data.graspnet import load_scene
 from nvsgrasp.data.synthetic import generate_dataset
 from nvsgrasp.geometry import invert

@@ -17,9 +17,9 @@ from nvsgrasp.splat.rasterize import rasterize
 from nvsgrasp.splat.render import RenderResult, render_splat
 
 __all__ = [
+    "PARAM_KEYS",
     "FitResult",
     "RenderResult",
-    "PARAM_KEYS",
     "fit_splat",
     "image_metrics",
     "init_gaussians",

@@ -22,7 +22,7 @@ def gsplat_available() -> bool:
         return False
     try:
         import gsplat  # noqa: F401
-    except Exception:  # gsplat's import can fail in several ways without a toolkit
+    except Exception:  # noqa: BLE001 - gsplat's import fails in several ways without a CUDA toolkit
         return False
     return True
 

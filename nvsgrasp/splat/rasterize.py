@@ -295,7 +295,7 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, geom, feats, plan: _Plan, height: int, width: int):
-        P, C = feats.shape
+        C = feats.shape[1]
         tile = plan.tile
         px = tile * tile
         dtype = feats.dtype
