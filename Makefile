@@ -24,13 +24,13 @@ bench: setup
 
 ## The laptop path with a Prefect server and a process worker (see README).
 serve: setup
-	PREFECT_SERVER_ANALYTICS_ENABLED=false $(BIN)/prefect server start --host 127.0.0.1 --port $(PORT)
+	PREFECT_SERVER_ANALYTICS_ENABLED=false PREFECT_UI_API_URL=http://127.0.0.1:$(PORT)/api $(BIN)/prefect server start --host 127.0.0.1 --port $(PORT)
 
 pool: setup
 	PREFECT_API_URL=http://127.0.0.1:$(PORT)/api $(BIN)/prefect work-pool create $(POOL) --type process --overwrite
 
 deploy: setup
-	PREFECT_API_URL=http://127.0.0.1:$(PORT)/api $(BIN)/prefect deploy --prefect-file deployment.yaml --all
+	PROJECT_ROOT=$(CURDIR) PREFECT_API_URL=http://127.0.0.1:$(PORT)/api $(BIN)/prefect deploy --prefect-file deployment.yaml --all
 
 worker: setup
 	PREFECT_API_URL=http://127.0.0.1:$(PORT)/api $(BIN)/prefect worker start --pool $(POOL)

@@ -63,8 +63,39 @@ def cmd_run(args: argparse.Namespace) -> int:
         dataset=args.dataset, scenes=scenes, num_scenes=args.num_scenes, profile=args.profile,
         config=_overrides_dict(cfg, args), artifacts=args.artifacts,
     )
-    print(json.dumps({k: result[k] for k in ("run_json", "report") if k in result}, indent=2))
-    return 0 if all(s.get("status") == "completed" for s in result.get("scenes", {}).values()) else 1
+    scenes_doc = result.get("scenes", {})
+    failed = {k: v.get("error") for k, v in scenes_doc.items() if v.get("status") != "completed"}
+    _print_run_table(result.get("report_dir"))
+    for sid, err in failed.items():
+        print(f"scene {sid} failed: {err}")
+    print(f"run.json: {result.get('run_json')}")
+    if result.get("report_dir"):
+        print(f"report:   {result['report_dir'].rstrip('/')}/report.md")
+    return 0 if not failed else 1
+
+
+def _print_run_table(report_dir: str | None) -> None:
+    """A short table: per branch and set, mean FC grasps and coverage over the finished scenes."""
+    if not report_dir:
+        return
+    import pandas as pd
+
+    try:
+        counts = pd.read_parquet(f"{report_dir.rstrip('/')}/counts.parquet")
+    except (FileNotFoundError, OSError):
+        return
+    if counts.empty:
+        print("no finished scenes")
+        return
+    n = counts["scene"].nunique()
+    print(f"\nmean over {n} scene(s): FC grasps, FC collision-free, covered objects / objects")
+    print(f"{'branch':<8} {'set':<9} {'grasps':>8} {'FC':>8} {'FC-cf':>8} {'covered':>8} {'coverage':>9}")
+    order = {"raw": 0, "nms": 1, "cluster": 2, "real": 0, "nvs": 1, "real+nvs": 2}
+    g = counts.groupby(["branch", "set"], sort=False).mean(numeric_only=True).reset_index()
+    g = g.sort_values(["branch", "set"], key=lambda c: c.map(order).fillna(9))
+    for r in g.itertuples():
+        print(f"{r.branch:<8} {r.set:<9} {r.n_grasps:>8.1f} {r.n_fc:>8.1f} {r.n_fc_collision_free:>8.1f} "
+              f"{r.n_covered:>4.1f}/{r.n_objects:<3.0f} {r.coverage:>9.1%}")
 
 
 def _overrides_dict(cfg, args: argparse.Namespace) -> dict:
@@ -135,7 +166,7 @@ def cmd_artifacts(args: argparse.Namespace) -> int:
         _need(args, "stage", "scene")
         print(storage.artifact_path(args.artifacts, args.stage, args.scene, args.key or "latest"))
     elif args.action == "gc":
-        removed = storage.gc(args.artifacts, dry_run=args.dry_run)
+        removed = storage.gc(args.artifacts, keep_runs=args.keep_runs, dry_run=args.dry_run)
         for p in removed:
             print(("would remove " if args.dry_run else "removed ") + str(p))
     return 0
@@ -204,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--stage", default=None, help="stage name (views, splat, render, detect, post-nms, eval-raw, ...)")
     a.add_argument("--key", default=None, help="artifact key (default: the latest)")
     a.add_argument("--dry-run", action="store_true", help="gc: only list what would be removed")
+    a.add_argument("--keep-runs", type=int, default=1,
+                   help="gc: keep every artifact used by the newest N runs (default 1)")
     a.set_defaults(func=cmd_artifacts)
 
     rp = sub.add_parser("report", help="rebuild a run's dataset report",
