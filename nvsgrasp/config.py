@@ -175,8 +175,9 @@ class DetectConfig(_Stage):
     """contact_graspnet: keep points with sigmoid score >= this (cgn-pytorch's ``inference()`` default: 0.5)."""
     antipodal_num_seeds: int = Field(400, ge=1)
     """antipodal: surface points tried as first contact per view (seeded random choice)."""
-    antipodal_cone_deg: float = Field(20.0, gt=0.0, lt=90.0)
-    """antipodal: both normals must lie within this angle of the contact line (friction cone), degrees."""
+    antipodal_cone_deg: float = Field(25.0, gt=0.0, lt=90.0)
+    """antipodal: both normals must lie within this angle of the contact line (friction cone), degrees.
+    25° sits between arctan 0.4 (21.8°) and arctan 0.6 (31.0°) of the evaluation's μ list."""
     antipodal_voxel_m: float = Field(0.004, gt=0.0)
     """antipodal: voxel size of the downsampling before normal estimation, m."""
     antipodal_normal_radius_m: float = Field(0.012, gt=0.0)

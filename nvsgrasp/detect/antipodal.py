@@ -7,6 +7,9 @@ Algorithm (deterministic for a given seed):
    view does not tell inside from outside reliably. Points whose normal disagrees with its 10
    nearest neighbours' (mean |n·n_j| < ``cfg.antipodal_min_normal_consistency``: edges,
    corners, noise) are not used as contacts.
+   The cloud is split into connected pieces (open3d DBSCAN, neighbours within 2.5 voxels): a
+   pair must lie on one piece, so the outer faces of two neighbouring objects (whose normals
+   also look antipodal) never make one grasp around both.
 2. Pick ``cfg.antipodal_num_seeds`` surface points at random (seeded) as first contacts p.
 3. For each p, candidate second contacts q within ``cfg.max_width_m − 2·width_margin_m``: the
    contact line d = (q − p)/|q − p| must lie inside the friction cone of both normals,
@@ -37,6 +40,14 @@ def estimate_normals(points: np.ndarray, voxel_m: float, radius_m: float) -> tup
         pc = pc.voxel_down_sample(voxel_m)
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=30))
     return np.asarray(pc.points), np.asarray(pc.normals)
+
+
+def _connected_pieces(points: np.ndarray, eps_m: float) -> np.ndarray:
+    """(M,) int piece label per point (DBSCAN with radius ``eps_m``); -1 = isolated noise."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    return np.asarray(pc.cluster_dbscan(eps=eps_m, min_points=3, print_progress=False), dtype=np.int64)
 
 
 def _approach_from_above(d: np.ndarray) -> np.ndarray:
@@ -81,7 +92,8 @@ class AntipodalDetector:
         flat = consistency >= cfg.antipodal_min_normal_consistency
         if flat.sum() < 2:
             return GraspSet.empty()
-        P, Nrm = P[flat], Nrm[flat]
+        piece = _connected_pieces(P, 2.5 * max(cfg.antipodal_voxel_m, 1e-3))
+        P, Nrm, piece = P[flat], Nrm[flat], piece[flat]
         rng = np.random.default_rng(cfg.seed)
         seeds = rng.choice(len(P), size=min(cfg.antipodal_num_seeds, len(P)), replace=False)
         seeds.sort()  # deterministic processing order
@@ -94,7 +106,7 @@ class AntipodalDetector:
             nb = np.asarray(nb, dtype=np.int64)
             v = P[nb] - P[s]
             dist = np.linalg.norm(v, axis=1)
-            good = dist >= max(cfg.antipodal_min_width_m, 1e-9)
+            good = (dist >= max(cfg.antipodal_min_width_m, 1e-9)) & (piece[nb] == piece[s]) & (piece[s] >= 0)
             if not np.any(good):
                 continue
             nb, v, dist = nb[good], v[good], dist[good]

@@ -3,6 +3,8 @@ sample clouds, and small ray-cast tabletop scenes."""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -21,6 +23,8 @@ def cgn():
     try:
         weights.weights_path()
     except weights.WeightsError as exc:
+        if os.environ.get("CI"):  # set-up fetches the weights; in CI their absence is a failure
+            pytest.fail(f"{exc}")
         pytest.skip(f"{exc}")
     from nvsgrasp.detect.contact_graspnet import load_model
 
@@ -43,17 +47,3 @@ def synthetic_scene(tmp_path_factory):
     generate_dataset(root, num_scenes=1, seed=0, width=640, height=360, num_views=10)
     return load_scene(root, 0)
 
-
-def object_signed_distance(scene, points: np.ndarray) -> np.ndarray:
-    """Signed distance (m, negative inside) of scene-frame ``points`` to the union of the objects."""
-    import open3d as o3d
-    import trimesh
-
-    rc = o3d.t.geometry.RaycastingScene()
-    for obj in scene.objects:
-        m = trimesh.load(obj.mesh_path, force="mesh")
-        m.apply_transform(obj.pose)
-        rc.add_triangles(o3d.core.Tensor(np.asarray(m.vertices, np.float32)),
-                         o3d.core.Tensor(np.asarray(m.faces, np.uint32)))
-    q = o3d.core.Tensor(np.asarray(points, np.float32))
-    return rc.compute_signed_distance(q).numpy()

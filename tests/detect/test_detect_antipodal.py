@@ -49,3 +49,18 @@ def test_flat_patch_has_no_antipodal_grasps():
     rng = np.random.default_rng(0)
     plane = np.c_[rng.uniform(-0.1, 0.1, (3000, 2)), np.zeros(3000)].astype(np.float32)
     assert len(get_detector("antipodal").detect(plane, None, DetectConfig(detector="antipodal"))) == 0
+
+
+def test_no_grasp_spans_two_neighbouring_objects():
+    # Two 3 cm boxes 1.5 cm apart: their outer faces (7.5 cm apart) have antipodal-looking normals,
+    # but a grasp around both is not a grasp of either. Every grasp must stay on one box.
+    a = _box_surface((0.03, 0.06, 0.06), (-0.0225, 0, 0.03))
+    b = _box_surface((0.03, 0.06, 0.06), (0.0225, 0, 0.03), seed=1)
+    cfg = DetectConfig(detector="antipodal")
+    gs = get_detector("antipodal").detect(np.concatenate([a, b]), None, cfg)
+    assert len(gs) > 10
+    c = gs.tip_centers
+    half = 0.5 * (gs.width - 2 * cfg.width_margin_m)[:, None] * gs.closing
+    ends = np.concatenate([c - half, c + half])
+    side = np.sign(ends[:, 0]).reshape(2, -1)
+    assert np.all(side[0] == side[1]), "a grasp closes across the gap between the two boxes"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import object_signed_distance
+from detect_helpers import object_signed_distance
 
 from nvsgrasp.config import DetectConfig
 from nvsgrasp.detect import DETECTORS, detect_cloud, detect_views, get_detector, prepare_view_cloud
