@@ -260,9 +260,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     from nvsgrasp.config import ConfigError
     from nvsgrasp.data.graspnet import DatasetError
 
+    expected: tuple[type[BaseException], ...] = (CLIError, ConfigError, DatasetError, FileNotFoundError, ValueError)
+    if args.command in ("artifacts", "report"):
+        from storage.store import ArtifactError
+
+        expected += (ArtifactError,)
     try:
         return func(args)
-    except (CLIError, ConfigError, DatasetError, FileNotFoundError, ValueError) as exc:
+    except expected as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(f"nvsgrasp: error: {msg}", file=sys.stderr)
         return 2

@@ -208,3 +208,34 @@ def test_bad_parameters_fail_the_flow_with_their_names(prefect_api, tmp_path):
     with pytest.raises(FileNotFoundError, match=r"dataset '/no/such/dir': no such folder"):
         _run("/no/such/dir", tmp_path / "a")
     assert not (tmp_path / "a" / "scenes").exists()
+
+
+def test_cli_inspects_the_artifacts(base, tmp_path):
+    """`nvsgrasp artifacts ls|show|path|gc` and `nvsgrasp report` on a finished run's artifact root."""
+    import subprocess
+    import sys
+
+    root = _copy(base, tmp_path)
+
+    def cli(*args):
+        r = subprocess.run([sys.executable, "-m", "flows.cli", *args, "--artifacts", str(root)],
+                           capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        return r.stdout
+
+    listing = cli("artifacts", "ls", "--scene", "0000")
+    lines = [ln.split() for ln in listing.splitlines() if ln.strip()]
+    assert {ln[1] for ln in lines} >= set(STAGES) and all(ln[0] == "0000" for ln in lines)
+    shown = json.loads(cli("artifacts", "show", "--stage", "detect", "--scene", "0000"))
+    assert shown["stage"] == "detect" and ("0000", "detect", shown["key"]) in base["manifests"]
+    path = Path(cli("artifacts", "path", "--stage", "detect", "--scene", "0000").strip())
+    assert (path / "grasps.parquet").is_file() and (path / "manifest.json").is_file()
+    assert cli("artifacts", "gc", "--dry-run").strip() == ""  # everything belongs to the only run
+    report = Path(cli("report").strip())
+    assert report.name == "report.md" and report.is_file()
+    r = subprocess.run([sys.executable, "-m", "flows.cli", "artifacts", "show", "--artifacts", str(root)],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "--stage and --scene required" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "flows.cli", "artifacts", "show", "--stage", "detect", "--scene", "0099",
+                        "--artifacts", str(root)], capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.startswith("nvsgrasp: error:") and len(r.stderr.strip().splitlines()) == 1
