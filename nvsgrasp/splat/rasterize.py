@@ -187,13 +187,14 @@ class _Plan:
     tile: int
     tiles_x: int
     tiles_y: int
-    chunks: list[tuple[torch.Tensor, torch.Tensor]]  # (tile ids (B,), padded Gaussian lists (B, K), pad = P)
+    chunks: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]  # (tile ids (B,), padded lists (B, K), pad = P; counts (B,))
     pairs: int  # tile-Gaussian pairs
-    elements: int  # padded dense elements over all chunks (pixels × list entries)
+    elements: int  # padded dense elements over all chunks (pixels × list entries); after compositing, those composited
+    block: int = 64  # list entries composited per step (tiles whose pixels have all stopped leave between steps)
 
 
 def _plan_tiles(mean2d: torch.Tensor, radius: torch.Tensor, width: int, height: int, tile: int,
-                chunk_elements: int) -> _Plan:
+                chunk_elements: int, block: int = 64) -> _Plan:
     P = mean2d.shape[0]
     tiles_x, tiles_y = -(-width // tile), -(-height // tile)
     if P == 0:
@@ -238,7 +239,7 @@ def _plan_tiles(mean2d: torch.Tensor, radius: torch.Tensor, width: int, height: 
     i = 0
     while i < n_tiles and counts_sorted[i] > 0:
         k = counts_sorted[i]
-        b = max(1, min(n_tiles - i, chunk_elements // (k * px)))
+        b = max(1, min(n_tiles - i, chunk_elements // (min(k, block) * px)))
         tiles = order[i : i + b]
         c = counts[tiles]
         nz = int((c > 0).sum())
@@ -247,10 +248,10 @@ def _plan_tiles(mean2d: torch.Tensor, radius: torch.Tensor, width: int, height: 
         valid = col[None, :] < c[:, None]
         idx = tstart[tiles][:, None] + col[None, :]
         lists = torch.where(valid, gid[idx.clamp(max=total - 1)], torch.full_like(idx, P))
-        chunks.append((tiles, lists))
+        chunks.append((tiles, lists, c))
         elements += nz * k * px
         i += b
-    return _Plan(tile, tiles_x, tiles_y, chunks, total, elements)
+    return _Plan(tile, tiles_x, tiles_y, chunks, total, elements, block)
 
 
 def _tile_basis(tile: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
@@ -310,27 +311,67 @@ class _Composite(torch.autograd.Function):
         saved = []
         need_grad = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
         log_amax = math.log(ALPHA_MAX)
-        for tiles, lists in plan.chunks:
+        kb = plan.block
+        done = 0
+        for tiles, lists, cnt in plan.chunks:
             B, Kc = lists.shape
             tab = table.index_select(0, lists.reshape(-1)).reshape(B, Kc, 6 + C)
-            coef, _, _ = _coefficients(tab[..., :6], tiles, plan.tiles_x, tile)
-            la = torch.bmm(basis_t.expand(B, px, 6), coef)  # (B, px, K) log α before clamps
-            la.clamp_(min=_LOG_ALPHA_FLOOR, max=log_amax)
-            alpha = la.exp_()
-            torch.threshold_(alpha, ALPHA_MIN, 0.0)
-            onem = torch.sub(1.0, alpha)
-            T = torch.cumprod(onem, dim=2)
-            # Early stop: the Gaussian that would take T to T_STOP or below, and all behind it, get no
-            # weight. Zeroing those T and using w = α/(1−α)·T_incl (= α·T_excl where kept) needs no mask.
-            torch.threshold_(T, T_STOP, 0.0)
-            q = alpha.div_(onem)  # α/(1−α) ≤ 99; also what the backward needs
-            del onem
-            w = T.mul_(q)
-            del T
-            out_tiles[tiles] = torch.bmm(tab[..., 6:].transpose(1, 2), w.transpose(1, 2))  # (B, C, px)
+            coef_all, _, _ = _coefficients(tab[..., :6], tiles, plan.tiles_x, tile)  # (B, 6, K)
+            acc = None
+            carry = None
+            alive = None  # None: every tile of the chunk
+            blocks = []
+            for k0 in range(0, Kc, kb):
+                k1 = min(k0 + kb, Kc)
+                if carry is not None:
+                    # Per-tile early stop: a tile leaves once every pixel has stopped (carried T = 0)
+                    # or its list is used up; later blocks only composite the live tiles.
+                    ids = torch.arange(B) if alive is None else alive
+                    keep = (carry.amax(dim=1) > 0) & (cnt[ids] > k0)
+                    if not bool(keep.all()):
+                        sel = torch.nonzero(keep).squeeze(1)
+                        if sel.numel() == 0:
+                            break
+                        alive = ids[sel]
+                        carry = carry[sel]
+                if alive is None:
+                    coef = coef_all[:, :, k0:k1]
+                    f_blk = tab[:, k0:k1, 6:]
+                else:
+                    coef = coef_all[alive, :, k0:k1]
+                    f_blk = tab[alive, k0:k1, 6:]
+                Bb = coef.shape[0]
+                la = torch.bmm(basis_t.expand(Bb, px, 6), coef)  # (Bb, px, kb) log α before clamps
+                la.clamp_(min=_LOG_ALPHA_FLOOR, max=log_amax)
+                alpha = la.exp_()
+                torch.threshold_(alpha, ALPHA_MIN, 0.0)
+                onem = torch.sub(1.0, alpha)
+                q = alpha.div_(onem)  # α/(1−α) ≤ 99; also what the backward needs
+                if carry is not None:
+                    onem[:, :, 0].mul_(carry)  # T carried in from the previous block
+                T = torch.cumprod(onem, dim=2)
+                del onem
+                # Early stop: the Gaussian that would take T to T_STOP or below, and all behind it, get no
+                # weight. Zeroing those T and using w = α/(1−α)·T_incl (= α·T_excl where kept) needs no mask.
+                torch.threshold_(T, T_STOP, 0.0)
+                carry = T[:, :, -1].clone()
+                w = T.mul_(q)
+                del T
+                part = torch.bmm(f_blk.transpose(1, 2), w.transpose(1, 2))  # (Bb, C, px)
+                if acc is None:
+                    acc = part
+                elif alive is None:
+                    acc.add_(part)
+                else:
+                    acc.index_add_(0, alive, part)
+                done += Bb * px * (k1 - k0)
+                if need_grad:
+                    # q of dropped pairs is not zeroed: their s and suffix terms are zero, so it never counts.
+                    blocks.append((alive, k0, k1, w, q))
+            out_tiles[tiles] = acc
             if need_grad:
-                # q of dropped pairs is not zeroed: their s and suffix terms are zero, so it never counts.
-                saved.append((w, q))
+                saved.append(blocks)
+        plan.elements = done
         ctx.plan = plan
         ctx.saved_chunks = saved
         ctx.save_for_backward(table)
@@ -343,6 +384,8 @@ class _Composite(torch.autograd.Function):
         tile = plan.tile
         dtype = table.dtype
         D = table.shape[1]
+        C = D - 6
+        px = tile * tile
         basis, _ = _tile_basis(tile, dtype)
         g_tiles = _tile(grad_img, plan)  # (n_tiles, C, px)
         d_table = torch.zeros_like(table)
@@ -350,23 +393,50 @@ class _Composite(torch.autograd.Function):
         amax = torch.tensor(math.log(ALPHA_MAX), dtype=dtype).exp()
         qmax = float(amax / (1 - amax)) * (1 - 1e-6)
         log_omax = math.log(ALPHA_MAX) - 1e-6
-        for (tiles, lists), (w, q) in zip(plan.chunks, ctx.saved_chunks):
+        for (tiles, lists, _), blocks in zip(plan.chunks, ctx.saved_chunks):
             B, Kc = lists.shape
             flat = lists.reshape(-1)
             tab = table.index_select(0, flat).reshape(B, Kc, D)
-            g = g_tiles[tiles]  # (B, C, px)
-            d_f = torch.bmm(g, w)  # (B, C, K)
-            s = torch.bmm(g.transpose(1, 2), tab[..., 6:].transpose(1, 2))  # dL/dw (B, px, K)
-            s.mul_(w)
-            suffix = torch.cumsum(s, dim=2)
-            torch.sub(suffix[:, :, -1:], suffix, out=suffix)  # Σ_{j>k} s_j
-            s.addcmul_(q, suffix, value=-1.0)  # dL/dlog α = s − q·suffix
-            del suffix
-            # The 0.99 clamp is not differentiated (Inria convention); only opacities ≥ 0.99 can reach it.
-            if float(tab[..., 5].max()) >= log_omax:
-                s.masked_fill_(q >= qmax, 0.0)
-            dcoef = torch.matmul(basis, s)  # (B, 6, K)
-            del s
+            g_all = g_tiles[tiles]  # (B, C, px)
+            clamp_possible = float(tab[..., 5].max()) >= log_omax
+            dcoef = tab.new_zeros(B, 6, Kc)
+            d_f = tab.new_zeros(B, C, Kc)
+            later = None  # (B, px) Σ s over the blocks already done (those behind)
+            for alive, k0, k1, w, q in reversed(blocks):
+                if alive is None:
+                    g = g_all
+                    f_blk = tab[:, k0:k1, 6:]
+                else:
+                    g = g_all[alive]
+                    f_blk = tab[alive, k0:k1, 6:]
+                df = torch.bmm(g, w)  # (Bb, C, kb)
+                s = torch.bmm(g.transpose(1, 2), f_blk.transpose(1, 2))  # dL/dw (Bb, px, kb)
+                s.mul_(w)
+                suffix = torch.cumsum(s, dim=2)
+                tot = suffix[:, :, -1].clone()
+                if later is None:
+                    tail = tot
+                    later = tab.new_zeros(B, px)
+                else:
+                    tail = tot + (later if alive is None else later[alive])
+                torch.sub(tail[:, :, None], suffix, out=suffix)  # Σ_{j>k} s_j
+                if alive is None:
+                    later.add_(tot)
+                else:
+                    later.index_add_(0, alive, tot)
+                s.addcmul_(q, suffix, value=-1.0)  # dL/dlog α = s − q·suffix
+                del suffix
+                # The 0.99 clamp is not differentiated (Inria convention); only opacities ≥ 0.99 can reach it.
+                if clamp_possible:
+                    s.masked_fill_(q >= qmax, 0.0)
+                dc = torch.matmul(basis, s)  # (Bb, 6, kb)
+                del s
+                if alive is None:
+                    dcoef[:, :, k0:k1] = dc
+                    d_f[:, :, k0:k1] = df
+                else:
+                    dcoef[alive, :, k0:k1] = dc
+                    d_f[alive, :, k0:k1] = df
             _, mx, my = _coefficients(tab[..., :6], tiles, plan.tiles_x, tile)
             a, b, c = tab[..., 2], tab[..., 3], tab[..., 4]
             g0, g1, g2, g3, g4, g5 = dcoef.unbind(1)
