@@ -44,6 +44,7 @@ T_STOP = 1e-4
 EPS2D = 0.3
 """Low-pass added to the 2D covariance, px² (Inria and gsplat)."""
 _LOG_ALPHA_FLOOR = -30.0  # exp below about -87 takes float32's slow denormal path; -30 is far under 1/255
+_LOG_ALPHA_FLOOR_F64 = -200.0  # the same floor for float64 (its underflow starts near -708)
 _CLAMP_FOV = 1.3  # x/z, y/z clamped to the frustum widened by 30 % (Inria: 1.3·tan(fov/2), gsplat: +0.3·tan)
 
 
@@ -190,11 +191,11 @@ class _Plan:
     chunks: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]  # (tile ids (B,), padded lists (B, K), pad = P; counts (B,))
     pairs: int  # tile-Gaussian pairs
     elements: int  # padded dense elements over all chunks (pixels × list entries); after compositing, those composited
-    block: int = 64  # list entries composited per step (tiles whose pixels have all stopped leave between steps)
+    block: int = 32  # list entries composited per step (tiles whose pixels have all stopped leave between steps)
 
 
 def _plan_tiles(mean2d: torch.Tensor, radius: torch.Tensor, width: int, height: int, tile: int,
-                chunk_elements: int, block: int = 64) -> _Plan:
+                chunk_elements: int, block: int = 32) -> _Plan:
     P = mean2d.shape[0]
     tiles_x, tiles_y = -(-width // tile), -(-height // tile)
     if P == 0:
@@ -206,28 +207,47 @@ def _plan_tiles(mean2d: torch.Tensor, radius: torch.Tensor, width: int, height: 
     ty0 = torch.floor((m[:, 1] - r + 0.5) / tile).clamp(0, tiles_y - 1).long()
     ty1 = torch.floor((m[:, 1] + r + 0.5) / tile).clamp(0, tiles_y - 1).long()
     nx, ny = tx1 - tx0 + 1, ty1 - ty0 + 1
-    cnt = nx * ny
-    total = int(cnt.sum())
-    gid = torch.repeat_interleave(torch.arange(P), cnt)
-    start = torch.cumsum(cnt, 0) - cnt
-    local = torch.arange(total) - torch.repeat_interleave(start, cnt)
-    nxg = nx[gid]
-    txi = tx0[gid] + local % nxg
-    tyi = ty0[gid] + local // nxg
-    # Drop tiles of the support box that the support circle misses: the α ≥ 1/255 region lies within
-    # radius r of the centre, so a tile whose pixel-centre rectangle is farther than r is empty.
-    mg, rg = m[gid], r[gid]
-    ddx = torch.clamp(torch.maximum(txi * tile - mg[:, 0], mg[:, 0] - (txi * tile + tile - 1)), min=0)
-    ddy = torch.clamp(torch.maximum(tyi * tile - mg[:, 1], mg[:, 1] - (tyi * tile + tile - 1)), min=0)
-    hit = torch.nonzero(ddx * ddx + ddy * ddy <= rg * rg).squeeze(1)
-    gid = gid[hit]
-    tid = tyi[hit] * tiles_x + txi[hit]
-    total = int(gid.numel())
+    mx, my, r2 = m[:, 0], m[:, 1], r * r
+
+    def circle_hit(txi, tyi, cx, cy, rr):
+        # Drop tiles of the support box that the support circle misses: the α ≥ 1/255 region lies within
+        # radius r of the centre, so a tile whose pixel-centre rectangle is farther than r is empty.
+        ddx = torch.clamp(torch.maximum(txi * tile - cx, cx - (txi * tile + tile - 1)), min=0)
+        ddy = torch.clamp(torch.maximum(tyi * tile - cy, cy - (tyi * tile + tile - 1)), min=0)
+        return ddx * ddx + ddy * ddy <= rr
+
+    # Gaussians whose box spans at most S × S tiles (nearly all): a dense (P, S²) grid of candidate
+    # tiles, no gathers. Sort keys tile·P + Gaussian (unique), so one sort orders by tile, then depth.
+    S = 3
+    small = (nx <= S) & (ny <= S)
+    off = torch.arange(S * S)
+    ox, oy = off % S, off // S
+    txi = tx0[:, None] + ox
+    tyi = ty0[:, None] + oy
+    ok = (ox < nx[:, None]) & (oy < ny[:, None]) & small[:, None]
+    ok &= circle_hit(txi.to(m.dtype), tyi.to(m.dtype), mx[:, None], my[:, None], r2[:, None])
+    keys = [((tyi * tiles_x + txi) * P + torch.arange(P)[:, None])[ok]]
+    big = torch.nonzero(~small).squeeze(1)
+    if big.numel():
+        cnt = nx[big] * ny[big]
+        total = int(cnt.sum())
+        gid = torch.repeat_interleave(big, cnt)
+        start = torch.cumsum(cnt, 0) - cnt
+        local = torch.arange(total) - torch.repeat_interleave(start, cnt)
+        nxg = nx[gid]
+        txi = tx0[gid] + local % nxg
+        tyi = ty0[gid] + local // nxg
+        hit = circle_hit(txi.to(m.dtype), tyi.to(m.dtype), mx[gid], my[gid], r2[gid])
+        keys.append(((tyi * tiles_x + txi) * P + gid)[hit])
+    key = torch.cat(keys) if len(keys) > 1 else keys[0]
+    if tiles_x * tiles_y * P < 2**31:
+        key = key.int()  # an int32 sort is about 2× faster
+    key = torch.sort(key).values.long()
+    total = int(key.numel())
     if total == 0:
-        return _Plan(tile, tiles_x, tiles_y, [], 0, 0)
-    # Gaussians are already front to back, so a stable sort by tile keeps depth order inside each tile.
-    tid, perm = torch.sort(tid, stable=True)
-    gid = gid[perm]
+        return _Plan(tile, tiles_x, tiles_y, [], 0, 0, block)
+    tid = torch.div(key, P, rounding_mode="floor")
+    gid = key - tid * P
     n_tiles = tiles_x * tiles_y
     counts = torch.bincount(tid, minlength=n_tiles)
     tstart = torch.cumsum(counts, 0) - counts
@@ -312,6 +332,10 @@ class _Composite(torch.autograd.Function):
         need_grad = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
         log_amax = math.log(ALPHA_MAX)
         kb = plan.block
+        log_amin = math.log(ALPHA_MIN)
+        floor = _LOG_ALPHA_FLOOR if dtype != torch.float64 else _LOG_ALPHA_FLOOR_F64
+        # α = o·e^{-σ} ≤ o, so the 0.99 clamp can only bind when some opacity reaches it.
+        clamp_max = geom.shape[0] > 0 and float(geom[:, 5].max()) >= log_amax - 1e-6
         done = 0
         for tiles, lists, cnt in plan.chunks:
             B, Kc = lists.shape
@@ -342,9 +366,12 @@ class _Composite(torch.autograd.Function):
                     f_blk = tab[alive, k0:k1, 6:]
                 Bb = coef.shape[0]
                 la = torch.bmm(basis_t.expand(Bb, px, 6), coef)  # (Bb, px, kb) log α before clamps
-                la.clamp_(min=_LOG_ALPHA_FLOOR, max=log_amax)
+                # α < 1/255 is skipped: such exponents go to the floor (α ≈ 1e-13, which changes no T in
+                # float32) in the same pass that keeps exp off its slow underflow path.
+                torch.threshold_(la, log_amin, floor)
+                if clamp_max:
+                    la.clamp_(max=log_amax)
                 alpha = la.exp_()
-                torch.threshold_(alpha, ALPHA_MIN, 0.0)
                 onem = torch.sub(1.0, alpha)
                 q = alpha.div_(onem)  # α/(1−α) ≤ 99; also what the backward needs
                 if carry is not None:
@@ -394,8 +421,11 @@ class _Composite(torch.autograd.Function):
         qmax = float(amax / (1 - amax)) * (1 - 1e-6)
         log_omax = math.log(ALPHA_MAX) - 1e-6
         for (tiles, lists, _), blocks in zip(plan.chunks, ctx.saved_chunks):
-            B, Kc = lists.shape
-            flat = lists.reshape(-1)
+            if not blocks:
+                continue
+            # Entries behind the chunk's last composited block have no gradient: leave them out.
+            B, Kc = lists.shape[0], blocks[-1][2]
+            flat = lists[:, :Kc].reshape(-1)
             tab = table.index_select(0, flat).reshape(B, Kc, D)
             g_all = g_tiles[tiles]  # (B, C, px)
             clamp_possible = float(tab[..., 5].max()) >= log_omax
