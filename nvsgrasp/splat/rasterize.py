@@ -12,7 +12,9 @@ The pipeline per view (specs.md §7):
    padded to the chunk's longest list; per chunk log α is one small GEMM of a 6-term polynomial basis
    in tile-centred pixel coordinates with per-(tile, Gaussian) coefficients; α = min(0.99, o·e^{-σ}),
    α < 1/255 skipped; T = cumprod(1 − α); a pixel stops before the Gaussian that would take T to
-   1e-4 or below (Inria's early stop); weights w = α·T_before; output = w @ [r, g, b, z, 1]. The backward
+   1e-4 or below (Inria's early stop); weights w = α·T_before; output = w @ [r, g, b, z, 1]. Each chunk
+   runs in blocks of 32 list entries with T carried across; tiles whose pixels have all stopped leave
+   between blocks (per-tile early stop), in forward and backward. The backward
    uses dL/dlog α_k = s_k − α_k/(1−α_k)·Σ_{j>k} s_j with s = w·dL/dw, so only w and α/(1−α) are saved.
    As in the Inria rasterizer the 0.99 clamp is not differentiated.
 
