@@ -60,14 +60,20 @@ def bench_contact_graspnet(repeats: int) -> None:
               f"median {statistics.median(walls):.3f} s over {repeats}; process CPU best {min(cpus):.3f} s; "
               f"best run (wall): {brk} s")
     det = get_detector("contact_graspnet")
+    walls, gs = _time_detect(det, pts, cols, cfg, repeats)
+    print(f"contact_graspnet detect() incl. conversion + width re-estimation, synthetic view: best "
+          f"{min(walls):.3f} s, median {statistics.median(walls):.3f} s, {len(gs)} grasps")
+
+
+def _time_detect(det, pts, cols, cfg, repeats: int):
+    """Wall seconds of ``repeats`` detect() calls after one warm-up, and the last result."""
     det.detect(pts, cols, cfg)
     walls = []
     for _ in range(repeats):
         t = time.perf_counter()
         gs = det.detect(pts, cols, cfg)
         walls.append(time.perf_counter() - t)
-    print(f"contact_graspnet detect() incl. conversion + width re-estimation, synthetic view: best "
-          f"{min(walls):.3f} s, median {statistics.median(walls):.3f} s, {len(gs)} grasps")
+    return walls, gs
 
 
 def bench_antipodal(repeats: int) -> None:
@@ -75,12 +81,7 @@ def bench_antipodal(repeats: int) -> None:
 
     (pts, cols), cfg = _synthetic_view_cloud("antipodal", 20000)
     det = get_detector("antipodal")
-    det.detect(pts, cols, cfg)
-    walls = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        gs = det.detect(pts, cols, cfg)
-        walls.append(time.perf_counter() - t)
+    walls, gs = _time_detect(det, pts, cols, cfg, repeats)
     print(f"antipodal detect(), synthetic view 0, {len(pts)} points: best {min(walls):.3f} s, "
           f"median {statistics.median(walls):.3f} s over {repeats}, {len(gs)} grasps")
 

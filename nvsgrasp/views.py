@@ -162,6 +162,13 @@ def select_views(scene_or_poses, cfg: ViewsConfig) -> pd.DataFrame:
     )
 
 
+def poses_from_column(column) -> np.ndarray:
+    """(V, 4, 4) float64 poses from a ``pose`` column (16 floats per row, row-major)."""
+    if len(column) == 0:
+        return np.zeros((0, 4, 4))
+    return np.stack([np.asarray(p, dtype=np.float64).reshape(4, 4) for p in column])
+
+
 def view_poses(views: pd.DataFrame) -> np.ndarray:
     """(V, 4, 4) float64 poses from a views table's ``pose`` column."""
-    return np.stack([np.asarray(p, dtype=np.float64).reshape(4, 4) for p in views["pose"]]) if len(views) else np.zeros((0, 4, 4))
+    return poses_from_column(views["pose"])

@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 
 from nvsgrasp.grasps import GRASPNET_COLUMNS, PROVENANCE_COLUMNS, GraspSet
+from nvsgrasp.views import poses_from_column
 from storage.store import ArtifactError, ArtifactRef, ArtifactStore
 
 
@@ -104,10 +105,8 @@ def poses_to_column(poses: np.ndarray) -> list[list[float]]:
 
 
 def column_to_poses(column: pd.Series) -> np.ndarray:
-    """A ``pose`` column (16 floats per row) -> (N, 4, 4) float64."""
-    if len(column) == 0:
-        return np.zeros((0, 4, 4))
-    return np.stack([np.asarray(p, dtype=np.float64).reshape(4, 4) for p in column])
+    """A ``pose`` column (16 floats per row) -> (N, 4, 4) float64 (the views table's own rule)."""
+    return poses_from_column(column)
 
 
 # ---------------------------------------------------------------------- load
