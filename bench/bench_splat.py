@@ -31,6 +31,7 @@ from nvsgrasp.data.synthetic import generate_dataset
 from nvsgrasp.geometry import invert
 from nvsgrasp.splat import fit_splat, image_metrics, init_gaussians, render_splat
 from nvsgrasp.splat.dense import rasterize_dense
+from nvsgrasp.splat.metrics import seen_mask
 from nvsgrasp.splat.model import PARAM_KEYS, concat_params
 from nvsgrasp.splat.rasterize import rasterize
 from nvsgrasp.views import novel_dataset_view_ids, real_view_ids
@@ -107,17 +108,17 @@ def section_fit(sc, profile: str, every: int, sets: list[str]) -> None:
     deps = np.stack([sc.depth(i) for i in rid])
     n_rgb = [sc.rgb(i) for i in nid]
     n_dep = [sc.depth(i) for i in nid]
+    # "seen": GT pixels whose surface point some real view observes (metrics.seen_mask; GT geometry
+    # only): pixels no real view sees cannot be fitted, they cap the all-pixel figures.
+    n_seen = [seen_mask(n_dep[j], sc.poses[v], sc.K, deps, sc.poses[rid]) for j, v in enumerate(nid)]
     rows = []
 
     def evaluate(params):
         r = render_splat(params, sc.poses[nid], sc.K, sc.width, sc.height, cfg)
         out = []
         for j in range(len(nid)):
-            m = image_metrics(r.rgb[j], r.depth[j], n_rgb[j], n_dep[j])
-            # "covered": the same metrics on the GT-valid pixels the render also covers (valid), which
-            # separates fit quality from pixels no real view sees (those render black, depth 0).
-            c = image_metrics(r.rgb[j], r.depth[j], n_rgb[j], n_dep[j] * r.valid[j])
-            m.update({"cov_psnr": c["psnr"], "cov_depth_l1": c["depth_l1"], "covered": c["valid_fraction"] / max(m["valid_fraction"], 1e-12)})
+            m = image_metrics(r.rgb[j], r.depth[j], n_rgb[j], n_dep[j], seen=n_seen[j])
+            m["rendered"] = float((r.valid[j] & (n_dep[j] > 0)).sum() / max((n_dep[j] > 0).sum(), 1))
             out.append(m)
         return out
 
@@ -129,24 +130,25 @@ def section_fit(sc, profile: str, every: int, sets: list[str]) -> None:
     fit = fit_splat(rgbs, deps, sc.poses[rid], sc.K, cfg, callback=cb, callback_every=every)
     h = fit.history
     print(f"(wall incl. evaluation {time.perf_counter() - t0:.1f} s, process CPU {time.process_time() - c0:.1f} s)")
-    print("iterations | fit s | gaussians | novel PSNR dB | MS-SSIM | depth L1 mm | covered: PSNR dB | depth L1 mm | fraction")
+    print("iterations | fit s | gaussians | all: PSNR dB | MS-SSIM | depth L1 mm | seen: PSNR dB | depth L1 mm "
+          "| seen fraction | rendered fraction")
     for it, n, ms in rows:
         el = 0.0 if it == 0 else float(h["elapsed_s"][it - 1])
         print(
-            f"{it:10d} | {el:5.1f} | {n:9d} | {np.mean([m['psnr'] for m in ms]):13.2f} | "
+            f"{it:10d} | {el:5.1f} | {n:9d} | {np.mean([m['psnr'] for m in ms]):12.2f} | "
             f"{np.mean([m['ms_ssim'] for m in ms]):7.4f} | {1000 * np.mean([m['depth_l1'] for m in ms]):11.2f} | "
-            f"{np.mean([m['cov_psnr'] for m in ms]):16.2f} | {1000 * np.mean([m['cov_depth_l1'] for m in ms]):11.2f} | "
-            f"{np.mean([m['covered'] for m in ms]):.3f}"
+            f"{np.mean([m['psnr_seen'] for m in ms]):13.2f} | {1000 * np.mean([m['depth_l1_seen'] for m in ms]):11.2f} | "
+            f"{np.mean([m['seen_fraction'] for m in ms]):13.3f} | {np.mean([m['rendered'] for m in ms]):.3f}"
         )
     it_t = h["iter_time_s"]
     if len(it_t):
         print(f"iteration time: median {np.median(it_t):.3f} s, mean {it_t.mean():.3f} s; "
               f"fit total {h['elapsed_s'][-1]:.1f} s (init {h['init_time_s'][0]:.2f} s); "
               f"Gaussians added per view {h['num_added'].tolist()}")
-    print("per novel view (final): view_id | PSNR dB | MS-SSIM | depth L1 mm | covered PSNR dB | covered fraction")
+    print("per novel view (final): view_id | PSNR dB | MS-SSIM | depth L1 mm | seen PSNR dB | seen depth L1 mm | seen fraction")
     for vid, m in zip(nid, rows[-1][2]):
         print(f"{vid:7d} | {m['psnr']:7.2f} | {m['ms_ssim']:7.4f} | {1000 * m['depth_l1']:11.2f} | "
-              f"{m['cov_psnr']:15.2f} | {m['covered']:.3f}")
+              f"{m['psnr_seen']:12.2f} | {1000 * m['depth_l1_seen']:16.2f} | {m['seen_fraction']:.3f}")
     print(f"peak RSS of this process after the fit: {_peak_rss_mb():.0f} MB")
     print(describe())
 

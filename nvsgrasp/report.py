@@ -11,7 +11,8 @@ these return (storage owns the paths). Definitions, per scene and post-processin
   The paper's Fig. 3 is the histogram over scenes of the FC gain, Fig. 4 that of the covered-object
   gain, one per branch.
 * reconstruction (paper Sec. IV-A): PSNR, MS-SSIM, LPIPS (when available) and depth L1 averaged
-  over every scored view, per view kind and over all.
+  over every scored view, per view kind and over all; also PSNR and depth L1 over the pixels some real
+  view observes and the share of such pixels (nvsgrasp.splat.metrics.seen_mask).
 
 Figures are drawn with matplotlib's object API (``Figure``, no pyplot), which is safe in worker
 threads and needs no display.
@@ -31,7 +32,7 @@ from nvsgrasp.grasps import GraspSet
 
 SETS = ("real", "nvs", "real+nvs")
 COUNT_COLUMNS = ["n_grasps", "n_fc", "n_fc_collision_free", "n_objects", "n_covered", "coverage"]
-METRIC_COLUMNS = ["psnr", "ms_ssim", "lpips", "depth_l1"]
+METRIC_COLUMNS = ["psnr", "ms_ssim", "lpips", "depth_l1", "psnr_seen", "depth_l1_seen", "seen_fraction"]
 
 
 @dataclass(frozen=True)
@@ -41,7 +42,7 @@ class SceneResult:
     Attributes:
         scene: scene id (folder name).
         summaries: branch -> eval summary table (one row per set, columns set + COUNT_COLUMNS).
-        metrics: render metrics table (view_id, kind, psnr, ms_ssim, lpips, depth_l1), may be empty.
+        metrics: render metrics table (view_id, kind, METRIC_COLUMNS), may be empty.
     """
 
     scene: str
@@ -119,7 +120,7 @@ def contributions_table(counts: pd.DataFrame) -> pd.DataFrame:
 def reconstruction_table(results: Sequence[SceneResult]) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(per-scene means, dataset means) of the render metrics, by view kind and over all views.
 
-    LPIPS is NaN where it was not computed. Columns: [scene,] kind, n_views, psnr, ms_ssim, lpips, depth_l1.
+    LPIPS is NaN where it was not computed. Columns: [scene,] kind, n_views, then METRIC_COLUMNS.
     """
     frames = [r.metrics.assign(scene=r.scene) for r in results if len(r.metrics)]
     cols = ["kind", "n_views", *METRIC_COLUMNS]
@@ -299,7 +300,10 @@ def build_report(
     lines += ["## Histograms (paper Figs. 3 and 4)", ""]
     for b in branches:
         lines.append(f"![FC gain, {b}](fig3_fc_gain_{b}.png) ![coverage gain, {b}](fig4_covered_gain_{b}.png)")
-    lines += ["", "## Reconstruction (paper Sec. IV-A)", "", markdown_table(recon)]
+    lines += ["", "## Reconstruction (paper Sec. IV-A)", "",
+              "psnr, ms_ssim, depth_l1 (m): SplaTAM's definitions over every pixel with GT depth; psnr_seen, "
+              "depth_l1_seen: the same over the pixels some real view observes (seen_fraction of them), "
+              "which no fit can reconstruct otherwise.", "", markdown_table(recon)]
     lines += ["## Contributions per scene", "", markdown_table(contrib)]
     lines += ["## Counts per scene, branch and set", "", markdown_table(counts)]
     if scene_figures:

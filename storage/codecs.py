@@ -22,7 +22,7 @@ from storage.store import ArtifactError, ArtifactRef, ArtifactStore
 # Required columns per table payload (DESIGN.md §4); extra columns are allowed.
 VIEWS_COLUMNS = ["view_id", "kind", "pose", "has_gt", "source"]
 OBJECTS_COLUMNS = ["object_id", "name", "mesh_path", "pose"]
-METRICS_COLUMNS = ["view_id", "kind", "psnr", "ms_ssim", "lpips", "depth_l1"]
+METRICS_COLUMNS = ["view_id", "kind", "psnr", "ms_ssim", "lpips", "depth_l1", "psnr_seen", "depth_l1_seen", "seen_fraction"]
 EVAL_COLUMNS = ["set", "owner_object_id", "min_mu", "fc", "collision", "fc_collision_free"]
 SUMMARY_COLUMNS = ["set", "n_grasps", "n_fc", "n_fc_collision_free", "n_objects", "n_covered", "coverage"]
 GRASP_COLUMNS = [*GRASPNET_COLUMNS, *PROVENANCE_COLUMNS]

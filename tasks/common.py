@@ -24,7 +24,7 @@ from storage.store import timed
 
 #: Bump a stage's version when its algorithm or payload changes: old artifacts then stop matching.
 STAGE_VERSIONS: dict[str, int] = {
-    "load": 1, "views": 1, "splat": 1, "render": 1, "detect": 1, "post": 1, "eval": 1,
+    "load": 1, "views": 1, "splat": 1, "render": 2, "detect": 1, "post": 1, "eval": 1,
 }
 
 #: Options every stage task shares: the artifact store is the only cache (DESIGN §5), so Prefect

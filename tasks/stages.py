@@ -129,25 +129,30 @@ def render_task(
     store = ArtifactStore(artifacts)
 
     def compute():
-        from nvsgrasp.splat import image_metrics, render_splat
+        from nvsgrasp.splat import image_metrics, render_splat, seen_mask
 
         set_torch_threads(torch_threads)
         sc = open_scene(si)
         views = codecs.read_views(store, views_ref)
         params, _ = codecs.read_splat(store, splat_ref)
-        out = render_splat(params, codecs.column_to_poses(views["pose"]), sc.K, sc.width, sc.height, cfg)
+        poses = codecs.column_to_poses(views["pose"])
+        out = render_splat(params, poses, sc.K, sc.width, sc.height, cfg)
         rgb, depth = out.rgb, out.depth
+        real = (views["kind"] == "real").to_numpy()
+        real_depths = np.stack([sc.depth(int(v)) for v in views["view_id"][real]])
         rows = []
         for k, row in enumerate(views.itertuples(index=False)):
             if not row.has_gt:
                 continue
-            m = image_metrics(rgb[k], depth[k], sc.rgb(int(row.view_id)), sc.depth(int(row.view_id)))
+            gt_depth = sc.depth(int(row.view_id))
+            seen = seen_mask(gt_depth, poses[k], sc.K, real_depths, poses[real])
+            m = image_metrics(rgb[k], depth[k], sc.rgb(int(row.view_id)), gt_depth, seen=seen)
             rows.append({"view_id": int(row.view_id), "kind": row.kind,
-                         **{c: _opt_float(m.get(c)) for c in ("psnr", "ms_ssim", "lpips", "depth_l1")}})
+                         **{c: _opt_float(m.get(c)) for c in codecs.METRICS_COLUMNS[2:]}})
         metrics = pd.DataFrame(rows, columns=codecs.METRICS_COLUMNS).astype(
-            {"view_id": "int64", "psnr": "float64", "ms_ssim": "float64", "lpips": "float64", "depth_l1": "float64"})
+            {"view_id": "int64", **{c: "float64" for c in codecs.METRICS_COLUMNS[2:]}})
         summary = {f"mean_{c}_{kind}": float(metrics.loc[metrics["kind"] == kind, c].mean())
-                   for kind in ("real", "novel") for c in ("psnr", "ms_ssim", "depth_l1")
+                   for kind in ("real", "novel") for c in ("psnr", "ms_ssim", "depth_l1", "psnr_seen", "depth_l1_seen")
                    if (metrics["kind"] == kind).any()}
         summary["n_views"] = len(views)
         files = codecs.encode_render(views["view_id"].to_numpy(np.int64), rgb, depth, out.valid, metrics,

@@ -11,7 +11,7 @@ See docs/splat.md.
 """
 
 from nvsgrasp.splat.fit import FitResult, fit_splat
-from nvsgrasp.splat.metrics import image_metrics
+from nvsgrasp.splat.metrics import image_metrics, seen_mask
 from nvsgrasp.splat.model import PARAM_KEYS, init_gaussians
 from nvsgrasp.splat.rasterize import rasterize
 from nvsgrasp.splat.render import RenderResult, render_splat
@@ -22,6 +22,7 @@ __all__ = [
     "RenderResult",
     "fit_splat",
     "image_metrics",
+    "seen_mask",
     "init_gaussians",
     "rasterize",
     "render_splat",

@@ -10,6 +10,11 @@
   standard weights renormalised to sum 1, computed with pytorch_msssim's own per-scale SSIM; the
   scales used are returned as ``ms_ssim_levels``. Below 11 px it is None.
 * Depth L1: Σ_valid |rendered − GT| / #valid, m.
+* Seen pixels (:func:`seen_mask`, our addition): the GT pixels whose surface point some real view
+  observes (it projects inside that view and agrees with its depth). Pixels no real view sees cannot
+  be reconstructed by any fit; ``psnr_seen`` / ``depth_l1_seen`` are the same metrics with the mask
+  narrowed to the seen pixels (so they measure the fit, the all-pixel figures measure the fit and the
+  views' coverage). The mask depends on GT geometry only, never on the render.
 * LPIPS: None. SplaTAM uses AlexNet-LPIPS (torchmetrics); its backbone weights come from
   torchvision's download server, which no PyPI package ships, so it cannot be had offline here.
   It is reported as unavailable, never approximated.
@@ -81,14 +86,74 @@ def ms_ssim(pred: np.ndarray, gt: np.ndarray) -> tuple[float | None, int]:
     return float(torch.prod(vals ** weights.view(-1, 1, 1), dim=0).mean()), levels
 
 
+def seen_mask(
+    depth: np.ndarray,
+    pose: np.ndarray,
+    K: np.ndarray,
+    real_depths: np.ndarray,
+    real_poses: np.ndarray,
+    abs_tol_m: float = 0.005,
+    rel_tol: float = 0.02,
+) -> np.ndarray:
+    """Pixels of a view whose GT surface point is observed by at least one real view.
+
+    A pixel with GT depth is seen when its back-projected point, moved into some real camera, lands
+    on a pixel of that view (nearest pixel, GraspNet's convention u = fx·x/z + cx) whose real depth
+    agrees with the point's depth within ``max(abs_tol_m, rel_tol · z)`` (not occluded, not off the image).
+
+    Args:
+        depth: (H, W) GT depth of the view, m; 0 = none.
+        pose: (4, 4) T_scene←cam of the view.
+        K: (3, 3) intrinsics shared by all views, px.
+        real_depths: (M, H', W') depth of the real views, m.
+        real_poses: (M, 4, 4) T_scene←cam of the real views.
+        abs_tol_m, rel_tol: depth agreement tolerance.
+
+    Returns:
+        (H, W) bool; False where the view has no GT depth.
+    """
+    from nvsgrasp.geometry import backproject, invert, project, transform_points
+
+    depth = np.asarray(depth)
+    real_depths = np.asarray(real_depths)
+    if real_depths.ndim != 3 or len(real_depths) != len(real_poses):
+        raise ValueError(f"real_depths: expected (M, H, W) with M = len(real_poses) = {len(real_poses)}, "
+                         f"got shape {real_depths.shape}")
+    pts_cam, pix = backproject(depth, K)
+    pts = transform_points(np.asarray(pose, dtype=np.float64), pts_cam.astype(np.float64))
+    seen = np.zeros(len(pix), bool)
+    Hr, Wr = real_depths.shape[1:]
+    for d_r, P_r in zip(real_depths, real_poses):
+        uv, z = project(transform_points(invert(P_r), pts), K)
+        with np.errstate(invalid="ignore"):
+            u = np.floor(uv[:, 0] + 0.5)
+            v = np.floor(uv[:, 1] + 0.5)
+            inside = (u >= 0) & (u < Wr) & (v >= 0) & (v < Hr) & (z > 0)
+        ui, vi = u[inside].astype(np.int64), v[inside].astype(np.int64)
+        dr = d_r[vi, ui].astype(np.float64)
+        zi = z[inside]
+        ok = np.isfinite(dr) & (dr > 0) & (np.abs(dr - zi) <= np.maximum(abs_tol_m, rel_tol * zi))
+        seen[np.flatnonzero(inside)[ok]] = True
+    out = np.zeros(depth.shape, bool)
+    out.reshape(-1)[pix[seen]] = True
+    return out
+
+
 def image_metrics(
-    rgb_pred: np.ndarray, depth_pred: np.ndarray, rgb_gt: np.ndarray, depth_gt: np.ndarray
+    rgb_pred: np.ndarray,
+    depth_pred: np.ndarray,
+    rgb_gt: np.ndarray,
+    depth_gt: np.ndarray,
+    seen: np.ndarray | None = None,
 ) -> dict[str, float | int | None]:
     """PSNR, MS-SSIM, LPIPS and depth L1 of one rendered view against its ground truth.
 
     Args:
         rgb_pred, rgb_gt: (H, W, 3) uint8 (or float in [0, 1]) colour images.
         depth_pred, depth_gt: (H, W) depth, m; 0 = none. GT depth > 0 defines the evaluated pixels.
+        seen: optional (H, W) bool (:func:`seen_mask`): also report ``psnr_seen``, ``depth_l1_seen``
+            (the same definitions with the mask narrowed to seen pixels) and ``seen_fraction`` (share
+            of the GT-valid pixels that are seen).
 
     Returns:
         dict with ``psnr`` (dB), ``ms_ssim`` (None below 11 px), ``ms_ssim_levels`` (scales used),
@@ -122,7 +187,7 @@ def image_metrics(
     n_valid = int(valid.sum())
     dpm = np.where(valid, np.nan_to_num(dp), 0.0)
     depth_l1 = float(np.abs(dpm - np.where(valid, dg, 0.0)).sum() / n_valid) if n_valid else None
-    return {
+    out = {
         "psnr": psnr,
         "ms_ssim": msv,
         "ms_ssim_levels": levels,
@@ -130,3 +195,15 @@ def image_metrics(
         "depth_l1": depth_l1,
         "valid_fraction": n_valid / valid.size,
     }
+    if seen is not None:
+        seen = np.asarray(seen, bool)
+        if seen.shape != valid.shape:
+            raise ValueError(f"seen: expected shape {valid.shape} (the images' H, W), got {seen.shape}")
+        sv = seen & valid
+        ms = sv[..., None].astype(np.float64)
+        mse_s = (((p - g) * ms) ** 2).reshape(-1, 3).mean(axis=0)
+        out["psnr_seen"] = float(np.mean([math.inf if e == 0 else -10.0 * math.log10(e) for e in mse_s]))
+        n_seen = int(sv.sum())
+        out["depth_l1_seen"] = float(np.abs(dpm - np.where(valid, dg, 0.0))[sv].sum() / n_seen) if n_seen else None
+        out["seen_fraction"] = n_seen / n_valid if n_valid else 0.0
+    return out

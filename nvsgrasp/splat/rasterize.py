@@ -15,7 +15,8 @@ The pipeline per view (specs.md §7):
    1e-4 or below (Inria's early stop); weights w = α·T_before; output = w @ [r, g, b, z, 1]. Each chunk
    runs in blocks of 32 list entries with T carried across; tiles whose pixels have all stopped leave
    between blocks (per-tile early stop), in forward and backward. The backward
-   uses dL/dlog α_k = s_k − α_k/(1−α_k)·Σ_{j>k} s_j with s = w·dL/dw, so only w and α/(1−α) are saved.
+   uses dL/dlog α_k = s_k − α_k/(1−α_k)·Σ_{j>k} s_j with s = w·dL/dw, so only w and α/(1−α) per block
+   and each chunk's gathered (mx, my, a, b, c, log o, features) table are saved.
    As in the Inria rasterizer the 0.99 clamp is not differentiated.
 
 Outputs per pixel: colour Σ wᵢcᵢ (black background), depth Σ wᵢzᵢ (un-normalised, as SplaTAM),
@@ -396,10 +397,10 @@ class _Composite(torch.autograd.Function):
                 done += Bb * px * (k1 - k0)
                 if need_grad:
                     # q of dropped pairs is not zeroed: their s and suffix terms are zero, so it never counts.
-                    blocks.append((alive, k0, k1, w, q))
+                    blocks.append((alive, k0, k1, w, q, f_blk))
             out_tiles[tiles] = acc
             if need_grad:
-                saved.append(blocks)
+                saved.append((tab, blocks))
         plan.elements = done
         ctx.plan = plan
         ctx.saved_chunks = saved
@@ -416,31 +417,27 @@ class _Composite(torch.autograd.Function):
         C = D - 6
         px = tile * tile
         basis, _ = _tile_basis(tile, dtype)
+        basis_t = basis.T.contiguous()  # (px, 6)
         g_tiles = _tile(grad_img, plan)  # (n_tiles, C, px)
         d_table = torch.zeros_like(table)
         # q of a pair clamped at ALPHA_MAX (the clamp value rounded in this dtype); such pairs get no α gradient.
         amax = torch.tensor(math.log(ALPHA_MAX), dtype=dtype).exp()
         qmax = float(amax / (1 - amax)) * (1 - 1e-6)
         log_omax = math.log(ALPHA_MAX) - 1e-6
-        for (tiles, lists, _), blocks in zip(plan.chunks, ctx.saved_chunks):
+        for (tiles, lists, _), (tab_f, blocks) in zip(plan.chunks, ctx.saved_chunks):
             if not blocks:
                 continue
             # Entries behind the chunk's last composited block have no gradient: leave them out.
             B, Kc = lists.shape[0], blocks[-1][2]
             flat = lists[:, :Kc].reshape(-1)
-            tab = table.index_select(0, flat).reshape(B, Kc, D)
+            geo = tab_f[:, :Kc, :6]  # the forward's gathered (mx, my, a, b, c, log o)
             g_all = g_tiles[tiles]  # (B, C, px)
-            clamp_possible = float(tab[..., 5].max()) >= log_omax
-            dcoef = tab.new_zeros(B, 6, Kc)
-            d_f = tab.new_zeros(B, C, Kc)
+            clamp_possible = float(geo[..., 5].max()) >= log_omax
+            dcoef = geo.new_zeros(B, 6, Kc)
+            d_f = geo.new_zeros(B, C, Kc)
             later = None  # (B, px) Σ s over the blocks already done (those behind)
-            for alive, k0, k1, w, q in reversed(blocks):
-                if alive is None:
-                    g = g_all
-                    f_blk = tab[:, k0:k1, 6:]
-                else:
-                    g = g_all[alive]
-                    f_blk = tab[alive, k0:k1, 6:]
+            for alive, k0, k1, w, q, f_blk in reversed(blocks):
+                g = g_all if alive is None else g_all[alive]
                 df = torch.bmm(g, w)  # (Bb, C, kb)
                 s = torch.bmm(g.transpose(1, 2), f_blk.transpose(1, 2))  # dL/dw (Bb, px, kb)
                 s.mul_(w)
@@ -448,7 +445,7 @@ class _Composite(torch.autograd.Function):
                 tot = suffix[:, :, -1].clone()
                 if later is None:
                     tail = tot
-                    later = tab.new_zeros(B, px)
+                    later = geo.new_zeros(B, px)
                 else:
                     tail = tot + (later if alive is None else later[alive])
                 torch.sub(tail[:, :, None], suffix, out=suffix)  # Σ_{j>k} s_j
@@ -469,8 +466,8 @@ class _Composite(torch.autograd.Function):
                 else:
                     dcoef[alive, :, k0:k1] = dc
                     d_f[alive, :, k0:k1] = df
-            _, mx, my = _coefficients(tab[..., :6], tiles, plan.tiles_x, tile)
-            a, b, c = tab[..., 2], tab[..., 3], tab[..., 4]
+            _, mx, my = _coefficients(geo, tiles, plan.tiles_x, tile)
+            a, b, c = geo[..., 2], geo[..., 3], geo[..., 4]
             g0, g1, g2, g3, g4, g5 = dcoef.unbind(1)
             c1 = a * mx + b * my
             c2 = b * mx + c * my

@@ -20,7 +20,9 @@ def _summary(fc_real, fc_all, cov_real, cov_all, n_obj=4):
 
 def _results():
     m = pd.DataFrame({"view_id": [1, 2, 3], "kind": ["real", "novel", "novel"], "psnr": [30.0, 20.0, 22.0],
-                      "ms_ssim": [0.9, 0.7, 0.8], "lpips": [np.nan] * 3, "depth_l1": [0.01, 0.03, 0.05]})
+                      "ms_ssim": [0.9, 0.7, 0.8], "lpips": [np.nan] * 3, "depth_l1": [0.01, 0.03, 0.05],
+                      "psnr_seen": [31.0, 27.0, 29.0], "depth_l1_seen": [0.01, 0.002, 0.004],
+                      "seen_fraction": [1.0, 0.9, 0.8]})
     return [
         rp.SceneResult("0000", {"raw": _summary(5, 9, 2, 3), "nms": _summary(3, 4, 2, 2)}, m),
         rp.SceneResult("0001", {"raw": _summary(1, 8, 1, 4), "nms": _summary(1, 1, 1, 1)}),
@@ -51,6 +53,7 @@ def test_reconstruction_means():
     o = overall.set_index("kind")
     assert o.loc["novel", "n_views"] == 2 and o.loc["novel", "psnr"] == pytest.approx(21.0)
     assert o.loc["all", "depth_l1"] == pytest.approx(0.03)
+    assert o.loc["novel", "psnr_seen"] == pytest.approx(28.0) and o.loc["novel", "seen_fraction"] == pytest.approx(0.85)
     assert o.loc["real", "ms_ssim"] == pytest.approx(0.9) and np.isnan(o.loc["all", "lpips"])
     assert set(per_scene["scene"]) == {"0000"}
 

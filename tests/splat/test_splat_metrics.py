@@ -9,7 +9,7 @@ import pytest
 import pytorch_msssim
 import torch
 
-from nvsgrasp.splat.metrics import image_metrics, ms_ssim, ms_ssim_levels
+from nvsgrasp.splat.metrics import image_metrics, ms_ssim, ms_ssim_levels, seen_mask
 
 
 def _gray(h, w, v):
@@ -103,3 +103,55 @@ def test_bad_shapes_are_named():
         image_metrics(np.zeros((4, 5, 3), np.uint8), np.ones((4, 4)), rgb, np.ones((4, 4)))
     with pytest.raises(ValueError, match="depth_gt: expected shape"):
         image_metrics(rgb, np.ones((4, 4)), rgb, np.ones((3, 4)))
+
+
+def _plane_and_square_depth(cam_x: float, K: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Depth seen by a camera at (cam_x, 0, 0) looking down +z at a plane z = 1 with a square
+    |x|, |y| ≤ 0.1 at z = 0.5 in front of it; also the plane X coordinate of each pixel (NaN on the square)."""
+    v, u = np.mgrid[0:size, 0:size].astype(np.float64)
+    dx, dy = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
+    on_square = (np.abs(cam_x + 0.5 * dx) <= 0.1) & (np.abs(0.5 * dy) <= 0.1)
+    depth = np.where(on_square, 0.5, 1.0).astype(np.float32)
+    plane_x = np.where(on_square, np.nan, cam_x + dx)
+    return depth, plane_x
+
+
+def test_seen_mask_marks_disocclusions_and_the_unseen_frame_edge():
+    size = 64
+    K = np.array([[100.0, 0, 31.5], [0, 100.0, 31.5], [0, 0, 1]])
+    real_depth, _ = _plane_and_square_depth(0.0, K, size)
+    novel_depth, plane_x = _plane_and_square_depth(0.1, K, size)
+    real_pose = np.eye(4)
+    novel_pose = np.eye(4)
+    novel_pose[0, 3] = 0.1
+    seen = seen_mask(novel_depth, novel_pose, K, real_depth[None], real_pose[None])
+    v, _ = np.mgrid[0:size, 0:size]
+    plane_y = (v - K[1, 2]) / K[1, 1]
+    # Plane points hidden from the real camera by the square (|X|, |Y| ≤ 0.2), and those left of its frame.
+    behind_square = (np.abs(plane_x) <= 0.2) & (np.abs(plane_y) <= 0.2)
+    off_frame = plane_x > (size - 1 - K[0, 2]) / K[0, 0]
+    expected = ~(behind_square | off_frame)
+    expected[np.isnan(plane_x)] = True  # the square's own front face is seen
+    margin = 0.012  # pixels within about one pixel of a boundary may fall either way
+    near_edge = (np.abs(np.abs(plane_x) - 0.2) < margin) | (np.abs(np.abs(plane_y) - 0.2) < margin)
+    near_edge |= np.abs(plane_x - (size - 1 - K[0, 2]) / K[0, 0]) < margin
+    sure = ~near_edge
+    assert (~expected & sure).sum() > 300  # the test has unseen pixels of both kinds to find
+    np.testing.assert_array_equal(seen[sure], expected[sure])
+
+
+def test_seen_metrics_narrow_the_mask():
+    gt = _gray(10, 10, 0.5)
+    pred = gt.copy()
+    pred[:, :5] = 0.0  # the left half is wrong (e.g. nothing rendered where no real view looked)
+    depth = np.ones((10, 10))
+    d_pred = depth.copy()
+    d_pred[:, :5] = 0.0
+    seen = np.zeros((10, 10), bool)
+    seen[:, 5:] = True
+    m = image_metrics(pred, d_pred, gt, depth, seen=seen)
+    assert m["psnr_seen"] == math.inf and m["depth_l1_seen"] == 0.0 and m["seen_fraction"] == 0.5
+    # all pixels: MSE = 0.5 · 0.25 in every channel
+    assert m["psnr"] == pytest.approx(-10 * math.log10(0.125)) and m["depth_l1"] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="seen"):
+        image_metrics(pred, d_pred, gt, depth, seen=seen[:5])

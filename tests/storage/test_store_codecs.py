@@ -35,7 +35,8 @@ def test_render_round_trip_and_open_with_numpy(tmp_path):
     rgb = np.random.default_rng(1).integers(0, 255, size=(2, 6, 8, 3), dtype=np.uint8)
     depth = np.full((2, 6, 8), 0.5, np.float32)
     metrics = pd.DataFrame({"view_id": [3, 4], "kind": ["real", "novel"], "psnr": [30.0, 25.0],
-                            "ms_ssim": [0.9, 0.8], "lpips": [None, None], "depth_l1": [0.01, 0.02]})
+                            "ms_ssim": [0.9, 0.8], "lpips": [None, None], "depth_l1": [0.01, 0.02],
+                            "psnr_seen": [31.0, 26.0], "depth_l1_seen": [0.01, 0.01], "seen_fraction": [1.0, 0.9]})
     ref = store.save("render", "0000", "0123456789abcdef",
                      codecs.encode_render(np.array([3, 4]), rgb, depth, depth > 0, metrics))
     arr = codecs.read_render(store, ref)
