@@ -111,6 +111,13 @@ def section_fit(sc, profile: str, every: int, sets: list[str]) -> None:
     # "seen": GT pixels whose surface point some real view observes (metrics.seen_mask; GT geometry
     # only): pixels no real view sees cannot be fitted, they cap the all-pixel figures.
     n_seen = [seen_mask(n_dep[j], sc.poses[v], sc.K, deps, sc.poses[rid]) for j, v in enumerate(nid)]
+    # The all-pixel figures a render would score that is exact on every seen pixel and black / depth 0
+    # on the others (what a fit that never extrapolates tops out at).
+    caps = [image_metrics(n_rgb[j] * n_seen[j][..., None], n_dep[j] * n_seen[j], n_rgb[j], n_dep[j])
+            for j in range(len(nid))]
+    print(f"seen fraction of the novel views' GT pixels: {np.mean([s[d > 0].mean() for s, d in zip(n_seen, n_dep)]):.3f}; "
+          f"all-pixel figures of a render exact on seen pixels, empty elsewhere: PSNR "
+          f"{np.mean([c['psnr'] for c in caps]):.2f} dB, depth L1 {1000 * np.mean([c['depth_l1'] for c in caps]):.2f} mm")
     rows = []
 
     def evaluate(params):

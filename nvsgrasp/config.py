@@ -280,10 +280,11 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     # The README demo on the synthetic dataset: minutes on a laptop.
     "demo": {
         "dataset": {"synthetic_scenes": 3},
-        # bench_splat (320x180, 3 views): joint mapping, stride-2 init (~15 k Gaussians), SplaTAM's
-        # learning rates x4; 150 iterations ~ 0.1-0.2 s each on 2 cores. Novel-view PSNR ~23 dB over
-        # all GT pixels (capped by pixels no real view sees), ~28 dB over the covered ones; docs/splat.md.
-        "splat": {"iterations": 150, "init_stride": 2, "mapping": "joint", "lr_scale": 4.0},
+        # bench_splat (320x180, 3 views): joint mapping, one Gaussian per pixel (~62 k), SplaTAM's
+        # learning rates x4; 75 iterations ~0.18 s each on 2 cores (~12 s). Novel-view PSNR ~30.7 dB /
+        # depth L1 ~2.4 mm over the pixels some real view sees, ~22 dB over all GT pixels (about 6 %
+        # of them are surfaces no real view observed); docs/splat.md.
+        "splat": {"iterations": 75, "init_stride": 1, "mapping": "joint", "lr_scale": 4.0},
     },
     # Tiny images, few iterations: seconds per scene, for tests.
     "smoke": {
