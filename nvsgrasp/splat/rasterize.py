@@ -417,13 +417,15 @@ class _Composite(torch.autograd.Function):
         C = D - 6
         px = tile * tile
         basis, _ = _tile_basis(tile, dtype)
-        basis_t = basis.T.contiguous()  # (px, 6)
         g_tiles = _tile(grad_img, plan)  # (n_tiles, C, px)
-        d_table = torch.zeros_like(table)
+        # Gradients are accumulated column-major, (D, P + 1): index_add_ along dim 1 adds D contiguous
+        # vectors, about 4× faster on a CPU than adding P-row slices of D values along dim 0.
+        d_table = table.new_zeros(D, table.shape[0])
         # q of a pair clamped at ALPHA_MAX (the clamp value rounded in this dtype); such pairs get no α gradient.
         amax = torch.tensor(math.log(ALPHA_MAX), dtype=dtype).exp()
         qmax = float(amax / (1 - amax)) * (1 - 1e-6)
         log_omax = math.log(ALPHA_MAX) - 1e-6
+        half = 0.5 * (tile - 1)
         for (tiles, lists, _), (tab_f, blocks) in zip(plan.chunks, ctx.saved_chunks):
             if not blocks:
                 continue
@@ -433,8 +435,10 @@ class _Composite(torch.autograd.Function):
             geo = tab_f[:, :Kc, :6]  # the forward's gathered (mx, my, a, b, c, log o)
             g_all = g_tiles[tiles]  # (B, C, px)
             clamp_possible = float(geo[..., 5].max()) >= log_omax
+            # d_tab[i]: dL/d(column i of the table) per list entry, (D, B, Kc); features filled per block.
+            d_tab = geo.new_empty(D, B, Kc)
+            d_tab[6:].zero_()
             dcoef = geo.new_zeros(B, 6, Kc)
-            d_f = geo.new_zeros(B, C, Kc)
             later = None  # (B, px) Σ s over the blocks already done (those behind)
             for alive, k0, k1, w, q, f_blk in reversed(blocks):
                 g = g_all if alive is None else g_all[alive]
@@ -462,24 +466,27 @@ class _Composite(torch.autograd.Function):
                 del s
                 if alive is None:
                     dcoef[:, :, k0:k1] = dc
-                    d_f[:, :, k0:k1] = df
+                    d_tab[6:, :, k0:k1] = df.transpose(0, 1)
                 else:
                     dcoef[alive, :, k0:k1] = dc
-                    d_f[alive, :, k0:k1] = df
-            _, mx, my = _coefficients(geo, tiles, plan.tiles_x, tile)
+                    d_tab[6:, alive, k0:k1] = df.transpose(0, 1)
+            # Chain rule of _coefficients: dL/dcoef -> dL/d(mx, my, a, b, c, log o), tile-centred mx, my.
+            mx = geo[..., 0] - ((tiles % plan.tiles_x).to(dtype) * tile + half)[:, None]
+            my = geo[..., 1] - ((tiles // plan.tiles_x).to(dtype) * tile + half)[:, None]
             a, b, c = geo[..., 2], geo[..., 3], geo[..., 4]
             g0, g1, g2, g3, g4, g5 = dcoef.unbind(1)
-            c1 = a * mx + b * my
-            c2 = b * mx + c * my
-            dmx = -g0 * c1 + g1 * a + g2 * b
-            dmy = -g0 * c2 + g1 * b + g2 * c
-            da = -0.5 * g0 * mx * mx + g1 * mx - 0.5 * g3
-            db = -g0 * mx * my + g1 * my + g2 * mx - g4
-            dc = -0.5 * g0 * my * my + g2 * my - 0.5 * g5
-            d_tab = torch.cat([torch.stack([dmx, dmy, da, db, dc, g0], dim=-1), d_f.transpose(1, 2)], dim=-1)
-            d_table.index_add_(0, flat, d_tab.reshape(-1, D))
+            c1 = torch.mul(a, mx).addcmul_(b, my)
+            c2 = torch.mul(b, mx).addcmul_(c, my)
+            g0x, g0y = g0 * mx, g0 * my
+            torch.mul(g1, a, out=d_tab[0]).addcmul_(g2, b).addcmul_(g0, c1, value=-1.0)  # d mx
+            torch.mul(g1, b, out=d_tab[1]).addcmul_(g2, c).addcmul_(g0, c2, value=-1.0)  # d my
+            torch.mul(g1, mx, out=d_tab[2]).add_(g3, alpha=-0.5).addcmul_(g0x, mx, value=-0.5)  # d a
+            torch.mul(g1, my, out=d_tab[3]).addcmul_(g2, mx).sub_(g4).addcmul_(g0x, my, value=-1.0)  # d b
+            torch.mul(g2, my, out=d_tab[4]).add_(g5, alpha=-0.5).addcmul_(g0y, my, value=-0.5)  # d c
+            d_tab[5].copy_(g0)  # d log o
+            d_table.index_add_(1, flat, d_tab.view(D, -1))
         ctx.saved_chunks = None
-        return d_table[:-1, :6], d_table[:-1, 6:], None, None, None
+        return d_table[:6, :-1].T, d_table[6:, :-1].T, None, None, None
 
 
 def _untile(out_tiles: torch.Tensor, plan: _Plan, height: int, width: int) -> torch.Tensor:
