@@ -212,41 +212,49 @@ def _plan_tiles(mean2d: torch.Tensor, radius: torch.Tensor, width: int, height: 
     nx, ny = tx1 - tx0 + 1, ty1 - ty0 + 1
     mx, my, r2 = m[:, 0], m[:, 1], r * r
 
-    def circle_hit(txi, tyi, cx, cy, rr):
-        # Drop tiles of the support box that the support circle misses: the α ≥ 1/255 region lies within
-        # radius r of the centre, so a tile whose pixel-centre rectangle is farther than r is empty.
-        ddx = torch.clamp(torch.maximum(txi * tile - cx, cx - (txi * tile + tile - 1)), min=0)
-        ddy = torch.clamp(torch.maximum(tyi * tile - cy, cy - (tyi * tile + tile - 1)), min=0)
-        return ddx * ddx + ddy * ddy <= rr
+    # A tile whose pixel-centre rectangle is farther than r from the centre holds no pixel with
+    # α ≥ 1/255 (that region lies within radius r), so it is left out of the Gaussian's tiles.
 
-    # Gaussians whose box spans at most S × S tiles (nearly all): a dense (P, S²) grid of candidate
-    # tiles, no gathers. Sort keys tile·P + Gaussian (unique), so one sort orders by tile, then depth.
+    # Gaussians whose box spans at most S × S tiles (nearly all): a dense (P, S, S) grid of candidate
+    # tiles, no gathers. The circle test is separable: squared distances to S tile columns and S tile
+    # rows, summed. Sort keys tile·P + Gaussian (unique), so one sort orders by tile, then depth;
+    # candidates that miss get a sentinel key that sorts last, so no masked select is needed.
     S = 3
     small = (nx <= S) & (ny <= S)
-    off = torch.arange(S * S)
-    ox, oy = off % S, off // S
-    txi = tx0[:, None] + ox
-    tyi = ty0[:, None] + oy
-    ok = (ox < nx[:, None]) & (oy < ny[:, None]) & small[:, None]
-    ok &= circle_hit(txi.to(m.dtype), tyi.to(m.dtype), mx[:, None], my[:, None], r2[:, None])
-    keys = [((tyi * tiles_x + txi) * P + torch.arange(P)[:, None])[ok]]
+    o = torch.arange(S)
+
+    def gap2(t0: torch.Tensor, c: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+        # (P, S) squared distance from c to the pixel-centre span of tiles t0 + o; inf past the box.
+        lo = (t0[:, None] + o).to(m.dtype) * tile
+        d = torch.clamp(torch.maximum(lo - c[:, None], c[:, None] - (lo + (tile - 1))), min=0)
+        return torch.where(o < n[:, None], d * d, torch.full_like(d, math.inf))
+
+    hit = (gap2(ty0, my, ny)[:, :, None] + gap2(tx0, mx, nx)[:, None, :] <= r2[:, None, None]) & small[:, None, None]
+    narrow = tiles_x * tiles_y * P < 2**31 - 1  # int32 keys: the sort is about 2× faster
+    itype = torch.int32 if narrow else torch.int64
+    sentinel = torch.iinfo(itype).max
+    base = (ty0 * tiles_x + tx0).to(itype) * P + torch.arange(P, dtype=itype)
+    step = ((o[:, None] * tiles_x + o[None, :]).reshape(-1) * P).to(itype)
+    cand = torch.where(hit.reshape(P, S * S), base[:, None] + step, torch.full((), sentinel, dtype=itype))
+    keys = [cand.reshape(-1)]
+    total = int(hit.sum())
     big = torch.nonzero(~small).squeeze(1)
     if big.numel():
         cnt = nx[big] * ny[big]
-        total = int(cnt.sum())
+        n_big = int(cnt.sum())
         gid = torch.repeat_interleave(big, cnt)
         start = torch.cumsum(cnt, 0) - cnt
-        local = torch.arange(total) - torch.repeat_interleave(start, cnt)
+        local = torch.arange(n_big) - torch.repeat_interleave(start, cnt)
         nxg = nx[gid]
         txi = tx0[gid] + local % nxg
         tyi = ty0[gid] + local // nxg
-        hit = circle_hit(txi.to(m.dtype), tyi.to(m.dtype), mx[gid], my[gid], r2[gid])
-        keys.append(((tyi * tiles_x + txi) * P + gid)[hit])
+        ddx = torch.clamp(torch.maximum(txi * tile - mx[gid], mx[gid] - (txi * tile + tile - 1)), min=0)
+        ddy = torch.clamp(torch.maximum(tyi * tile - my[gid], my[gid] - (tyi * tile + tile - 1)), min=0)
+        ok = ddx * ddx + ddy * ddy <= r2[gid]
+        keys.append(((tyi * tiles_x + txi) * P + gid)[ok].to(itype))
+        total += int(ok.sum())
     key = torch.cat(keys) if len(keys) > 1 else keys[0]
-    if tiles_x * tiles_y * P < 2**31:
-        key = key.int()  # an int32 sort is about 2× faster
-    key = torch.sort(key).values.long()
-    total = int(key.numel())
+    key = torch.sort(key).values[:total].long()
     if total == 0:
         return _Plan(tile, tiles_x, tiles_y, [], 0, 0, block)
     tid = torch.div(key, P, rounding_mode="floor")
