@@ -120,7 +120,12 @@ def project_gaussians(
     with torch.no_grad():
         z_all = means.detach() @ R[2] + t[2]
         keep = torch.nonzero(z_all > near).squeeze(1)
-    pc = means[keep] @ R.T + t
+    everyone = keep.numel() == means.shape[0]  # the usual case: no gather (and no scatter in backward)
+
+    def kept(x: torch.Tensor) -> torch.Tensor:
+        return x if everyone else x[keep]
+
+    pc = kept(means) @ R.T + t
     x, y, z = pc.unbind(-1)
     inv_z = 1.0 / z
     tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
@@ -132,7 +137,7 @@ def project_gaussians(
     # J = [[fx/z, 0, -fx·ux/z], [0, fy/z, -fy·uy/z]]
     j00, j02 = fx * inv_z, -fx * ux * inv_z
     j11, j12 = fy * inv_z, -fy * uy * inv_z
-    ls = log_scales[keep]
+    ls = kept(log_scales)
     if ls.shape[1] == 1:
         s2 = torch.exp(2.0 * ls[:, 0])
         # Σ_c = s² I (rotation invariant): Σ₂ = s² J Jᵀ
@@ -140,7 +145,7 @@ def project_gaussians(
         sxy = s2 * (j02 * j12)
         syy = s2 * (j11 * j11 + j12 * j12)
     else:
-        Rq = quat_to_rotmat(quats[keep])
+        Rq = quat_to_rotmat(kept(quats))
         M = R @ Rq * torch.exp(ls)[:, None, :]  # camera-frame R_cam·R_q·diag(s), (P, 3, 3)
         Sc = M @ M.transpose(1, 2)
         # rows of J: (j00, 0, j02) and (0, j11, j12)
@@ -154,7 +159,7 @@ def project_gaussians(
     det = sxx * syy - sxy * sxy
     mx = fx * x * inv_z + cx
     my = fy * y * inv_z + cy
-    opac = torch.sigmoid(opacity_logits[keep])
+    opac = torch.sigmoid(kept(opacity_logits))
     with torch.no_grad():
         mid = 0.5 * (sxx + syy)
         lam = mid + torch.sqrt(torch.clamp(mid * mid - det, min=0.1))
