@@ -300,10 +300,10 @@ def build_report(
     lines += ["## Histograms (paper Figs. 3 and 4)", ""]
     for b in branches:
         lines.append(f"![FC gain, {b}](fig3_fc_gain_{b}.png) ![coverage gain, {b}](fig4_covered_gain_{b}.png)")
-    lines += ["", "## Reconstruction (paper Sec. IV-A)", "",
-              "psnr, ms_ssim, depth_l1 (m): SplaTAM's definitions over every pixel with GT depth; psnr_seen, "
-              "depth_l1_seen: the same over the pixels some real view observes (seen_fraction of them), "
-              "which no fit can reconstruct otherwise.", "", markdown_table(recon)]
+    legend = ("psnr, ms_ssim, depth_l1 (m): SplaTAM's definitions over every pixel with GT depth; psnr_seen, "
+              "depth_l1_seen: the same over the pixels some real view observes (seen_fraction of them); "
+              "no fit can reconstruct the others.")
+    lines += ["", "## Reconstruction (paper Sec. IV-A)", "", legend, "", markdown_table(recon)]
     lines += ["## Contributions per scene", "", markdown_table(contrib)]
     lines += ["## Counts per scene, branch and set", "", markdown_table(counts)]
     if scene_figures:

@@ -22,8 +22,8 @@ __all__ = [
     "RenderResult",
     "fit_splat",
     "image_metrics",
-    "seen_mask",
     "init_gaussians",
     "rasterize",
     "render_splat",
+    "seen_mask",
 ]

@@ -29,7 +29,7 @@ def rasterize_dense(
     proj = project_gaussians(means, log_scales, quats, opacity_logits, T_cam_scene, K, width, height, near)
     dtype = means.dtype
     ys, xs = torch.meshgrid(
-        torch.arange(height, dtype=dtype), torch.arange(width, dtype=dtype), indexing="ij"
+        torch.arange(height, dtype=dtype, device=means.device), torch.arange(width, dtype=dtype, device=means.device), indexing="ij"
     )
     dx = xs.reshape(-1, 1) - proj.mean2d[None, :, 0]  # (HW, P)
     dy = ys.reshape(-1, 1) - proj.mean2d[None, :, 1]

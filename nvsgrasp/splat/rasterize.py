@@ -114,8 +114,8 @@ def project_gaussians(
     Returns:
         The visible Gaussians' :class:`Projected` quantities, sorted front to back.
     """
-    R = T_cam_scene[:3, :3].to(means.dtype)
-    t = T_cam_scene[:3, 3].to(means.dtype)
+    R = T_cam_scene[:3, :3].to(device=means.device, dtype=means.dtype)
+    t = T_cam_scene[:3, 3].to(device=means.device, dtype=means.dtype)
     fx, fy, cx, cy = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
     with torch.no_grad():
         z_all = means.detach() @ R[2] + t[2]
@@ -226,7 +226,7 @@ def _plan_tiles(mean2d: torch.Tensor, radius: torch.Tensor, width: int, height: 
     # candidates that miss get a sentinel key that sorts last, so no masked select is needed.
     S = 3
     small = (nx <= S) & (ny <= S)
-    o = torch.arange(S)
+    o = torch.arange(S, device=m.device)
 
     def gap2(t0: torch.Tensor, c: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
         # (P, S) squared distance from c to the pixel-centre span of tiles t0 + o; inf past the box.
@@ -238,9 +238,9 @@ def _plan_tiles(mean2d: torch.Tensor, radius: torch.Tensor, width: int, height: 
     narrow = tiles_x * tiles_y * P < 2**31 - 1  # int32 keys: the sort is about 2× faster
     itype = torch.int32 if narrow else torch.int64
     sentinel = torch.iinfo(itype).max
-    base = (ty0 * tiles_x + tx0).to(itype) * P + torch.arange(P, dtype=itype)
+    base = (ty0 * tiles_x + tx0).to(itype) * P + torch.arange(P, dtype=itype, device=m.device)
     step = ((o[:, None] * tiles_x + o[None, :]).reshape(-1) * P).to(itype)
-    cand = torch.where(hit.reshape(P, S * S), base[:, None] + step, torch.full((), sentinel, dtype=itype))
+    cand = torch.where(hit.reshape(P, S * S), base[:, None] + step, torch.full((), sentinel, dtype=itype, device=m.device))
     keys = [cand.reshape(-1)]
     total = int(hit.sum())
     big = torch.nonzero(~small).squeeze(1)
@@ -249,7 +249,7 @@ def _plan_tiles(mean2d: torch.Tensor, radius: torch.Tensor, width: int, height: 
         n_big = int(cnt.sum())
         gid = torch.repeat_interleave(big, cnt)
         start = torch.cumsum(cnt, 0) - cnt
-        local = torch.arange(n_big) - torch.repeat_interleave(start, cnt)
+        local = torch.arange(n_big, device=m.device) - torch.repeat_interleave(start, cnt)
         nxg = nx[gid]
         txi = tx0[gid] + local % nxg
         tyi = ty0[gid] + local // nxg
@@ -280,7 +280,7 @@ def _plan_tiles(mean2d: torch.Tensor, radius: torch.Tensor, width: int, height: 
         c = counts[tiles]
         nz = int((c > 0).sum())
         tiles, c = tiles[:nz], c[:nz]
-        col = torch.arange(k)
+        col = torch.arange(k, device=m.device)
         valid = col[None, :] < c[:, None]
         idx = tstart[tiles][:, None] + col[None, :]
         lists = torch.where(valid, gid[idx.clamp(max=total - 1)], torch.full_like(idx, P))
@@ -290,13 +290,13 @@ def _plan_tiles(mean2d: torch.Tensor, radius: torch.Tensor, width: int, height: 
     return _Plan(tile, tiles_x, tiles_y, chunks, total, elements, block)
 
 
-def _tile_basis(tile: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+def _tile_basis(tile: int, dtype: torch.dtype, device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
     """(6, tile²) basis [1, x, y, x², xy, y²] of tile-centred pixel coordinates, and the pixel offsets (tile², 2)."""
     o = torch.arange(tile, dtype=torch.float64) - 0.5 * (tile - 1)
     yy, xx = torch.meshgrid(o, o, indexing="ij")
     x, y = xx.reshape(-1), yy.reshape(-1)
     basis = torch.stack([torch.ones_like(x), x, y, x * x, x * y, y * y])
-    return basis.to(dtype), torch.stack([x, y], dim=1)
+    return basis.to(dtype=dtype, device=device), torch.stack([x, y], dim=1).to(device)
 
 
 def _coefficients(tab: torch.Tensor, tiles: torch.Tensor, tiles_x: int, tile: int):
@@ -336,7 +336,7 @@ class _Composite(torch.autograd.Function):
         tile = plan.tile
         px = tile * tile
         dtype = feats.dtype
-        basis, _ = _tile_basis(tile, dtype)
+        basis, _ = _tile_basis(tile, dtype, feats.device)
         basis_t = basis.T.contiguous()  # (px, 6)
         # One padding row (index P): log-opacity -100 (clamped to the floor, so α = 0), features 0.
         pad = geom.new_zeros(1, 6)
@@ -366,7 +366,7 @@ class _Composite(torch.autograd.Function):
                 if carry is not None:
                     # Per-tile early stop: a tile leaves once every pixel has stopped (carried T = 0)
                     # or its list is used up; later blocks only composite the live tiles.
-                    ids = torch.arange(B) if alive is None else alive
+                    ids = torch.arange(B, device=lists.device) if alive is None else alive
                     keep = (carry.amax(dim=1) > 0) & (cnt[ids] > k0)
                     if not bool(keep.all()):
                         sel = torch.nonzero(keep).squeeze(1)
@@ -427,9 +427,8 @@ class _Composite(torch.autograd.Function):
         tile = plan.tile
         dtype = table.dtype
         D = table.shape[1]
-        C = D - 6
         px = tile * tile
-        basis, _ = _tile_basis(tile, dtype)
+        basis, _ = _tile_basis(tile, dtype, table.device)
         g_tiles = _tile(grad_img, plan)  # (n_tiles, C, px)
         # Gradients are accumulated column-major, (D, P + 1): index_add_ along dim 1 adds D contiguous
         # vectors, about 4× faster on a CPU than adding P-row slices of D values along dim 0.
