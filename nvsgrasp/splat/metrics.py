@@ -178,15 +178,25 @@ def image_metrics(
         if d.shape != p.shape[:2]:
             raise ValueError(f"{name}: expected shape {p.shape[:2]} (the images' H, W), got {d.shape}")
     valid = np.isfinite(dg) & (dg > 0)
+    if seen is not None:
+        seen = np.asarray(seen, bool)
+        if seen.shape != valid.shape:
+            raise ValueError(f"seen: expected shape {valid.shape} (the images' H, W), got {seen.shape}")
     m = valid[..., None].astype(np.float64)
     pm, gm = p * m, g * m
-    mse = ((pm - gm) ** 2).reshape(-1, 3).mean(axis=0)
-    psnr_c = [math.inf if e == 0 else 20.0 * math.log10(1.0 / math.sqrt(e)) for e in mse]
-    psnr = float(np.mean(psnr_c))
+    dpm = np.nan_to_num(dp) * valid
+    err = np.abs(dpm - dg * valid)
+
+    def psnr_and_depth_l1(mask: np.ndarray) -> tuple[float, float | None]:
+        # SplaTAM's calc_psnr over all H·W pixels of the masked images; depth L1 over the mask.
+        mse = (((p - g) * mask[..., None]) ** 2).reshape(-1, 3).mean(axis=0)
+        psnr = float(np.mean([math.inf if e == 0 else 20.0 * math.log10(1.0 / math.sqrt(e)) for e in mse]))
+        n = int(mask.sum())
+        return psnr, (float(err[mask].sum() / n) if n else None)
+
+    psnr, depth_l1 = psnr_and_depth_l1(valid)
     msv, levels = ms_ssim(pm, gm)
     n_valid = int(valid.sum())
-    dpm = np.where(valid, np.nan_to_num(dp), 0.0)
-    depth_l1 = float(np.abs(dpm - np.where(valid, dg, 0.0)).sum() / n_valid) if n_valid else None
     out = {
         "psnr": psnr,
         "ms_ssim": msv,
@@ -196,14 +206,7 @@ def image_metrics(
         "valid_fraction": n_valid / valid.size,
     }
     if seen is not None:
-        seen = np.asarray(seen, bool)
-        if seen.shape != valid.shape:
-            raise ValueError(f"seen: expected shape {valid.shape} (the images' H, W), got {seen.shape}")
         sv = seen & valid
-        ms = sv[..., None].astype(np.float64)
-        mse_s = (((p - g) * ms) ** 2).reshape(-1, 3).mean(axis=0)
-        out["psnr_seen"] = float(np.mean([math.inf if e == 0 else -10.0 * math.log10(e) for e in mse_s]))
-        n_seen = int(sv.sum())
-        out["depth_l1_seen"] = float(np.abs(dpm - np.where(valid, dg, 0.0))[sv].sum() / n_seen) if n_seen else None
-        out["seen_fraction"] = n_seen / n_valid if n_valid else 0.0
+        out["psnr_seen"], out["depth_l1_seen"] = psnr_and_depth_l1(sv)
+        out["seen_fraction"] = int(sv.sum()) / n_valid if n_valid else 0.0
     return out
