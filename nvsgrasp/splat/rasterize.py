@@ -10,7 +10,7 @@ The pipeline per view (specs.md §7):
    lists are ordered front to back by the camera z of the Gaussian centre (one global sort).
 3. Compositing (:class:`_Composite`, a ``torch.autograd.Function``): tiles are grouped into chunks
    padded to the chunk's longest list; per chunk log α is one small GEMM of a 6-term polynomial basis
-   in tile-centred pixel coordinates with per-(tile, Gaussian) coefficients; α = min(0.99, o·e^{-σ}),
+   in tile-centred pixel coordinates with per-(tile, Gaussian) coefficients (computed as log₂ α, α = exp2); α = min(0.99, o·e^{-σ}),
    α < 1/255 skipped; T = cumprod(1 − α); a pixel stops before the Gaussian that would take T to
    1e-4 or below (Inria's early stop); weights w = α·T_before; output = w @ [r, g, b, z, 1]. Each chunk
    runs in blocks of 32 list entries with T carried across; tiles whose pixels have all stopped leave
@@ -337,7 +337,9 @@ class _Composite(torch.autograd.Function):
         px = tile * tile
         dtype = feats.dtype
         basis, _ = _tile_basis(tile, dtype, feats.device)
-        basis_t = basis.T.contiguous()  # (px, 6)
+        # The GEMM gives log₂ α (basis scaled by 1/ln 2): float32 exp2 runs about 3× faster than exp on
+        # this CPU (Sleef), and α = 2^(log α / ln 2) is the same number to a few ulp.
+        basis_t = (basis.T / math.log(2.0)).contiguous()  # (px, 6)
         # One padding row (index P): log-opacity -100 (clamped to the floor, so α = 0), features 0.
         pad = geom.new_zeros(1, 6)
         pad[0, 5] = -100.0
@@ -347,9 +349,10 @@ class _Composite(torch.autograd.Function):
         saved = []
         need_grad = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
         log_amax = math.log(ALPHA_MAX)
+        log2_amax = math.log2(ALPHA_MAX)
         kb = plan.block
-        log_amin = math.log(ALPHA_MIN)
-        floor = _LOG_ALPHA_FLOOR if dtype != torch.float64 else _LOG_ALPHA_FLOOR_F64
+        log2_amin = math.log2(ALPHA_MIN)
+        floor2 = (_LOG_ALPHA_FLOOR if dtype != torch.float64 else _LOG_ALPHA_FLOOR_F64) / math.log(2.0)
         # α = o·e^{-σ} ≤ o, so the 0.99 clamp can only bind when some opacity reaches it.
         clamp_max = geom.shape[0] > 0 and float(geom[:, 5].max()) >= log_amax - 1e-6
         done = 0
@@ -381,13 +384,13 @@ class _Composite(torch.autograd.Function):
                     coef = coef_all[alive, :, k0:k1]
                     f_blk = tab[alive, k0:k1, 6:]
                 Bb = coef.shape[0]
-                la = torch.bmm(basis_t.expand(Bb, px, 6), coef)  # (Bb, px, kb) log α before clamps
+                la = torch.bmm(basis_t.expand(Bb, px, 6), coef)  # (Bb, px, kb) log₂ α before clamps
                 # α < 1/255 is skipped: such exponents go to the floor (α ≈ 1e-13, which changes no T in
                 # float32) in the same pass that keeps exp off its slow underflow path.
-                torch.threshold_(la, log_amin, floor)
+                torch.threshold_(la, log2_amin, floor2)
                 if clamp_max:
-                    la.clamp_(max=log_amax)
-                alpha = la.exp_()
+                    la.clamp_(max=log2_amax)
+                alpha = la.exp2_()
                 onem = torch.sub(1.0, alpha)
                 q = alpha.div_(onem)  # α/(1−α) ≤ 99; also what the backward needs
                 if carry is not None:
