@@ -4,10 +4,26 @@ from __future__ import annotations
 
 import os
 import platform
+import statistics
+import time
+
+
+def speed_probe_ms(repeats: int = 5) -> float:
+    """Median wall time of a fixed single-threaded pure-Python loop, ms.
+
+    A shared VM's speed drifts (in slow phases the same work takes up to twice the CPU time); printed
+    beside every figure, this says whether the machine was fast or slow when the figure was taken.
+    """
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        sum(i * i for i in range(200_000))
+        times.append(time.perf_counter() - t0)
+    return 1000.0 * statistics.median(times)
 
 
 def describe() -> str:
-    """One line: CPU model, cores, memory, load average, Python, torch threads."""
+    """One line: CPU model, cores, memory, load average, Python, torch threads, speed probe."""
     cpu = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo") as f:
@@ -31,7 +47,8 @@ def describe() -> str:
         tt = f", torch {torch.__version__} ({torch.get_num_threads()} threads)"
     except ImportError:
         tt = ""
-    return f"machine: {cpu}, {os.cpu_count()} cores{mem}{load}, Python {platform.python_version()}{tt}"
+    return (f"machine: {cpu}, {os.cpu_count()} cores{mem}{load}, Python {platform.python_version()}{tt}, "
+            f"speed probe {speed_probe_ms():.1f} ms (fixed pure-Python loop; larger = slower right now)")
 
 
 if __name__ == "__main__":
