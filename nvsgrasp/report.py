@@ -170,24 +170,32 @@ def histogram_png(values: Sequence[int], title: str, xlabel: str) -> bytes:
 
 
 def render_check_png(
-    view_ids: Sequence[int], rgb_pred: np.ndarray, rgb_gt: np.ndarray, depth_pred: np.ndarray, depth_gt: np.ndarray
+    view_ids: Sequence[int], rgb_pred: np.ndarray, rgb_gt: np.ndarray, depth_pred: np.ndarray, depth_gt: np.ndarray,
+    seen: np.ndarray | None = None,
 ) -> bytes:
-    """Rendered vs ground-truth colour and depth for a few views: 4 rows (render, GT, depth render, depth GT).
+    """Rendered vs ground-truth colour and depth for a few views: 4 rows (render, GT, depth render, depth GT),
+    and a 5th with ``seen``: the GT image with the pixels no real view observes in magenta.
 
     Args:
         rgb_pred, rgb_gt: (K, H, W, 3) uint8. depth_pred, depth_gt: (K, H, W) float32 m (0 = none).
+        seen: optional (K, H, W) bool (nvsgrasp.splat.metrics.seen_mask).
     """
     from matplotlib.figure import Figure
 
     k = len(view_ids)
     if k == 0:
         raise ValueError("render_check_png: needs at least one view")
-    fig = Figure(figsize=(2.6 * k, 6.4))
-    axes = np.asarray(fig.subplots(4, k, squeeze=False))
+    rows = [rgb_pred, rgb_gt, depth_pred, depth_gt]
+    labels = ["render", "dataset", "depth render", "depth dataset"]
+    if seen is not None:
+        unseen = (~np.asarray(seen, bool)) & (np.asarray(depth_gt) > 0)
+        rows.append(np.where(unseen[..., None], np.array([255, 0, 255], np.uint8), rgb_gt))
+        labels.append("unseen (magenta)")
+    fig = Figure(figsize=(2.6 * k, 1.6 * len(rows)))
+    axes = np.asarray(fig.subplots(len(rows), k, squeeze=False))
     dmax = float(max(np.max(depth_gt), np.max(depth_pred), 1e-6))
-    labels = ("render", "dataset", "depth render", "depth dataset")
     for j, vid in enumerate(view_ids):
-        for i, img in enumerate((rgb_pred[j], rgb_gt[j], depth_pred[j], depth_gt[j])):
+        for i, img in enumerate(row[j] for row in rows):
             ax = axes[i, j]
             ax.imshow(img, cmap=None if img.ndim == 3 else "viridis", vmin=0, vmax=None if img.ndim == 3 else dmax)
             ax.set_xticks([])

@@ -160,9 +160,9 @@ def read_splat(store: ArtifactStore, ref: ArtifactRef) -> tuple[dict[str, np.nda
 # ---------------------------------------------------------------------- render
 def encode_render(
     view_ids: np.ndarray, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray | None, metrics: pd.DataFrame,
-    alpha: np.ndarray | None = None,
+    alpha: np.ndarray | None = None, seen: np.ndarray | None = None,
 ) -> dict[str, bytes]:
-    """Payload of the ``render`` stage: render.npz (view_ids, rgb, depth[, valid, alpha]) + metrics.parquet."""
+    """Payload of the ``render`` stage: render.npz (view_ids, rgb, depth[, valid, alpha, seen]) + metrics.parquet."""
     view_ids = np.asarray(view_ids, np.int64)
     rgb = np.asarray(rgb)
     depth = np.asarray(depth, np.float32)
@@ -176,6 +176,8 @@ def encode_render(
         arrays["valid"] = np.asarray(valid, bool).reshape(rgb.shape[:3])
     if alpha is not None:
         arrays["alpha"] = np.asarray(alpha, np.float32).reshape(rgb.shape[:3])
+    if seen is not None:
+        arrays["seen"] = np.asarray(seen, bool).reshape(rgb.shape[:3])
     missing = [c for c in METRICS_COLUMNS if c not in metrics.columns]
     if missing:
         raise ValueError(f"render metrics table: missing column(s) {missing}")
@@ -183,7 +185,7 @@ def encode_render(
 
 
 def read_render(store: ArtifactStore, ref: ArtifactRef) -> dict[str, np.ndarray]:
-    """render.npz arrays of a ``render`` artifact (view_ids, rgb, depth, valid if stored)."""
+    """render.npz arrays of a ``render`` artifact (view_ids, rgb, depth; valid, alpha, seen if stored)."""
     return read_arrays(store, ref, RENDER_NPZ, ["view_ids", "rgb", "depth"])
 
 

@@ -53,7 +53,7 @@ def _scene_visuals(
             ids = pick["view_id"].astype(int).tolist()
             out[f"scenes/{scene}/render_vs_dataset.png"] = rp.render_check_png(
                 ids, r["rgb"][idx], np.stack([sc.rgb(i) for i in ids]), r["depth"][idx],
-                np.stack([sc.depth(i) for i in ids]))
+                np.stack([sc.depth(i) for i in ids]), seen=r["seen"][idx] if "seen" in r else None)
     branch = VISUAL_BRANCH if VISUAL_BRANCH in branches else branches[0]
     post, ev = refs.get(f"post-{branch}"), refs.get(f"eval-{branch}")
     if post is not None and ev is not None:

@@ -141,12 +141,13 @@ def render_task(
         real = (views["kind"] == "real").to_numpy()
         real_depths = np.stack([sc.depth(int(v)) for v in views["view_id"][real]])
         rows = []
+        seen = np.zeros(depth.shape, bool)  # stays False for views without a dataset image
         for k, row in enumerate(views.itertuples(index=False)):
             if not row.has_gt:
                 continue
             gt_depth = sc.depth(int(row.view_id))
-            seen = seen_mask(gt_depth, poses[k], sc.K, real_depths, poses[real])
-            m = image_metrics(rgb[k], depth[k], sc.rgb(int(row.view_id)), gt_depth, seen=seen)
+            seen[k] = seen_mask(gt_depth, poses[k], sc.K, real_depths, poses[real])
+            m = image_metrics(rgb[k], depth[k], sc.rgb(int(row.view_id)), gt_depth, seen=seen[k])
             rows.append({"view_id": int(row.view_id), "kind": row.kind,
                          **{c: _opt_float(m.get(c)) for c in codecs.METRICS_COLUMNS[2:]}})
         metrics = pd.DataFrame(rows, columns=codecs.METRICS_COLUMNS).astype(
@@ -156,7 +157,7 @@ def render_task(
                    if (metrics["kind"] == kind).any()}
         summary["n_views"] = len(views)
         files = codecs.encode_render(views["view_id"].to_numpy(np.int64), rgb, depth, out.valid, metrics,
-                                     alpha=out.alpha)
+                                     alpha=out.alpha, seen=seen)
         return files, summary
 
     return run_stage(store, "render", scene, config_to_dict(cfg),

@@ -85,7 +85,13 @@ def test_visual_checks_are_pngs():
     rgb = np.zeros((48, 64, 3), np.uint8)
     assert rp.grasps_png(rgb, K, T, g, np.array([True, False])).startswith(PNG)
     depth = np.ones((2, 48, 64), np.float32)
-    assert rp.render_check_png([3, 4], np.stack([rgb] * 2), np.stack([rgb] * 2), depth, depth).startswith(PNG)
+    four = rp.render_check_png([3, 4], np.stack([rgb] * 2), np.stack([rgb] * 2), depth, depth)
+    assert four.startswith(PNG)
+    seen = np.zeros((2, 48, 64), bool)
+    seen[:, :, :32] = True
+    five = rp.render_check_png([3, 4], np.stack([rgb] * 2), np.stack([rgb] * 2), depth, depth, seen=seen)
+    # PNG IHDR: the height is the big-endian int at bytes 20..24; the "unseen" row makes it taller
+    assert five.startswith(PNG) and int.from_bytes(five[20:24], "big") > int.from_bytes(four[20:24], "big")
     with pytest.raises(ValueError, match="at least one view"):
         rp.render_check_png([], rgb[None][:0], rgb[None][:0], depth[:0], depth[:0])
 
