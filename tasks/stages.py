@@ -139,13 +139,15 @@ def render_task(
         out = render_splat(params, poses, sc.K, sc.width, sc.height, cfg)
         rgb, depth = out.rgb, out.depth
         real = (views["kind"] == "real").to_numpy()
-        real_depths = np.stack([sc.depth(int(v)) for v in views["view_id"][real]])
+        # Each dataset depth image read once: real views (for the seen masks) and every view scored.
+        gt_depths = {int(v): sc.depth(int(v)) for v in views["view_id"][real | views["has_gt"].to_numpy()]}
+        real_depths = np.stack([gt_depths[int(v)] for v in views["view_id"][real]])
         rows = []
         seen = np.zeros(depth.shape, bool)  # stays False for views without a dataset image
         for k, row in enumerate(views.itertuples(index=False)):
             if not row.has_gt:
                 continue
-            gt_depth = sc.depth(int(row.view_id))
+            gt_depth = gt_depths[int(row.view_id)]
             seen[k] = seen_mask(gt_depth, poses[k], sc.K, real_depths, poses[real])
             m = image_metrics(rgb[k], depth[k], sc.rgb(int(row.view_id)), gt_depth, seen=seen[k])
             rows.append({"view_id": int(row.view_id), "kind": row.kind,
