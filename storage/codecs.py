@@ -9,7 +9,7 @@ unit. Decoders check the columns / arrays a payload must have and raise
 from __future__ import annotations
 
 import io
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 import pandas as pd
@@ -18,8 +18,7 @@ from nvsgrasp.grasps import GRASPNET_COLUMNS, PROVENANCE_COLUMNS, GraspSet
 from nvsgrasp.views import poses_from_column
 from storage.store import ArtifactError, ArtifactRef, ArtifactStore
 
-
-# Required columns per table payload (DESIGN.md §4); extra columns are allowed.
+# Required columns per table payload (docs/formats.md); extra columns are allowed.
 VIEWS_COLUMNS = ["view_id", "kind", "pose", "has_gt", "source"]
 OBJECTS_COLUMNS = ["object_id", "name", "mesh_path", "pose"]
 METRICS_COLUMNS = ["view_id", "kind", "psnr", "ms_ssim", "lpips", "depth_l1", "psnr_seen", "depth_l1_seen", "seen_fraction"]
@@ -27,7 +26,7 @@ EVAL_COLUMNS = ["set", "owner_object_id", "min_mu", "fc", "collision", "fc_colli
 SUMMARY_COLUMNS = ["set", "n_grasps", "n_fc", "n_fc_collision_free", "n_objects", "n_covered", "coverage"]
 GRASP_COLUMNS = [*GRASPNET_COLUMNS, *PROVENANCE_COLUMNS]
 
-# File names of the payloads (DESIGN.md §4's table).
+# File names of the payloads (docs/formats.md).
 SCENE_NPZ, OBJECTS_PARQUET = "scene.npz", "objects.parquet"
 VIEWS_PARQUET = "views.parquet"
 SPLAT_NPZ = "splat.npz"
@@ -50,7 +49,7 @@ def decode_table(data: bytes, source: str, required: list[str] | None = None) ->
     """Parquet bytes as a DataFrame; ``source`` (the file) names it in errors."""
     try:
         df = pd.read_parquet(io.BytesIO(data), engine="pyarrow")
-    except Exception as exc:  # pyarrow raises ArrowInvalid, OSError, ... for broken files
+    except Exception as exc:  # noqa: BLE001 (pyarrow raises ArrowInvalid, OSError, ... for broken files)
         raise ArtifactError(f"{source}: not a readable Parquet file ({exc})") from None
     missing = [c for c in (required or []) if c not in df.columns]
     if missing:
@@ -76,7 +75,7 @@ def decode_arrays(data: bytes, source: str, required: list[str] | None = None) -
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             out = {k: z[k] for k in z.files}
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 (numpy raises ValueError, BadZipFile, EOFError, ... for broken files)
         raise ArtifactError(f"{source}: not a readable NPZ file ({exc})") from None
     missing = [k for k in (required or []) if k not in out]
     if missing:

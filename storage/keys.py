@@ -1,4 +1,4 @@
-"""Artifact keys and the validation of every name that becomes part of a path (DESIGN.md §4).
+"""Artifact keys and the validation of every name that becomes part of a path (docs/storage.md).
 
 A key is the first 16 hex digits of a sha256 over a canonical JSON document holding the stage
 name, the stage version, the stage's own configuration (plain data), the upstream artifact keys
@@ -16,12 +16,13 @@ import hashlib
 import json
 import math
 import re
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 #: Length of keys and run keys in hex digits (64 bits: collisions are not a practical concern).
 KEY_LENGTH = 16
 
-_KEY_RE = re.compile(r"^[0-9a-f]{%d}$" % KEY_LENGTH)
+_KEY_RE = re.compile(rf"^[0-9a-f]{{{KEY_LENGTH}}}$")
 # Scene ids are folder names: letters, digits, '_', '-', '.', not starting with '.', at most 64 chars.
 _SCENE_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 # Stage names: lowercase words joined by '-' (load, views, post-nms, eval-cluster, ...).

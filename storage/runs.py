@@ -1,6 +1,6 @@
-"""run.json and the run's report folder: ``<root>/runs/<run_key>/{run.json, report/}`` (DESIGN.md §4).
+"""run.json and the run's report folder: ``<root>/runs/<run_key>/{run.json, report/}`` (docs/storage.md).
 
-run.json has exactly this schema::
+run.json has exactly this schema (:class:`storage.schema.RunDoc`; checked on every read and write)::
 
     {"run_key": str, "created": ISO-8601 UTC, "dataset": str, "profile": str, "config": {...},
      "scenes": {scene_id: {"status": "completed" | "failed", "error": null | str,
@@ -15,15 +15,16 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Any, Mapping
+from collections.abc import Mapping
+from datetime import datetime
+from typing import Any
 
-from storage.keys import hash_key, validate_file_name, validate_key, validate_scene_id, validate_stage
+from storage import schema
+from storage.keys import InvalidName, hash_key, validate_file_name, validate_key
 from storage.store import ArtifactError, ArtifactStore, sha256_hex
 
 RUN_JSON = "run.json"
 REPORT_DIR = "report"
-RUN_FIELDS = ("run_key", "created", "dataset", "profile", "config", "scenes", "report")
-SCENE_STATUSES = ("completed", "failed")
 
 
 def make_run_key(dataset: str, scenes: list[str], profile: str, config: Mapping[str, Any]) -> str:
@@ -45,25 +46,9 @@ def run_json_path(store: ArtifactStore, run_key: str) -> str:
 
 def validate_run(doc: Mapping[str, Any]) -> None:
     """Raise ValueError if ``doc`` is not a run.json document of the schema above."""
-    keys = set(doc)
-    if keys != set(RUN_FIELDS):
-        raise ValueError(f"run.json: expected fields {sorted(RUN_FIELDS)}, got {sorted(keys)}")
-    validate_key(doc["run_key"], "run.json run_key")
-    if not isinstance(doc["scenes"], Mapping):
-        raise ValueError("run.json: 'scenes' must be a mapping of scene id -> entry")
-    for sid, entry in doc["scenes"].items():
-        validate_scene_id(sid)
-        if set(entry) != {"status", "error", "artifacts"}:
-            raise ValueError(f"run.json: scene {sid}: expected fields status, error, artifacts; got {sorted(entry)}")
-        if entry["status"] not in SCENE_STATUSES:
-            raise ValueError(f"run.json: scene {sid}: status {entry['status']!r} not in {SCENE_STATUSES}")
-        if entry["status"] == "failed" and not entry["error"]:
-            raise ValueError(f"run.json: scene {sid}: a failed scene needs its error text")
-        for stage, art in entry["artifacts"].items():
-            validate_stage(stage)
-            if set(art) != {"key", "path"}:
-                raise ValueError(f"run.json: scene {sid}, stage {stage}: expected fields key, path")
-            validate_key(art["key"], f"run.json scene {sid} stage {stage} key")
+    problem = schema.check(schema.RunDoc, doc)
+    if problem:
+        raise ValueError(f"run.json: {problem}")
 
 
 def write_run(store: ArtifactStore, doc: Mapping[str, Any]) -> str:
@@ -75,26 +60,71 @@ def write_run(store: ArtifactStore, doc: Mapping[str, Any]) -> str:
 
 
 def read_run(store: ArtifactStore, run_key: str) -> dict:
+    """run.json of one run, validated against the schema.
+
+    Raises:
+        ArtifactError: no such run, or run.json missing, unreadable, not JSON or not of the schema; the
+            message starts with run.json's path.
+    """
     path = run_json_path(store, run_key)
+    where = store.uri_of(path)
     try:
-        doc = json.loads(store.fs.cat_file(path))
+        raw = store.fs.cat_file(path)
     except FileNotFoundError:
-        raise ArtifactError(f"{store.uri_of(path)}: no such run") from None
+        if store.fs.isdir(run_dir(store, run_key)):
+            raise ArtifactError(f"{where}: missing (a run still in progress, or one that stopped before "
+                                "writing it)") from None
+        raise ArtifactError(f"{where}: no such run") from None
+    except OSError as exc:
+        raise ArtifactError(f"{where}: cannot read ({exc.strerror or type(exc).__name__})") from None
+    try:
+        doc = json.loads(raw)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{store.uri_of(path)}: not valid JSON ({exc})") from None
+        raise ArtifactError(f"{where}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise ArtifactError(f"{where}: not a run.json (expected a JSON object, got {type(doc).__name__})")
+    problem = schema.check(schema.RunDoc, doc)
+    if problem:
+        raise ArtifactError(f"{where}: not a valid run.json ({problem})")
+    if doc["run_key"] != run_key:
+        raise ArtifactError(f"{where}: describes run {doc['run_key']}, but lies in the folder of run {run_key}")
     return doc
 
 
-def list_runs(store: ArtifactStore) -> list[dict]:
-    """Every readable run.json under the root, oldest first (by ``created``)."""
-    out = []
+def run_created(doc: Mapping[str, Any]) -> datetime:
+    """A validated run's ``created`` as an aware datetime."""
+    return schema.parse_timestamp(doc["created"])
+
+
+def scan_runs(store: ArtifactStore) -> tuple[list[dict], list[str]]:
+    """Every run folder under ``<root>/runs``: the readable run.json documents, oldest first (by
+    ``created``), and one problem line (starting with the path) per run folder whose run.json is
+    missing, unreadable or not of the schema. Folders whose names are not run keys are not runs."""
+    runs, problems = [], []
     for name in store._ls_dirs(store.runs_dir()):
         try:
             validate_key(name)
-            out.append(read_run(store, name))
-        except (ValueError, ArtifactError):
+        except InvalidName:
             continue
-    return sorted(out, key=lambda d: d.get("created", ""))
+        try:
+            runs.append(read_run(store, name))
+        except ArtifactError as exc:
+            problems.append(str(exc))
+    return sorted(runs, key=run_created), problems
+
+
+def list_runs(store: ArtifactStore) -> list[dict]:
+    """Every run.json under the root, oldest first (by ``created``).
+
+    Raises:
+        ArtifactError: some run folder's run.json is missing, unreadable or not of the schema (naming
+            it): which run is the newest cannot be known then.
+    """
+    runs, problems = scan_runs(store)
+    if problems:
+        more = f" (and {len(problems) - 1} more unreadable run(s))" if len(problems) > 1 else ""
+        raise ArtifactError(problems[0] + more)
+    return runs
 
 
 REPORT_MANIFEST = "manifest.json"
@@ -143,15 +173,17 @@ def current_report(store: ArtifactStore, run_key: str, report_key: str) -> dict[
         manifest = json.loads(store.fs.cat_file(f"{base}{sep}{REPORT_MANIFEST}"))
     except (FileNotFoundError, ValueError):
         return None
-    if manifest.get("report_key") != report_key:
+    if schema.check(schema.ReportManifest, manifest) is not None:
+        return None  # malformed: the report is rebuilt
+    if manifest["report_key"] != report_key:
         return None
     out = {}
-    for rel, meta in manifest.get("files", {}).items():
+    for rel, meta in manifest["files"].items():
         try:
             data = store.fs.cat_file(sep.join([base, *rel.split("/")]))
         except FileNotFoundError:
             return None
-        if sha256_hex(data) != meta.get("sha256"):
+        if sha256_hex(data) != meta["sha256"]:
             return None
         out[rel] = data
     return out

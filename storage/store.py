@@ -5,8 +5,9 @@ Layout under a root (a local path or an fsspec URL such as ``memory://x`` or ``s
     <root>/scenes/<scene>/<stage>/<key>/<payload files>
     <root>/scenes/<scene>/<stage>/<key>/manifest.json
 
-An artifact *exists* only when its manifest exists and every payload file it lists has the listed
-size and sha256. Anything else (no manifest, a missing or truncated payload, an unreadable
+An artifact *exists* only when its manifest exists, validates against the manifest schema
+(:class:`storage.schema.Manifest`), and every payload file it lists has the listed size and sha256.
+Anything else (no manifest, a missing or truncated payload, an unreadable or schema-invalid
 manifest) is *corrupt or partial*: :meth:`ArtifactStore.check` says so, :meth:`ArtifactStore.find`
 warns and returns None so that the caller recomputes, and nothing ever decodes such a payload.
 
@@ -29,20 +30,20 @@ import secrets
 import shutil
 import time
 import warnings
+from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass
-from datetime import datetime, timezone
-from typing import Any, Iterator, Mapping
+from datetime import UTC, datetime
+from typing import Any, Self
 
 import fsspec
 from fsspec.implementations.local import LocalFileSystem
 
+from storage import schema
 from storage.keys import validate_file_name, validate_key, validate_scene_id, validate_stage
+from storage.schema import MANIFEST, MANIFEST_FORMAT
 
 log = logging.getLogger("storage")
 
-MANIFEST = "manifest.json"
-#: Bumped when the manifest's own schema changes.
-MANIFEST_FORMAT = 1
 _TMP_PREFIX = ".tmp-"
 _TRASH_PREFIX = ".trash-"
 
@@ -83,8 +84,18 @@ class ArtifactStatus:
     problem: str | None = None
 
 
+def warn_corrupt(msg: str, stacklevel: int = 3) -> None:
+    """Report a corrupt or partial artifact: a :class:`CorruptArtifactWarning` and the ``storage`` logger."""
+    log.warning(msg)
+    warnings.warn(msg, CorruptArtifactWarning, stacklevel=stacklevel)
+
+
+def _os_problem(exc: OSError) -> str:
+    return exc.strerror or type(exc).__name__
+
+
 def _now_iso() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
 
 
 def sha256_hex(data: bytes) -> str:
@@ -107,6 +118,7 @@ class ArtifactStore:
         self.local = isinstance(self.fs, LocalFileSystem)
         if self.local:
             path = os.path.abspath(path)
+            _check_local_root(path)
         self.root_path = path.rstrip("/") or "/"
         #: The root as given back to users: a plain path when local, a URL otherwise.
         self.root = self.root_path if self.local else self.fs.unstrip_protocol(self.root_path)
@@ -146,14 +158,25 @@ class ArtifactStore:
 
     # ------------------------------------------------------------------ reading
     def _read_manifest(self, adir: str) -> dict:
+        """The manifest as parsed JSON, after validating it against :class:`storage.schema.Manifest`.
+
+        Raises:
+            ArtifactError: missing, unreadable, not JSON, or not a valid manifest (names the file).
+        """
         mpath = f"{adir}/{MANIFEST}" if not self.local else os.path.join(adir, MANIFEST)
-        raw = self.fs.cat_file(mpath)
+        try:
+            raw = self.fs.cat_file(mpath)
+        except FileNotFoundError:
+            raise ArtifactError(f"{self.uri_of(mpath)}: missing") from None
+        except OSError as exc:
+            raise ArtifactError(f"{self.uri_of(mpath)}: cannot read ({_os_problem(exc)})") from None
         try:
             doc = json.loads(raw)
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ArtifactError(f"{self.uri_of(mpath)}: not valid JSON ({exc})") from None
-        if not isinstance(doc, dict) or not isinstance(doc.get("files"), dict):
-            raise ArtifactError(f"{self.uri_of(mpath)}: not an artifact manifest (no 'files' mapping)")
+        problem = schema.check(schema.Manifest, doc)
+        if problem:
+            raise ArtifactError(f"{self.uri_of(mpath)}: not a valid artifact manifest ({problem})")
         return doc
 
     def _file(self, adir: str, name: str) -> str:
@@ -188,12 +211,17 @@ class ArtifactStore:
                 size = self.fs.size(fpath)
             except (FileNotFoundError, OSError):
                 return ArtifactStatus("corrupt", f"{self.uri_of(fpath)}: payload file missing")
-            if size != meta.get("size"):
+            if size != meta["size"]:
                 return ArtifactStatus(
-                    "corrupt", f"{self.uri_of(fpath)}: size {size} B, manifest says {meta.get('size')} B (truncated?)"
+                    "corrupt", f"{self.uri_of(fpath)}: size {size} B, manifest says {meta['size']} B (truncated?)"
                 )
-            if verify_hash and sha256_hex(self.fs.cat_file(fpath)) != meta.get("sha256"):
-                return ArtifactStatus("corrupt", f"{self.uri_of(fpath)}: sha256 does not match the manifest")
+            if verify_hash:
+                try:
+                    data = self.fs.cat_file(fpath)
+                except OSError as exc:
+                    return ArtifactStatus("corrupt", f"{self.uri_of(fpath)}: cannot read ({_os_problem(exc)})")
+                if sha256_hex(data) != meta["sha256"]:
+                    return ArtifactStatus("corrupt", f"{self.uri_of(fpath)}: sha256 does not match the manifest")
         return ArtifactStatus("valid")
 
     def find(self, stage: str, scene: str, key: str) -> ArtifactRef | None:
@@ -202,9 +230,7 @@ class ArtifactStore:
         if status.state == "valid":
             return self.ref(stage, scene, key)
         if status.state == "corrupt":
-            msg = f"ignoring corrupt artifact, it will be recomputed: {status.problem}"
-            log.warning(msg)
-            warnings.warn(msg, CorruptArtifactWarning, stacklevel=2)
+            warn_corrupt(f"ignoring corrupt artifact, it will be recomputed: {status.problem}")
         return None
 
     def manifest(self, ref: ArtifactRef) -> dict:
@@ -227,7 +253,7 @@ class ArtifactStore:
             data = self.fs.cat_file(fpath)
         except FileNotFoundError:
             raise ArtifactError(f"{self.uri_of(fpath)}: payload file missing") from None
-        if sha256_hex(data) != meta.get("sha256"):
+        if sha256_hex(data) != meta["sha256"]:
             raise ArtifactError(f"{self.uri_of(fpath)}: sha256 does not match the manifest (corrupt)")
         return data
 
@@ -264,6 +290,9 @@ class ArtifactStore:
             "files": {n: {"size": len(b), "sha256": sha256_hex(b)} for n, b in files.items()},
         }
         mbytes = json.dumps(doc, indent=2, sort_keys=True, default=_json_default, allow_nan=False).encode()
+        problem = schema.check(schema.Manifest, json.loads(mbytes))
+        if problem:  # what is written must read back valid, or it would be recomputed forever
+            raise ValueError(f"{self.uri_of(adir)}: manifest does not match the schema ({problem})")
         if self.local:
             self._save_local(adir, files, mbytes, stage, scene, key)
         else:
@@ -358,13 +387,87 @@ class ArtifactStore:
         return out
 
     def remove(self, path: str) -> None:
-        """Delete a directory or file below the root."""
+        """Delete a directory or file below the root (nothing if it is already gone)."""
         if not (path == self.root_path or path.startswith(self.root_path.rstrip("/") + ("/" if not self.local else os.sep))):
             raise ValueError(f"{path}: not below the artifact root {self.root}")
+        try:
+            if self.local:
+                shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
+            else:
+                self.fs.rm(path, recursive=True)
+        except FileNotFoundError:
+            pass
+
+    def modified(self, path: str) -> datetime | None:
+        """The latest modification time of ``path`` and everything below it (UTC), None if the
+        filesystem does not say (then callers must treat the path as new)."""
         if self.local:
-            shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
-        else:
-            self.fs.rm(path, recursive=True)
+            times = []
+            for dirpath, _dirs, names in os.walk(path):
+                for p in [dirpath, *(os.path.join(dirpath, n) for n in names)]:
+                    try:
+                        times.append(os.stat(p, follow_symlinks=False).st_mtime)
+                    except FileNotFoundError:
+                        continue
+            return datetime.fromtimestamp(max(times), UTC) if times else None
+        try:
+            infos = list(self.fs.find(path, detail=True, withdirs=True).values())
+        except FileNotFoundError:
+            return None
+        times = []
+        for info in infos:
+            t = _info_time(info)
+            if t is None and info.get("type") != "directory":
+                return None  # a file whose age is unknown: the whole tree counts as new
+            if t is not None:
+                times.append(t)
+        return max(times) if times else None
+
+    def unwritable(self, path: str) -> str | None:
+        """Local roots: why ``path`` (a file or folder tree to remove or write into) cannot be changed,
+        naming the folder; None if it can (or the root is not local, where only trying tells)."""
+        if not self.local:
+            return None
+        if os.path.exists(path):  # to remove or rewrite it: its folder, and every folder inside it
+            dirs = [os.path.dirname(path), *(d for d, _, _ in os.walk(path))]
+        else:  # to create it: its nearest existing ancestor
+            p = path
+            while not os.path.exists(p) and os.path.dirname(p) != p:
+                p = os.path.dirname(p)
+            dirs = [p]
+        for d in dirs:
+            if not os.access(d, os.W_OK | os.X_OK):
+                return f"{d}: not writable (Permission denied)"
+        return None
+
+
+def _check_local_root(path: str) -> None:
+    """A local artifact root, or its nearest existing ancestor, must be a folder."""
+    p = path
+    while not os.path.lexists(p) and os.path.dirname(p) != p:
+        p = os.path.dirname(p)
+    if os.path.exists(p) and not os.path.isdir(p):
+        where = "" if p == path else f" (the root {path} would be below it)"
+        raise ArtifactError(f"{p}: not a directory{where}; the artifact root must be a folder")
+
+
+def _info_time(info: Mapping[str, Any]) -> datetime | None:
+    """A modification (or creation) time from an fsspec ``info`` dict, as aware UTC."""
+    for name in ("mtime", "LastModified", "last_modified", "updated", "created"):
+        value = info.get(name)
+        if value is None:
+            continue
+        if isinstance(value, (int, float)):
+            return datetime.fromtimestamp(float(value), UTC)
+        if isinstance(value, datetime):
+            return value if value.tzinfo else value.replace(tzinfo=UTC)
+        if isinstance(value, str):
+            try:
+                t = datetime.fromisoformat(value)  # Python >= 3.11 reads a trailing "Z"
+            except ValueError:
+                continue
+            return t if t.tzinfo else t.replace(tzinfo=UTC)
+    return None
 
 
 def _write_synced(path: str, data: bytes) -> None:
@@ -383,13 +486,13 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"manifest value of type {type(obj).__name__} is not JSON-serialisable")
 
 
-def timed() -> "_Timer":
+def timed() -> _Timer:
     """``with timed() as t: ...; t.seconds`` — wall time of a stage for its manifest."""
     return _Timer()
 
 
 class _Timer:
-    def __enter__(self) -> "_Timer":
+    def __enter__(self) -> Self:
         self._t0 = time.perf_counter()
         self.seconds = 0.0
         return self

@@ -1,4 +1,4 @@
-"""Reader for scenes in the GraspNet-1Billion on-disk layout (specs.md §1).
+"""Reader for scenes in the GraspNet-1Billion on-disk layout (docs/dataset.md).
 
 One reader serves the real dataset and the synthetic twin (:mod:`nvsgrasp.data.synthetic`),
 which writes the same layout. Images are read lazily, per view, and validated on read; the
@@ -13,6 +13,8 @@ are T_table←obj = T_table←cam_0 · (XML pose of view 0, which is cam_0←obj
 from __future__ import annotations
 
 import hashlib
+import re
+import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -25,7 +27,7 @@ from nvsgrasp.geometry import make_pose, quat_wxyz_to_matrix
 
 NUM_VIEWS = 256
 CAMERAS = ("realsense", "kinect")
-#: GraspNet-1Billion's image size for both cameras (specs.md §1.7).
+#: GraspNet-1Billion's image size for both cameras (1280 × 720 px).
 GRASPNET_IMAGE_SIZE = (1280, 720)
 #: Mesh files looked for in models/%03d/, in order of preference.
 MESH_FILES = ("nontextured.ply", "textured.obj", "textured.ply")
@@ -35,6 +37,14 @@ FACTOR_DEPTH = 1000.0
 
 class DatasetError(ValueError):
     """A dataset file is missing or malformed; the message starts with the file's path."""
+
+
+class DatasetWarning(UserWarning):
+    """Something in the dataset is ignored (a folder that is not a scene, an unlisted annotated object);
+    the message starts with its path."""
+
+
+_SCENE_DIR_RE = re.compile(r"^scene_(\d+)$")
 
 
 @dataclass(frozen=True)
@@ -105,7 +115,7 @@ class Scene:
         try:
             with Image.open(path) as im:
                 arr = np.array(im)
-        except Exception as exc:  # PIL raises several types for broken files
+        except Exception as exc:  # noqa: BLE001 (PIL raises several types for broken files)
             raise DatasetError(f"{path}: cannot read PNG ({exc})") from None
         if arr.shape[:2] != (self.height, self.width):
             raise DatasetError(
@@ -181,7 +191,7 @@ def _load_npy(path: Path, shape: tuple[int, ...] | None = None) -> np.ndarray:
         raise DatasetError(f"{path}: missing file")
     try:
         arr = np.load(path, allow_pickle=False)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 (numpy raises ValueError, OSError, EOFError, ... for broken files)
         raise DatasetError(f"{path}: cannot read .npy ({exc})") from None
     if shape is not None and arr.shape != shape:
         raise DatasetError(f"{path}: expected shape {shape}, got {arr.shape}")
@@ -191,7 +201,7 @@ def _load_npy(path: Path, shape: tuple[int, ...] | None = None) -> np.ndarray:
 
 
 def read_annotation_xml(path: Path) -> list[tuple[int, str, np.ndarray]]:
-    """Parse an annotations/%04d.xml file: [(object_id, name, T_cam←obj)] in file order (specs.md §1.5)."""
+    """Parse an annotations/%04d.xml file: [(object_id, name, T_cam←obj)] in file order (docs/dataset.md)."""
     if not path.is_file():
         raise DatasetError(f"{path}: missing file")
     try:
@@ -224,20 +234,40 @@ def find_mesh(root: Path, object_id: int) -> Path:
     raise DatasetError(f"{d}: object id {object_id} has no model (looked for {', '.join(MESH_FILES)})")
 
 
+def _has_mesh(root: Path, object_id: int) -> bool:
+    try:
+        find_mesh(root, object_id)
+    except (DatasetError, ValueError):
+        return False
+    return True
+
+
 def list_scenes(root: str | Path) -> list[int]:
-    """Scene ids present under ``root/scenes`` (folders named scene_%04d), sorted."""
+    """Scene ids present under ``root/scenes`` (folders named scene_%04d), sorted.
+
+    Other folders there (``scene_abc``, ``backup``) are skipped with a :class:`DatasetWarning` naming
+    them; plain files and hidden entries are skipped silently.
+    """
     d = Path(root) / "scenes"
     if not d.is_dir():
         raise DatasetError(f"{d}: missing folder (is {root} a GraspNet-layout dataset root?)")
-    ids = []
-    for p in d.iterdir():
-        if p.is_dir() and p.name.startswith("scene_") and p.name[6:].isdigit():
-            ids.append(int(p.name[6:]))
+    ids, skipped = [], []
+    for p in sorted(d.iterdir()):
+        if not p.is_dir() or p.name.startswith("."):
+            continue
+        m = _SCENE_DIR_RE.match(p.name)
+        if m and m.group(1).isascii():
+            ids.append(int(m.group(1)))
+        else:
+            skipped.append(p.name)
+    if skipped:
+        warnings.warn(f"{d}: skipping folder(s) not named scene_<number>: {', '.join(skipped)}", DatasetWarning,
+                      stacklevel=2)
     return sorted(ids)
 
 
 def load_scene(root: str | Path, scene_id: int, camera: str = "realsense") -> Scene:
-    """Open scene ``scene_id`` of the dataset at ``root`` (GraspNet-1Billion layout, specs.md §1).
+    """Open scene ``scene_id`` of the dataset at ``root`` (GraspNet-1Billion layout, docs/dataset.md).
 
     Reads and validates camK.npy, camera_poses.npy, cam0_wrt_table.npy, object_id_list.txt, the
     view-0 annotation XML and the first view's image sizes; images of other views are read lazily.
@@ -271,11 +301,18 @@ def load_scene(root: str | Path, scene_id: int, camera: str = "realsense") -> Sc
     if not ids:
         raise DatasetError(f"{id_file}: lists no objects")
 
-    ann = read_annotation_xml(cam_dir / "annotations" / "0000.xml")
+    ann_path = cam_dir / "annotations" / "0000.xml"
+    ann = read_annotation_xml(ann_path)
     ann_by_id = {oid: (name, T) for oid, name, T in ann}
     missing = [i for i in ids if i not in ann_by_id]
     if missing:
-        raise DatasetError(f"{cam_dir / 'annotations' / '0000.xml'}: no pose for object id(s) {missing}")
+        raise DatasetError(f"{ann_path}: no pose for object id(s) {missing}")
+    unlisted = sorted(set(ann_by_id) - set(ids))
+    if unlisted:
+        no_model = [i for i in unlisted if not _has_mesh(root, i)]
+        note = f" (no model for {no_model})" if no_model else ""
+        warnings.warn(f"{ann_path}: object id(s) {unlisted} are not in {id_file.name} and are ignored{note}",
+                      DatasetWarning, stacklevel=2)
     objects = tuple(
         ObjectPose(object_id=i, name=ann_by_id[i][0], mesh_path=find_mesh(root, i), pose=poses[0] @ ann_by_id[i][1])
         for i in ids

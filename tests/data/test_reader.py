@@ -28,7 +28,7 @@ def _xml(objs: list[tuple[int, np.ndarray]]) -> str:
 
 
 def write_scene(root: Path, scene_id: int = 0, ids=(3, 7)) -> dict:
-    """A 3-view scene written straight from specs.md §1 (PIL + numpy), with known values."""
+    """A 3-view scene written straight from the layout in docs/dataset.md (PIL + numpy), with known values."""
     rng = np.random.default_rng(1)
     scene = root / "scenes" / f"scene_{scene_id:04d}"
     cam = scene / "realsense"
@@ -66,7 +66,8 @@ def write_scene(root: Path, scene_id: int = 0, ids=(3, 7)) -> dict:
             "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
             "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n0.01 0 0\n0 0.01 0\n3 0 1 2\n"
         )
-    return dict(K=K, T_table_cam=T_table_cam, T_table_obj=T_table_obj, rgb=rgbs, depth=depths, label=labels)
+    return {"K": K, "T_table_cam": T_table_cam, "T_table_obj": T_table_obj, "rgb": rgbs, "depth": depths,
+            "label": labels}
 
 
 @pytest.fixture()
@@ -182,3 +183,25 @@ def test_annotation_xml_order_and_quaternion(tmp_path):
     assert [g[0] for g in got] == [5, 2]
     np.testing.assert_allclose(got[0][2], T, atol=1e-6)
     np.testing.assert_allclose(got[0][2][:3, :3], np.diag([-1, -1, 1]), atol=1e-6)
+
+
+def test_annotation_objects_outside_the_object_list_are_named(scene_root):
+    root, _ = scene_root
+    xml = _cam(root) / "annotations/0000.xml"
+    text = xml.read_text().replace("</scene>", _xml([(9, np.eye(4))])[len("<scene>"):])
+    xml.write_text(text)
+    with pytest.warns(UserWarning, match=r"0000\.xml: .*object id\(s\) \[9\].*ignored") as rec:
+        sc = load_scene(root, 0)
+    assert sc.object_ids == [3, 7]
+    assert "no model" in str(rec[0].message)
+
+
+def test_scene_folders_that_are_not_scene_ids_are_named(scene_root):
+    root, _ = scene_root
+    (root / "scenes" / "scene_abc").mkdir()
+    (root / "scenes" / "notes").mkdir()
+    (root / "scenes" / "README.txt").write_text("x")
+    with pytest.warns(UserWarning, match="scene_abc") as rec:
+        assert list_scenes(root) == [0]
+    text = " ".join(str(w.message) for w in rec)
+    assert "notes" in text and "README.txt" not in text

@@ -1,4 +1,4 @@
-"""Atomic writes and detection of partial or corrupt artifacts (DESIGN.md §4)."""
+"""Atomic writes and detection of partial or corrupt artifacts (docs/storage.md)."""
 
 import json
 import os

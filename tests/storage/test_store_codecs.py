@@ -5,8 +5,7 @@ import pandas as pd
 import pytest
 
 from nvsgrasp.grasps import GraspSet
-from storage import ArtifactError, ArtifactStore
-from storage import codecs
+from storage import ArtifactError, ArtifactStore, codecs
 
 
 def _grasps(n=5):

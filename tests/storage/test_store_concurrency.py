@@ -1,4 +1,4 @@
-"""Two processes writing the same artifact at once (DESIGN.md §4)."""
+"""Two processes writing the same artifact at once (docs/storage.md)."""
 
 import subprocess
 import sys
@@ -16,12 +16,12 @@ WRITER = textwrap.dedent("""
     for i in range(40):
         # different bytes per writer: a mixed artifact would fail its sha256 check
         payload = tag * (5000 + i)
-        ref = store.save("splat", "0001", "%s", {"splat.npz": payload, "b.parquet": tag * 10}, {"i": i})
-        st = store.check("splat", "0001", "%s")
+        ref = store.save("splat", "0001", KEY, {"splat.npz": payload, "b.parquet": tag * 10}, {"i": i})
+        st = store.check("splat", "0001", KEY)
         if st.state != "valid":
             print("INVALID", st.problem); sys.exit(1)
     print("ok")
-""" % (KEY, KEY))
+""").replace("KEY", repr(KEY))
 
 
 def test_two_processes_write_the_same_artifact(tmp_path):

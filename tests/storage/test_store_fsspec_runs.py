@@ -1,4 +1,4 @@
-"""fsspec URL roots, run.json, and the ls/show/path/gc functions behind `nvsgrasp artifacts`."""
+"""fsspec URL roots, run.json, and the ls/show/path functions behind `nvsgrasp artifacts` (gc: test_store_gc.py)."""
 
 import uuid
 
@@ -12,11 +12,11 @@ from storage.runs import current_report, make_run_key, read_run, validate_run, w
 K1, K2, K3 = "1111111111111111", "2222222222222222", "3333333333333333"
 
 
-def _run_doc(store, run_key, keys, created):
+def _run_doc(store, run_key, key, created):
     return {
         "run_key": run_key, "created": created, "dataset": "synthetic", "profile": "smoke", "config": {},
         "scenes": {"0000": {"status": "completed", "error": None,
-                            "artifacts": {"views": {"key": k, "path": store.ref("views", "0000", k).uri} for k in keys}}},
+                            "artifacts": {"views": {"key": key, "path": store.ref("views", "0000", key).uri}}}},
         "report": None,
     }
 
@@ -44,7 +44,7 @@ def test_run_json_schema(tmp_path):
     store = ArtifactStore(tmp_path)
     rk = make_run_key("synthetic", ["0000"], "smoke", {"a": 1})
     assert rk == make_run_key("synthetic", ["0000"], "smoke", {"a": 1}) != make_run_key("synthetic", ["0001"], "smoke", {"a": 1})
-    doc = _run_doc(store, rk, [K1], "2026-01-01T00:00:00+00:00")
+    doc = _run_doc(store, rk, K1, "2026-01-01T00:00:00+00:00")
     path = write_run(store, doc)
     assert path == str(tmp_path / "runs" / rk / "run.json")
     assert read_run(store, rk) == doc
@@ -72,27 +72,6 @@ def test_show_and_path_latest(tmp_path):
         storage.show_artifact(tmp_path, "detect", "0004", "latest")
     with pytest.raises(ArtifactError, match="no such artifact"):
         storage.show_artifact(tmp_path, "detect", "0003", K3)
-
-
-def test_gc_keeps_what_recent_runs_use(tmp_path):
-    store = ArtifactStore(tmp_path)
-    for k in (K1, K2, K3):
-        store.save("views", "0000", k, {"views.parquet": k.encode()})
-    old = make_run_key("d", ["0000"], "smoke", {"v": 1})
-    new = make_run_key("d", ["0000"], "smoke", {"v": 2})
-    write_run(store, _run_doc(store, old, [K1], "2026-01-01T00:00:00+00:00"))
-    write_run(store, _run_doc(store, new, [K2], "2026-01-02T00:00:00+00:00"))
-    (tmp_path / "scenes" / "0000" / "views" / ".tmp-leftover").mkdir()
-    dry = storage.gc(tmp_path, keep_runs=1, dry_run=True)
-    assert sorted(dry) == sorted([str(tmp_path / "runs" / old), str(tmp_path / "scenes/0000/views" / K1),
-                                  str(tmp_path / "scenes/0000/views" / K3),
-                                  str(tmp_path / "scenes/0000/views/.tmp-leftover")])
-    assert store.check("views", "0000", K1).state == "valid"  # dry run removed nothing
-    assert sorted(storage.gc(tmp_path, keep_runs=1)) == sorted(dry)
-    assert [r["key"] for r in storage.list_artifacts(tmp_path)] == [K2]
-    assert storage.gc(tmp_path, keep_runs=1) == []
-    with pytest.raises(ValueError, match="keep_runs"):
-        storage.gc(tmp_path, keep_runs=-1)
 
 
 @pytest.mark.parametrize("root_kind", ["local", "memory"])

@@ -1,4 +1,4 @@
-"""Artifact keys and path-safety validation (DESIGN.md §4)."""
+"""Artifact keys and path-safety validation (docs/storage.md)."""
 
 import subprocess
 import sys
@@ -8,8 +8,8 @@ import pytest
 from storage import ArtifactStore, InvalidName, artifact_key
 from storage.keys import canonical_json, scene_dir_name
 
-BASE = dict(stage="splat", stage_version=1, config={"iterations": 300, "lr": 1.0},
-            upstream={"views": "0123456789abcdef"}, fingerprint="fedcba9876543210")
+BASE = {"stage": "splat", "stage_version": 1, "config": {"iterations": 300, "lr": 1.0},
+        "upstream": {"views": "0123456789abcdef"}, "fingerprint": "fedcba9876543210"}
 
 
 def test_key_is_16_hex_and_deterministic():
