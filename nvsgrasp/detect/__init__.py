@@ -8,15 +8,31 @@ instance. Detectors:
 * ``graspnet_baseline``: the paper's network; needs the user's checkpoint (``detect.checkpoint``).
 
 Entry points: :func:`detect_views` (pipeline), :func:`detect_cloud` (CLI), :func:`prepare_view_cloud`.
+A step that subsamples a cloud to stay within its memory bound warns with
+:class:`CloudSubsampledWarning`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 
-from nvsgrasp.detect.base import Detector, detect_cloud, detect_views, prepare_view_cloud
+from nvsgrasp.detect.base import (
+    CloudSubsampledWarning,
+    Detector,
+    detect_cloud,
+    detect_views,
+    prepare_view_cloud,
+)
 
-__all__ = ["DETECTORS", "Detector", "detect_cloud", "detect_views", "get_detector", "prepare_view_cloud"]
+__all__ = [
+    "DETECTORS",
+    "CloudSubsampledWarning",
+    "Detector",
+    "detect_cloud",
+    "detect_views",
+    "get_detector",
+    "prepare_view_cloud",
+]
 
 
 def _contact_graspnet() -> Detector:

@@ -20,6 +20,12 @@ Algorithm (deterministic for a given seed):
 5. Grasp (GraspNet convention): closing axis y = d, approach x = gravity (−z) projected onto the
    plane ⊥ d (a grasp from above; any ⊥ direction if d is vertical), centre = (p + q)/2, width =
    |q − p| + 2·``width_margin_m``, translation = centre − ``grasp_depth_m``·x.
+
+Memory: after the voxel downsampling at most ``cfg.antipodal_max_points`` points are kept (seeded
+random subsample, with a :class:`~nvsgrasp.detect.base.CloudSubsampledWarning`), so the normals,
+the neighbour consistency, the connected pieces and the contact search are bounded by the settings
+(the voxel count would otherwise grow with the cloud's extent); the seeds' neighbour lists are
+fetched in batches of about ``cfg.neighbour_batch_pairs`` entries (same results for any batch size).
 """
 
 from __future__ import annotations
@@ -31,13 +37,24 @@ from nvsgrasp.grasps import GraspSet
 __all__ = ["AntipodalDetector", "estimate_normals"]
 
 
-def estimate_normals(points: np.ndarray, voxel_m: float, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel-downsampled points and their unit normals (open3d), both (M, 3) float64."""
+def estimate_normals(
+    points: np.ndarray, voxel_m: float, radius_m: float, max_points: int | None = None, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel-downsampled points and their unit normals (open3d), both (M, 3) float64.
+
+    With more than ``max_points`` voxels left, a seeded random subsample of ``max_points`` of them
+    (warns with :class:`~nvsgrasp.detect.base.CloudSubsampledWarning`), so M <= ``max_points``.
+    """
     import open3d as o3d
+
+    from nvsgrasp.detect.base import bound_points
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
     if voxel_m > 0:
         pc = pc.voxel_down_sample(voxel_m)
+    keep = bound_points(len(pc.points), max_points, seed, "antipodal normals", "antipodal_max_points")
+    if keep is not None:
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(pc.points)[keep]))
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=30))
     return np.asarray(pc.points), np.asarray(pc.normals)
 
@@ -74,12 +91,13 @@ class AntipodalDetector:
         """Grasps on ``points`` (N, 3) float32 m, z-up frame; ``colors`` and ``T_scene_cam`` unused."""
         from scipy.spatial import cKDTree
 
-        from nvsgrasp.detect.base import check_points
+        from nvsgrasp.detect.base import check_points, neighbour_batches
 
         pts = check_points(points)
         if len(pts) < 10:
             return GraspSet.empty()
-        P, Nrm = estimate_normals(pts, cfg.antipodal_voxel_m, cfg.antipodal_normal_radius_m)
+        P, Nrm = estimate_normals(pts, cfg.antipodal_voxel_m, cfg.antipodal_normal_radius_m,
+                                  max_points=cfg.antipodal_max_points, seed=cfg.seed)
         ok_n = np.linalg.norm(Nrm, axis=1) > 0.5
         P, Nrm = P[ok_n], Nrm[ok_n]
         if len(P) < 11:
@@ -100,7 +118,12 @@ class AntipodalDetector:
         max_span = cfg.max_width_m - 2 * cfg.width_margin_m
         cos_t = np.cos(np.deg2rad(cfg.antipodal_cone_deg))
         tree = cKDTree(P)
-        nbrs = tree.query_ball_point(P[seeds], max_span)
+        counts = tree.query_ball_point(P[seeds], max_span, return_length=True)
+        nbrs = (  # seeds in batches of about neighbour_batch_pairs neighbours
+            nb
+            for i0, i1 in neighbour_batches(counts, cfg.neighbour_batch_pairs)
+            for nb in tree.query_ball_point(P[seeds[i0:i1]], max_span, return_sorted=True)
+        )
         pi_l, qi_l, sc_l = [], [], []
         for s, nb in zip(seeds, nbrs):
             nb = np.asarray(nb, dtype=np.int64)

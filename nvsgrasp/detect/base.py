@@ -15,10 +15,18 @@ Input preparation of a rendered RGB-D view (:func:`prepare_view_cloud`):
    instead of cutting it away;
 3. a seeded random sample of ``cfg.num_points`` points in random order (without replacement;
    all points, shuffled, when there are fewer; duplicates only to reach a detector's minimum).
+
+Memory bounds: every step whose cost grows faster than its input (pair searches, neighbour lists)
+sees at most a configured number of points (``cfg.max_input_points`` for a user cloud,
+``cfg.reestimate_max_points`` and ``cfg.reestimate_max_pairs``, ``cfg.antipodal_max_points``) and
+holds at most about ``cfg.neighbour_batch_pairs`` neighbour pairs at once. A step that subsamples its cloud says so
+with a :class:`CloudSubsampledWarning` ("cloud of N points subsampled to M for <step>
+(detect.<field>)"); below the bounds nothing changes.
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -27,8 +35,11 @@ from nvsgrasp.geometry import as_pose, backproject, crop_workspace, transform_po
 from nvsgrasp.grasps import VIEW_KINDS, GraspSet, concat
 
 __all__ = [
+    "CloudSubsampledWarning",
     "Detector",
+    "bound_points",
     "check_points",
+    "neighbour_batches",
     "prepare_view_cloud",
     "resolve_device",
     "sample_points",
@@ -77,6 +88,50 @@ def check_points(points: np.ndarray, name: str = "points") -> np.ndarray:
     if not np.all(np.isfinite(p)):
         raise ValueError(f"{name}: contains {int((~np.isfinite(p)).any(1).sum())} non-finite point(s)")
     return p
+
+
+class CloudSubsampledWarning(UserWarning):
+    """A detection step saw a seeded random subsample of its cloud, to keep its memory bounded."""
+
+
+def bound_points(n: int, max_points: int | None, seed: int, step: str, field: str) -> np.ndarray | None:
+    """Indices (sorted) of a seeded random subsample of ``max_points`` of ``n`` points, or None if n fits.
+
+    Used before every step whose memory grows faster than its cloud. When it subsamples it warns
+    (:class:`CloudSubsampledWarning`): "cloud of N points subsampled to M for ``step`` (detect.``field``)".
+    The sample is drawn from its own generator (``default_rng(seed)``), so a detector's other random
+    choices are the same as without the bound; sorted, so the cloud keeps its order.
+    """
+    if max_points is None or n <= max_points:
+        return None
+    warnings.warn(
+        f"cloud of {n:,} points subsampled to {max_points:,} for {step} (detect.{field})",
+        CloudSubsampledWarning,
+        stacklevel=3,
+    )
+    idx = np.random.default_rng(seed).choice(n, size=int(max_points), replace=False, shuffle=False)
+    idx.sort()
+    return idx.astype(np.int64, copy=False)
+
+
+def neighbour_batches(counts: np.ndarray, max_pairs: int) -> list[tuple[int, int]]:
+    """Split queries 0..len(counts) into consecutive ranges of at most ``max_pairs`` neighbours each.
+
+    ``counts`` is each query's neighbour count; a range holds at least one query (so one query with
+    more neighbours than ``max_pairs`` gets a range of its own). Neighbour lists fetched range by
+    range then never hold much more than ``max_pairs`` entries at once, however dense the cloud.
+    """
+    counts = np.asarray(counts, dtype=np.int64)
+    n = len(counts)
+    cum = np.concatenate([[0], np.cumsum(counts)])
+    out = []
+    i = 0
+    while i < n:
+        j = int(np.searchsorted(cum, cum[i] + max_pairs, side="right")) - 1
+        j = min(max(j, i + 1), n)
+        out.append((i, j))
+        i = j
+    return out
 
 
 def sample_points(n: int, num: int, rng: np.random.Generator, min_points: int = 0) -> np.ndarray:
@@ -242,7 +297,9 @@ def detect_cloud(
             z = 0); the grasps are then returned in that scene frame.
 
     Without ``T_scene_cam`` the table height is unknown, so no table filtering is done
-    (``table_height_m`` is set to None); no workspace crop is applied in either case.
+    (``table_height_m`` is set to None); no workspace crop is applied in either case. A cloud of
+    more than ``cfg.max_input_points`` points is first subsampled to that many (seeded, with a
+    :class:`CloudSubsampledWarning`), so the detector's memory does not grow with the file.
 
     Returns:
         GraspSet (view_id -1, view_kind "", detector set).
@@ -254,6 +311,10 @@ def detect_cloud(
         colors = np.asarray(colors, dtype=np.float32)
         if colors.shape != pts.shape:
             raise ValueError(f"colors: expected shape {pts.shape} to match points, got {colors.shape}")
+    keep = bound_points(len(pts), cfg.max_input_points, cfg.seed, "the detector input", "max_input_points")
+    if keep is not None:
+        pts = pts[keep]
+        colors = None if colors is None else colors[keep]
     if T_scene_cam is not None:
         T_scene_cam = as_pose(T_scene_cam, "T_scene_cam")
         pts = transform_points(T_scene_cam, pts).astype(np.float32)

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from nvsgrasp.detect.base import bound_points, neighbour_batches
 from nvsgrasp.detect.pointnet2 import ball_query, farthest_point_sample, knn_interpolate
 from nvsgrasp.grasps import GraspSet
 
@@ -67,6 +68,10 @@ SA_MLPS = (
     ((64, 64, 128), (128, 128, 256), (128, 128, 256)),
 )
 SA_NEIGHBOURS = 64
+#: Fewest distinct input points the detector runs on (docs/detect.md): the centres of the coarsest
+#: level. Below it every level, the coarsest included, is made of repeated points and the network
+#: scores copies of one point at ~1.0; the detector then returns no grasps, with a warning.
+MIN_DISTINCT_POINTS = SA_CENTRES[-1]
 SA_FINAL_MLP = (640, 256, 512, 1024)
 FP_MLPS = ((1280, 256, 256), (896, 256, 128), (448, 128, 128, 128))
 HEAD_OUT = (1, 3, 3, 1)
@@ -506,28 +511,135 @@ def panda_to_graspnet(
     return R, centre - graspnet_depth_m * z
 
 
-def surface_components(cloud: np.ndarray, link_m: float = 0.01) -> np.ndarray:
-    """Connected-component label of each point (N,) int: points closer than ``link_m`` are linked.
+#: Neighbour pairs held at once by the radius searches when no config is given
+#: (``DetectConfig.neighbour_batch_pairs``'s default).
+NEIGHBOUR_BATCH_PAIRS = 1_000_000
+#: Points whose neighbours are counted to estimate a cloud's linked pairs (see ``max_pairs``).
+_PAIR_PROBE = 4096
 
-    With the table removed, each object's visible surface is one component (objects that touch
-    merge, which only makes the opening estimate more conservative).
-    """
+
+def _first_occurrence_order(labels: np.ndarray) -> np.ndarray:
+    """The same partition, components numbered in order of their first point (as scipy numbers them)."""
+    _, first, inv = np.unique(labels, return_index=True, return_inverse=True)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    return rank[inv.reshape(-1)]
+
+
+def _link_components(P: np.ndarray, link_m: float, batch_pairs: int, stats: dict, tree=None) -> np.ndarray:
+    """Exact components of ``P`` (points within ``link_m`` linked), pairs found in bounded batches."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    n = len(cloud)
+    n = len(P)
+    tree = cKDTree(P) if tree is None else tree
+    # Neighbours per point (itself included), counted without listing them: memory O(n).
+    counts = tree.query_ball_point(P, link_m, return_length=True)
+    pairs = int(counts.sum() - n) // 2
+    stats.update(points=n, pairs=pairs, max_point_pairs=int(counts.max(initial=0)))
+    if pairs <= batch_pairs:  # all pairs fit at once: one search
+        ij = tree.query_pairs(link_m, output_type="ndarray")
+        g = coo_matrix((np.ones(len(ij), bool), (ij[:, 0], ij[:, 1])), shape=(n, n))
+        stats.update(batches=1, max_batch_pairs=len(ij))
+        return connected_components(g, directed=False)[1].astype(np.int64)
+    # Batches of about batch_pairs (point, neighbour) entries, the points taken in the tree's leaf
+    # order (each batch a compact region, whatever the cloud's order); after each batch the
+    # components found so far are merged (lab maps a point to its current component).
+    order = np.asarray(tree.indices, dtype=np.int64)
+    lab = np.arange(n, dtype=np.int64)
+    batches = neighbour_batches(counts[order], batch_pairs)
+    held = 0
+    for i0, i1 in batches:
+        rows = order[i0:i1]
+        sd = cKDTree(P[rows]).sparse_distance_matrix(tree, link_m, output_type="ndarray")
+        held = max(held, len(sd))
+        src, dst = rows[sd["i"]], sd["j"].astype(np.int64)
+        del sd
+        m = src < dst
+        g = coo_matrix((np.ones(int(m.sum()), bool), (lab[src[m]], lab[dst[m]])), shape=(n, n))
+        del src, dst, m
+        lab = connected_components(g, directed=False)[1].astype(np.int64)[lab]
+    stats.update(batches=len(batches), max_batch_pairs=held)
+    return _first_occurrence_order(lab)
+
+
+def surface_components(
+    cloud: np.ndarray, link_m: float = 0.01, max_points: int | None = None, max_pairs: int | None = None,
+    batch_pairs: int = NEIGHBOUR_BATCH_PAIRS, seed: int = 0, stats: dict | None = None,
+) -> np.ndarray:
+    """Connected-component label of each point (N,) int: points closer than ``link_m`` are linked.
+
+    With the table removed, each object's visible surface is one component (objects that touch
+    merge, which only makes the opening estimate more conservative). Components are numbered in
+    order of their first point.
+
+    Memory and time are bounded by the arguments, not by the cloud's size or density:
+
+    * the linked pairs are found in batches of about ``batch_pairs`` (point, neighbour) entries
+      (one search when all pairs fit); the labels do not depend on the batch size;
+    * the pair search runs on at most ``max_points`` points, and on few enough that their linked
+      pairs number about ``max_pairs`` at most (estimated from the neighbour counts of 4096 random
+      points; pairs grow with the square of the points kept). Above either bound it runs on a
+      seeded random subsample (a :class:`~nvsgrasp.detect.base.CloudSubsampledWarning` says so);
+      every other point takes the label of its nearest sampled point within ``link_m``, or a label
+      of its own if there is none. Two sampled pieces linked only through left-out points may then
+      stay apart.
+
+    Args:
+        stats: if a dict, filled with ``points`` (what the pair search saw), ``pairs`` (linked pairs
+            among them), ``batches``, ``max_batch_pairs`` (the most entries held at once) and
+            ``max_point_pairs`` (the most neighbours of one point, itself included).
+    """
+    from scipy.spatial import cKDTree
+
+    stats = {} if stats is None else stats
+    P = np.asarray(cloud, np.float64)
+    n = len(P)
     if n == 0:
+        stats.update(points=0, pairs=0, batches=0, max_batch_pairs=0, max_point_pairs=0)
         return np.zeros(0, dtype=np.int64)
-    pairs = cKDTree(cloud).query_pairs(link_m, output_type="ndarray")
-    g = coo_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    return connected_components(g, directed=False)[1].astype(np.int64)
+    keep = bound_points(n, max_points, seed, "surface_components", "reestimate_max_points")
+    S = P if keep is None else P[keep]
+    tree = cKDTree(S)
+    if max_pairs is not None and len(S) > 1:
+        probe = np.random.default_rng(seed).choice(len(S), size=min(_PAIR_PROBE, len(S)), replace=False)
+        est = (tree.query_ball_point(S[probe], link_m, return_length=True).mean() - 1.0) * len(S) / 2.0
+        if est > max_pairs:
+            m = max(2, int(len(S) * np.sqrt(max_pairs / est)))
+            step = f"surface_components, ~{est / 1e6:,.0f} M pairs within {100 * link_m:g} cm"
+            sub = bound_points(len(S), m, seed + 1, step, "reestimate_max_pairs")
+            keep = sub if keep is None else keep[sub]
+            S = S[sub]
+            tree = cKDTree(S)
+    lab_s = _link_components(S, link_m, batch_pairs, stats, tree)
+    if keep is None:
+        return lab_s
+    labels = np.empty(n, dtype=np.int64)
+    labels[keep] = lab_s
+    rest = np.ones(n, bool)
+    rest[keep] = False
+    rest = np.flatnonzero(rest)
+    fresh = int(lab_s.max()) + 1
+    step = max(1, int(batch_pairs))
+    for r0 in range(0, len(rest), step):  # nearest sampled point, in bounded chunks
+        idx = rest[r0 : r0 + step]
+        d, j = tree.query(P[idx], distance_upper_bound=link_m)
+        near = np.isfinite(d)
+        lab = np.empty(len(idx), dtype=np.int64)
+        lab[near] = lab_s[j[near]]
+        lab[~near] = fresh + np.arange(int((~near).sum()))
+        fresh += int((~near).sum())
+        labels[idx] = lab
+    return _first_occurrence_order(labels)
 
 
 def reestimate_width_centre(
     contact: np.ndarray, approach: np.ndarray, closing: np.ndarray, cloud: np.ndarray,
     labels: np.ndarray | None = None, finger_half_width_m: float = 0.01, finger_length_m: float = 0.04,
     tip_slack_m: float = 0.005, link_m: float = 0.01, margin_m: float = 0.01, max_width_m: float = 0.1,
+    max_points: int | None = None, max_pairs: int | None = None, batch_pairs: int = NEIGHBOUR_BATCH_PAIRS,
+    seed: int = 0, stats: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Opening and closing-line centre of each grasp, measured on the cloud along ± the closing axis.
 
@@ -542,10 +654,19 @@ def reestimate_width_centre(
     What the camera did not see (the far side of an object) cannot be measured: the opening then
     covers only the visible part plus the margins.
 
+    Memory: a cloud of more than ``max_points`` points is replaced by a seeded random subsample of
+    that many (with a :class:`~nvsgrasp.detect.base.CloudSubsampledWarning`) before the component
+    search and the neighbour lists; the component search keeps its linked pairs to about
+    ``max_pairs`` (:func:`surface_components`); the grasps' neighbour lists are fetched in batches
+    of about ``batch_pairs`` entries (the results do not depend on the batch size).
+
     Args:
         contact, approach, closing: (M, 3) contact points and unit axes.
         cloud: (N, 3) points of the same frame, without the table top.
         labels: optional (N,) component labels of ``cloud`` (computed if None).
+        max_points, max_pairs, batch_pairs, seed: the memory bounds above and the subsamples' seed.
+        stats: if a dict, filled with ``points`` (the cloud points measured on) and, when the labels
+            are computed here, ``components``: the component search's figures (:func:`surface_components`).
 
     Returns:
         width (M,), centre (M, 3), ok (M,) bool.
@@ -556,7 +677,14 @@ def reestimate_width_centre(
     a = np.asarray(approach, np.float64)
     b = np.asarray(closing, np.float64)
     h = np.cross(a, b)
-    P = np.asarray(cloud, np.float64)
+    stats = {} if stats is None else stats
+    P = np.asarray(cloud)
+    keep = bound_points(len(P), max_points, seed, "contact_graspnet width re-estimation", "reestimate_max_points")
+    if keep is not None:
+        P = P[keep]
+        labels = None if labels is None else np.asarray(labels)[keep]
+    P = np.asarray(P, np.float64)
+    stats["points"] = len(P)
     M = len(c)
     width = np.full(M, 2 * margin_m)
     centre = c.copy()
@@ -564,26 +692,41 @@ def reestimate_width_centre(
     if M == 0 or len(P) == 0:
         return width, centre, ok
     if labels is None:
-        labels = surface_components(P, link_m)
+        stats["components"] = {}
+        labels = surface_components(P, link_m, max_pairs=max_pairs, batch_pairs=batch_pairs, seed=seed,
+                                    stats=stats["components"])
     tree = cKDTree(P)
     d_own, own = tree.query(c)
     reach = float(np.sqrt(max_width_m**2 + finger_length_m**2 + finger_half_width_m**2))
-    for i, nb in enumerate(tree.query_ball_point(c, reach)):
-        nb = np.asarray(nb, dtype=np.int64)
-        if d_own[i] <= link_m:  # only the contact's own surface component counts
-            nb = nb[labels[nb] == labels[own[i]]]
-        if len(nb) == 0:
-            continue
-        d = P[nb] - c[i]
-        along = d @ a[i]
-        sel = (np.abs(d @ h[i]) <= finger_half_width_m) & (along >= -finger_length_m) & (along <= tip_slack_m)
-        s = d[sel] @ b[i]
-        s = s[np.abs(s) <= max_width_m]
-        lo, hi = min(0.0, s.min(initial=0.0)), max(0.0, s.max(initial=0.0))
-        width[i] = (hi - lo) + 2 * margin_m
-        centre[i] = c[i] + 0.5 * (lo + hi) * b[i]
-        ok[i] = width[i] <= max_width_m
+    # Grasps in batches of about batch_pairs neighbours (a grasp's ball holds up to all N points).
+    counts = tree.query_ball_point(c, reach, return_length=True)
+    for i0, i1 in neighbour_batches(counts, batch_pairs):
+        for i, nb in zip(range(i0, i1), tree.query_ball_point(c[i0:i1], reach, return_sorted=True)):
+            nb = np.asarray(nb, dtype=np.int64)
+            if d_own[i] <= link_m:  # only the contact's own surface component counts
+                nb = nb[labels[nb] == labels[own[i]]]
+            if len(nb) == 0:
+                continue
+            d = P[nb] - c[i]
+            along = d @ a[i]
+            sel = (np.abs(d @ h[i]) <= finger_half_width_m) & (along >= -finger_length_m) & (along <= tip_slack_m)
+            s = d[sel] @ b[i]
+            s = s[np.abs(s) <= max_width_m]
+            lo, hi = min(0.0, s.min(initial=0.0)), max(0.0, s.max(initial=0.0))
+            width[i] = (hi - lo) + 2 * margin_m
+            centre[i] = c[i] + 0.5 * (lo + hi) * b[i]
+            ok[i] = width[i] <= max_width_m
     return width, centre, ok
+
+
+def _first_of_identical(raw: RawPrediction) -> np.ndarray:
+    """(M,) bool: False for a prediction identical to an earlier one. A cloud of fewer points than
+    the 2048 level-1 centres is padded with copies, and a copied centre repeats its prediction."""
+    rows = np.concatenate([t.detach().cpu().numpy().reshape(len(raw.contact), -1).astype(np.float64)
+                           for t in (raw.contact, raw.z1, raw.z2, raw.width_raw)], axis=1)
+    first = np.zeros(len(rows), dtype=bool)
+    first[np.unique(rows, axis=0, return_index=True)[1]] = True
+    return first
 
 
 def _canonical_closing(closing: np.ndarray) -> np.ndarray:
@@ -617,6 +760,11 @@ class ContactGraspNetDetector:
         from nvsgrasp.detect.base import check_points, resolve_device, sample_points
 
         pts = check_points(points)
+        n_distinct = len(np.unique(pts, axis=0)) if len(pts) else 0
+        if n_distinct < MIN_DISTINCT_POINTS:
+            warnings.warn(f"contact_graspnet: the cloud has {n_distinct} distinct point(s), fewer than the "
+                          f"{MIN_DISTINCT_POINTS} the network needs; no grasps", stacklevel=2)
+            return GraspSet.empty()
         rng = np.random.default_rng(cfg.seed)
         # At least the 2048 level-1 centres the heads are defined on.
         idx = sample_points(len(pts), max(cfg.num_points, SA_CENTRES[0]), rng, min_points=SA_CENTRES[0])
@@ -642,6 +790,7 @@ class ContactGraspNetDetector:
                 stacklevel=3,
             )
         keep = score >= max(cfg.min_score, cfg.contact_graspnet_threshold)
+        keep &= _first_of_identical(raw)
         if not np.any(keep):
             return GraspSet.empty()
         P = assemble_panda_poses(
@@ -656,7 +805,9 @@ class ContactGraspNetDetector:
         else:
             above = cloud[cloud[:, 2] > cfg.table_height_m + cfg.workspace_min_height_m]
         width, centre, ok = reestimate_width_centre(
-            contact, a, b, above, margin_m=cfg.width_margin_m, max_width_m=cfg.max_width_m
+            contact, a, b, above, margin_m=cfg.width_margin_m, max_width_m=cfg.max_width_m,
+            max_points=cfg.reestimate_max_points, max_pairs=cfg.reestimate_max_pairs,
+            batch_pairs=cfg.neighbour_batch_pairs, seed=cfg.seed,
         )
         if cfg.drop_table_contacts and cfg.table_height_m is not None:
             ok &= contact[:, 2] > cfg.table_height_m + cfg.workspace_min_height_m

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from detect_helpers import object_signed_distance
+from detect_helpers import box_on_table, object_signed_distance
 
 from nvsgrasp.config import DetectConfig
 from nvsgrasp.detect import DETECTORS, detect_cloud, detect_views, get_detector, prepare_view_cloud
@@ -115,12 +115,7 @@ def test_contact_graspnet_is_translation_equivariant(cgn, synthetic_scene):
 @pytest.mark.filterwarnings("ignore:contact_graspnet. input looks out of distribution")
 def test_contact_graspnet_on_a_small_cloud(cgn):
     # Fewer points than the 2048 level-1 centres: duplicates fill up, the output stays well-formed.
-    import trimesh
-
-    box = trimesh.creation.box(extents=(0.05, 0.05, 0.1))
-    box.apply_translation((0, 0, 0.05))
-    table = np.c_[np.random.default_rng(0).uniform(-0.2, 0.2, (800, 2)), np.zeros(800)]
-    pts = np.concatenate([trimesh.sample.sample_surface(box, 700, seed=0)[0], table]).astype(np.float32)
+    pts = box_on_table(700, 800)
     gs = get_detector("contact_graspnet").detect(pts, None, DetectConfig(device="cpu", num_points=1024))
     gs.validate()
     assert np.all(gs.tip_centers[:, 2] > 0)
