@@ -13,6 +13,11 @@ these return (storage owns the paths). Definitions, per scene and post-processin
 * reconstruction (paper Sec. IV-A): PSNR, MS-SSIM, LPIPS (when available) and depth L1 averaged
   over every scored view, per view kind and over all; also PSNR and depth L1 over the pixels some real
   view observes and the share of such pixels (nvsgrasp.splat.metrics.seen_mask).
+* the answer (:func:`headline`): report.md opens with two sentences, the mean FC grasps and
+  covered objects the novel views add and in how many scenes coverage grew.
+* visual checks: rendered vs dataset images, and per branch the three sets' grasps as grippers
+  (:func:`grasp_sets_png`, nvsgrasp.gripper); :func:`inline_pictures` embeds every picture as a
+  data-URI thumbnail for the Prefect UI.
 
 Figures are drawn with matplotlib's object API (``Figure``, no pyplot), which is safe in worker
 threads and needs no display.
@@ -20,14 +25,15 @@ threads and needs no display.
 
 from __future__ import annotations
 
+import base64
 import io
+import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 
-from nvsgrasp.geometry import invert, project, transform_points
 from nvsgrasp.grasps import GraspSet
 
 SETS = ("real", "nvs", "real+nvs")
@@ -159,12 +165,15 @@ def histogram_png(values: Sequence[int], title: str, xlabel: str) -> bytes:
         step = max(1, int(np.ceil((hi - lo + 1) / 40)))  # at most ~40 bars
         edges = np.arange(lo, hi + step + 1, step) - 0.5
         ax.hist(v, bins=edges, color="#3b75af", edgecolor="white")
+        pad = max(1.0, (6 - (hi - lo)) / 2)  # a narrow range gets room on both sides, so bars read as bars
+        ax.set_xlim(lo - pad, hi + pad)
     else:
         ax.text(0.5, 0.5, "no finished scenes", ha="center", va="center", transform=ax.transAxes)
     ax.set_title(title, fontsize=10)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("scenes")
     ax.yaxis.set_major_locator(MaxNLocator(integer=True))  # counts of scenes
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))  # gains are whole numbers
     fig.tight_layout()
     return _png(fig)
 
@@ -174,7 +183,8 @@ def render_check_png(
     seen: np.ndarray | None = None,
 ) -> bytes:
     """Rendered vs ground-truth colour and depth for a few views: 4 rows (render, GT, depth render, depth GT),
-    and a 5th with ``seen``: the GT image with the pixels no real view observes in magenta.
+    and a 5th with ``seen``: the GT image with the pixels no real view observes in magenta. Depth
+    rows share one colour scale over the depths present (a colour bar in metres; black = no depth).
 
     Args:
         rgb_pred, rgb_gt: (K, H, W, 3) uint8. depth_pred, depth_gt: (K, H, W) float32 m (0 = none).
@@ -191,55 +201,211 @@ def render_check_png(
         unseen = (~np.asarray(seen, bool)) & (np.asarray(depth_gt) > 0)
         rows.append(np.where(unseen[..., None], np.array([255, 0, 255], np.uint8), rgb_gt))
         labels.append("unseen (magenta)")
-    fig = Figure(figsize=(2.6 * k, 1.6 * len(rows)))
+    import matplotlib
+
+    fig = Figure(figsize=(2.6 * k + 0.6, 1.6 * len(rows)), layout="constrained")
     axes = np.asarray(fig.subplots(len(rows), k, squeeze=False))
-    dmax = float(max(np.max(depth_gt), np.max(depth_pred), 1e-6))
+    depths = np.concatenate([np.ravel(depth_gt), np.ravel(depth_pred)])
+    positive = depths[np.isfinite(depths) & (depths > 0)]
+    dmin, dmax = (float(positive.min()), float(positive.max())) if len(positive) else (0.0, 1.0)
+    dmax = max(dmax, dmin + 1e-3)
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="black")  # black = no depth
+    depth_im = None
     for j, vid in enumerate(view_ids):
         for i, img in enumerate(row[j] for row in rows):
             ax = axes[i, j]
-            ax.imshow(img, cmap=None if img.ndim == 3 else "viridis", vmin=0, vmax=None if img.ndim == 3 else dmax)
+            if img.ndim == 3:
+                ax.imshow(img)
+            else:
+                depth_im = ax.imshow(np.ma.masked_where(~(img > 0), img), cmap=cmap, vmin=dmin, vmax=dmax)
             ax.set_xticks([])
             ax.set_yticks([])
             if j == 0:
                 ax.set_ylabel(labels[i], fontsize=8)
         axes[0, j].set_title(f"view {int(vid)}", fontsize=8)
-    fig.tight_layout()
+    if depth_im is not None:
+        cb = fig.colorbar(depth_im, ax=axes[2:4, :].ravel().tolist(), shrink=0.9, pad=0.02)
+        cb.set_label("depth, m (black: none)", fontsize=8)
+        cb.ax.tick_params(labelsize=7)
     return _png(fig)
 
 
-def grasps_png(rgb: np.ndarray, K: np.ndarray, T_scene_cam: np.ndarray, grasps: GraspSet, fc: np.ndarray,
-               title: str = "") -> bytes:
-    """Grasps drawn on a view: jaw line (closing axis, width) and approach stub; green = FC, red = not.
+@dataclass(frozen=True)
+class GraspPanel:
+    """One panel of :func:`grasp_sets_png`: a grasp set and its evaluation.
+
+    Attributes:
+        label: the panel's name (e.g. ``real``, ``novel``, ``real + novel``).
+        grasps: N grasps in the scene frame.
+        fc: (N,) bool force closure. collision: (N,) bool or null (not checked) per grasp, or None.
+        owner: (N,) int object each grasp is assigned to (-1 = none), or None for the grasps' object_id.
+        n_covered, n_objects: covered objects and objects of the scene (the eval summary's), shown
+            in the title when given.
+    """
+
+    label: str
+    grasps: GraspSet
+    fc: np.ndarray
+    collision: np.ndarray | None = None
+    owner: np.ndarray | None = None
+    n_covered: int | None = None
+    n_objects: int | None = None
+
+
+#: Panel titles of the three sets.
+SET_LABELS = {"real": "real views", "nvs": "novel views", "real+nvs": "real + novel views"}
+
+
+def grasp_panels(grasps: GraspSet, table: pd.DataFrame, summary: pd.DataFrame | None = None) -> list[GraspPanel]:
+    """The panels real | nvs | real+nvs of one branch, from its post-processed grasps and their evaluation.
+
+    Args:
+        grasps: a post-* artifact's grasps, with the ``set`` extra column.
+        table: its eval table, one row per grasp in the same order (``fc``, ``collision``,
+            ``owner_object_id``). summary: its eval summary (n_covered, n_objects per set), optional.
+    """
+    if "set" not in grasps.extra:
+        raise ValueError("grasp_panels: the grasps have no 'set' column (expected a post-processed set)")
+    if len(table) != len(grasps):
+        raise ValueError(f"grasp_panels: {len(table)} eval rows for {len(grasps)} grasps")
+    sets = np.asarray(grasps.extra["set"]).astype(str)
+    fc = table["fc"].to_numpy(bool)
+    collision = table["collision"].to_numpy(object) if "collision" in table else None
+    owner = table["owner_object_id"].to_numpy(np.int64) if "owner_object_id" in table else None
+    panels = []
+    for s in SETS:
+        keep = sets == s
+        n_cov = n_obj = None
+        if summary is not None:
+            row = summary[summary["set"] == s]
+            if len(row):
+                n_cov, n_obj = int(row["n_covered"].iloc[0]), int(row["n_objects"].iloc[0])
+        panels.append(GraspPanel(SET_LABELS[s], grasps.subset(keep), fc[keep],
+                                 None if collision is None else collision[keep],
+                                 None if owner is None else owner[keep], n_cov, n_obj))
+    return panels
+
+
+def spread_by_object(score: np.ndarray, owner: np.ndarray, k: int) -> np.ndarray:
+    """Indices of up to ``k`` grasps taken in turn from each object, best score first.
+
+    Every object's best grasp comes before any object's second best (ties: higher score first),
+    so a few drawn grasps show every object that has one.
+    """
+    score = np.asarray(score, np.float64)
+    owner = np.asarray(owner, np.int64)
+    order = np.lexsort((-score, owner))  # by object, best first
+    rank = np.empty(len(score), np.int64)
+    sorted_owner = owner[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(sorted_owner)) + 1] if len(score) else np.zeros(0, np.int64)
+    group_start = np.repeat(starts, np.diff(np.r_[starts, len(score)]))
+    rank[order] = np.arange(len(score)) - group_start
+    return np.lexsort((-score, rank))[:k]
+
+
+#: What the grasp pictures show (report.md's visual checks).
+GRASP_PICTURE_LEGEND = (
+    "Grasp pictures (`grasps_<branch>.png`): per branch, the grasps of the real views, of the novel views and "
+    "of both, as parallel-jaw grippers drawn over the first real view; green = force closure and "
+    "collision-free, orange = force closure but the gripper collides, blue = force closure with collision "
+    "not checked, red = not force closure.")
+
+#: Grasps drawn per panel of :func:`grasp_sets_png` (the best-scored; more hide each other).
+MAX_DRAWN = 60
+
+
+def _crop_box(uv: np.ndarray, w: int, h: int, margin: float = 0.12, min_frac: float = 0.35) -> tuple[float, ...]:
+    """A crop (u0, u1, v0, v1) of the image around the projected points, with the image's aspect ratio."""
+    if len(uv) == 0:
+        return 0.0, float(w), 0.0, float(h)
+    u0, v0 = np.nanmin(uv, axis=0)
+    u1, v1 = np.nanmax(uv, axis=0)
+    cu, cv = (u0 + u1) / 2, (v0 + v1) / 2
+    half_w = max((u1 - u0) * (1 + margin) / 2, (v1 - v0) * (1 + margin) / 2 * w / h, min_frac * w / 2)
+    half_w = min(half_w, w / 2)
+    half_h = half_w * h / w
+    cu = float(np.clip(cu, half_w, w - half_w))
+    cv = float(np.clip(cv, half_h, h - half_h))
+    return cu - half_w, cu + half_w, cv - half_h, cv + half_h
+
+
+def grasp_sets_png(rgb: np.ndarray, K: np.ndarray, T_scene_cam: np.ndarray, panels: Sequence[GraspPanel],
+                   title: str = "", max_drawn: int = MAX_DRAWN) -> bytes:
+    """Grasp sets side by side as parallel-jaw grippers over one view (the layout of the paper's Table III).
+
+    Each panel shows the view's image (lightened) and the grippers of up to ``max_drawn`` grasps of
+    its set, taken in turn from each object, best score first (:func:`spread_by_object`, so every
+    object with a grasp shows one) (nvsgrasp.gripper: two fingers, palm and approach stem at the grasp's width,
+    depth and orientation), projected into the view's camera and coloured by outcome: green = force
+    closure and collision-free, orange = force closure but colliding, blue = force closure with
+    collision not checked, red = not force closure. Grippers are drawn far to near, the not-FC ones
+    first, so FC grippers are never hidden by red ones. Every panel shows the same crop of the image:
+    the part the drawn grippers fall in. Panel titles count the whole set.
 
     Args:
         rgb: (H, W, 3) uint8 image of the view. K: (3, 3) intrinsics. T_scene_cam: (4, 4) pose of the view.
-        grasps: N grasps in the scene frame. fc: (N,) bool force closure of each grasp.
+        panels: the sets, left to right.
     """
-    from matplotlib.collections import LineCollection
+    from matplotlib.collections import PolyCollection
     from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
 
+    from nvsgrasp.gripper import CATEGORIES, CATEGORY_COLORS, CATEGORY_LABELS, grasp_categories
+    from nvsgrasp.viz import project_grippers
+
+    if not panels:
+        raise ValueError("grasp_sets_png: needs at least one panel")
     h, w = rgb.shape[:2]
-    fig = Figure(figsize=(6.4, 6.4 * h / w + 0.4))
-    ax = fig.subplots()
-    ax.imshow(rgb)
-    if len(grasps):
-        T_cam_scene = invert(T_scene_cam)
-        c = grasps.translation
-        half = 0.5 * grasps.width[:, None] * grasps.closing
-        ends = np.concatenate([c - half, c + half, c - 0.03 * grasps.approach, c])
-        uv, z = project(transform_points(T_cam_scene, ends), K)
-        n = len(grasps)
-        jaw = np.stack([uv[:n], uv[n:2 * n]], axis=1)
-        stub = np.stack([uv[2 * n:3 * n], uv[3 * n:]], axis=1)
-        ok = np.isfinite(jaw).all(axis=(1, 2)) & np.isfinite(stub).all(axis=(1, 2))
-        colors = np.where(np.asarray(fc, bool)[:, None], [[0.1, 0.85, 0.2, 0.8]], [[0.9, 0.15, 0.1, 0.5]])
-        ax.add_collection(LineCollection(jaw[ok], colors=colors[ok], linewidths=1.2))
-        ax.add_collection(LineCollection(stub[ok], colors=colors[ok], linewidths=0.6))
-    ax.set_xlim(0, w)
-    ax.set_ylim(h, 0)
-    ax.set_axis_off()
-    ax.set_title(title or f"{len(grasps)} grasps, {int(np.sum(fc))} force-closure", fontsize=9)
-    fig.tight_layout()
+    drawn = []
+    for p in panels:
+        if len(p.fc) != len(p.grasps):
+            raise ValueError(f"panel {p.label!r}: {len(p.fc)} fc values for {len(p.grasps)} grasps")
+        cats = grasp_categories(p.fc, p.collision)
+        owner = p.grasps.object_id if p.owner is None else np.asarray(p.owner, np.int64)
+        top = spread_by_object(p.grasps.score, owner, max_drawn)
+        proj = project_grippers(p.grasps.subset(top), K, T_scene_cam)
+        layer = np.array([CATEGORIES.index(c) for c in cats[top]], dtype=np.int64)[proj.grasp]
+        order = np.lexsort((-proj.depth, layer))  # by category layer, then far to near
+        drawn.append((p, cats, top, proj, order, layer))
+    all_uv = np.concatenate([d[3].uv.reshape(-1, 2) for d in drawn])
+    all_uv = all_uv[np.isfinite(all_uv).all(axis=1)]
+    u0, u1, v0, v1 = _crop_box(all_uv, w, h)
+    panel_w = 4.4
+    fig = Figure(figsize=(panel_w * len(panels), panel_w * (v1 - v0) / (u1 - u0) + 1.15))
+    axes = np.atleast_1d(fig.subplots(1, len(panels), squeeze=False)[0])
+    light = (0.55 * np.asarray(rgb, np.float64) + 0.45 * 255).astype(np.uint8)
+    present = set()
+    for ax, (p, cats, top, proj, order, layer) in zip(axes, drawn):
+        ax.imshow(light, interpolation="bilinear")
+        if len(order):
+            base = np.array([CATEGORY_COLORS[c] for c in cats[top]], np.float64)[proj.grasp] / 255.0
+            face = base.copy()
+            face[:, :3] *= (0.45 + 0.55 * proj.shade)[:, None]
+            ax.add_collection(PolyCollection(proj.uv[order], facecolors=face[order], edgecolors=face[order],
+                                             linewidths=0.4, antialiased=True))
+        present.update(cats.tolist())
+        n, n_fc = len(p.grasps), int(np.sum(p.fc))
+        n_free = int(np.sum(cats == "fc_free"))
+        lines = [f"{n} grasps, {n_fc} force-closure, {n_free} of them collision-free"]
+        extra = []
+        if p.n_covered is not None and p.n_objects is not None:
+            extra.append(f"{p.n_covered} of {p.n_objects} objects covered")
+        if n > len(top):
+            extra.append(f"{len(top)} drawn, each object's best in turn")
+        sub = "\n".join(lines + ["; ".join(extra)] if extra else lines)
+        ax.set_title(f"{p.label}\n{sub}", fontsize=9)
+        ax.set_xlim(u0, u1)
+        ax.set_ylim(v1, v0)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    shown = [c for c in reversed(CATEGORIES) if c != "fc_unchecked" or c in present]
+    fig.legend(handles=[Patch(color=np.array(CATEGORY_COLORS[c]) / 255.0, label=CATEGORY_LABELS[c]) for c in shown],
+               loc="lower center", ncol=len(shown), fontsize=9, frameon=False)
+    top_frac = 1.0
+    if title:
+        fig.suptitle(title, fontsize=10, y=0.995)
+        top_frac = 1 - 0.3 / fig.get_figheight()
+    fig.tight_layout(rect=(0, 0.3 / fig.get_figheight(), 1, top_frac))
     return _png(fig)
 
 
@@ -262,6 +428,94 @@ def markdown_table(df: pd.DataFrame) -> str:
     return "\n".join([head, sep, *rows]) + "\n"
 
 
+def _n_scenes(n: int) -> str:
+    return f"{n} scene" if n == 1 else f"{n} scenes"
+
+
+def headline(counts: pd.DataFrame, branches: Sequence[str], primary: str = "nms") -> str:
+    """The answer in two sentences, from the counts table (real+nvs vs real, per scene, then the mean).
+
+    First sentence: mean force-closure grasps and mean covered objects the novel views add, for
+    ``primary`` (or the first branch when it is absent) and, in brackets, the other branches.
+    Second: in how many scenes coverage grew (covered objects of real+nvs > those of real).
+    """
+    contrib = contributions_table(counts)
+    shown = [b for b in branches if b in set(contrib["branch"])]
+    if not shown:
+        return ("No scene finished, so the novel views' contribution could not be measured. "
+                "Coverage grew in none of the scenes, as none has results.")
+    main = primary if primary in shown else shown[0]
+    rest = [b for b in shown if b != main]
+    g = contrib.groupby("branch")
+    fc, cov = g["fc_gain"].mean(), g["covered_gain"].mean()
+    grew, n = (contrib["covered_gain"] > 0).groupby(contrib["branch"]).sum(), g.size()
+    others = "; ".join(f"{b}: {fc[b]:+.1f} and {cov[b]:+.1f}" for b in rest)
+    first = (f"Over {_n_scenes(int(n[main]))}, adding the novel views to the real ones (real+nvs vs real) adds "
+             f"on average {fc[main]:+.1f} force-closure grasps and {cov[main]:+.1f} covered objects per scene "
+             f"with the {main} branch" + (f" ({others})" if others else "") + ".")
+    others = "; ".join(f"{b}: {int(grew[b])} of {int(n[b])}" for b in rest)
+    second = (f"Coverage grew in {int(grew[main])} of {_n_scenes(int(n[main]))} with {main}"
+              + (f" ({others})" if others else "") + ".")
+    return f"{first} {second}"
+
+
+def data_uri(png: bytes) -> str:
+    """PNG bytes as a ``data:image/png;base64,...`` URI (Prefect's UI shows such images in markdown)."""
+    return "data:image/png;base64," + base64.b64encode(png).decode()
+
+
+def thumbnail_png(png: bytes, max_width: int = 800) -> bytes:
+    """The picture at most ``max_width`` px wide as a 256-colour PNG, or the input when that is not smaller.
+
+    Pictures wider than ``max_width`` are downscaled (Lanczos); colours are reduced with PIL's
+    fast-octree quantizer, which keeps small areas of a distinct colour (the legend's patches).
+    Bytes that do not decode as an image are returned unchanged.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        img = Image.open(io.BytesIO(png))
+        img.load()
+    except (UnidentifiedImageError, OSError, ValueError):
+        return png
+    img = img.convert("RGB")
+    resized = img.width > max_width
+    if resized:
+        img = img.resize((max_width, max(1, round(img.height * max_width / img.width))), Image.Resampling.LANCZOS)
+    buf = io.BytesIO()
+    img.quantize(colors=256, method=Image.Quantize.FASTOCTREE).save(buf, format="PNG", optimize=True)
+    out = buf.getvalue()
+    return out if resized or len(out) < len(png) else png
+
+
+_PICTURE = re.compile(r"!?\[([^\]]*)\]\(([^()\s]+\.png)\)")
+
+
+def inline_pictures(markdown: str, pictures: Mapping[str, bytes], max_width: int = 800) -> str:
+    """Markdown with every link or image to one of ``pictures`` (by relative name) embedded as a data URI.
+
+    Both ``[text](name.png)`` and ``![text](name.png)`` become ``![text](data:image/png;base64,...)``
+    of a thumbnail at most ``max_width`` px wide (:func:`thumbnail_png`); links to other files stay.
+    This is the report as the Prefect UI shows it: the UI has no file server for relative links.
+    """
+    cache: dict[str, str] = {}
+
+    def sub(m: re.Match) -> str:
+        name = m.group(2)
+        if name not in pictures:
+            return m.group(0)
+        if name not in cache:
+            cache[name] = data_uri(thumbnail_png(pictures[name], max_width))
+        return f"![{m.group(1)}]({cache[name]})"
+
+    return _PICTURE.sub(sub, markdown)
+
+
+def _picture_title(name: str) -> str:
+    """Alt text of a visual check from its file name (``scenes/0000/grasps_nms.png`` -> ``grasps nms``)."""
+    return name.rsplit("/", 1)[-1].removesuffix(".png").replace("_", " ")
+
+
 def build_report(
     results: Sequence[SceneResult],
     failed: Mapping[str, str],
@@ -269,6 +523,7 @@ def build_report(
     title: str = "nvsgrasp report",
     meta: Mapping[str, str] | None = None,
     scene_figures: Mapping[str, Sequence[str]] | None = None,
+    primary: str = "nms",
 ) -> Report:
     """Tables, histogram PNGs and report.md for the finished scenes; failed scenes are named.
 
@@ -276,7 +531,8 @@ def build_report(
         results: finished scenes. failed: scene id -> error text.
         branches: post-processing branches, in display order.
         meta: extra lines for the header (dataset, profile, run key).
-        scene_figures: scene -> relative names of its visual-check PNGs (linked from the report).
+        scene_figures: scene -> relative names of its visual-check PNGs (shown in the report, in that order).
+        primary: the branch the opening sentences speak of first (:func:`headline`).
     """
     counts = counts_table(results)
     contrib = contributions_table(counts)
@@ -290,7 +546,7 @@ def build_report(
             cb["covered_gain"].tolist(), f"objects contributed to coverage ({b})",
             "covered(real+nvs) − covered(real)")
 
-    lines = [f"# {title}", ""]
+    lines = [f"# {title}", "", headline(counts, branches, primary), ""]
     for k, v in (meta or {}).items():
         lines.append(f"- {k}: `{v}`")
     lines += [f"- scenes finished: {len(results)}; failed: {len(failed)}", ""]
@@ -315,10 +571,11 @@ def build_report(
     lines += ["## Contributions per scene", "", markdown_table(contrib)]
     lines += ["## Counts per scene, branch and set", "", markdown_table(counts)]
     if scene_figures:
-        lines += ["## Visual checks", ""]
+        lines += ["## Visual checks", "", GRASP_PICTURE_LEGEND, ""]
         for sid in sorted(scene_figures):
-            lines.append(f"- `{sid}`: " + " ".join(f"[{n.rsplit('/', 1)[-1]}]({n})" for n in scene_figures[sid]))
-        lines.append("")
+            lines += [f"### Scene {sid}", ""]
+            for n in scene_figures[sid]:
+                lines += [f"![{_picture_title(n)}]({n})", ""]
     tables = {"counts": counts, "contributions": contrib, "reconstruction": recon,
               "reconstruction_per_scene": recon_scene}
     return Report(tables=tables, figures=figures, markdown="\n".join(lines))

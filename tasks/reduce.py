@@ -2,15 +2,16 @@
 
 :func:`write_report` is a plain function (also used by ``nvsgrasp report`` to rebuild a report
 from run.json); :func:`reduce_task` wraps it as a Prefect task and publishes the UI artifacts:
-the histograms as inline PNG (data URIs), the report as markdown, the per-scene table.
+the histograms as inline PNG (data URIs), the report as markdown with every picture it shows
+embedded as a data-URI thumbnail (the UI cannot follow report.md's relative links), the
+contributions table.
 """
 
 from __future__ import annotations
 
-import base64
 import os
-import re
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 from prefect import task
@@ -23,16 +24,17 @@ from tasks.common import STAGE_TASK_OPTIONS, SceneInput, logger
 
 #: Novel views shown per scene in the render-vs-dataset check.
 VISUAL_VIEWS = 3
-#: Branch whose final grasps are drawn on a view (falls back to the first branch).
+#: Branch the report's first sentence speaks of (falls back to the first branch); every branch is drawn.
 VISUAL_BRANCH = "nms"
 #: Bump when the report's content or layout changes, so that current reports are rebuilt.
-REPORT_VERSION = 2
+REPORT_VERSION = 3
 
 
 def _scene_visuals(
     store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef], si: SceneInput | None, branches: list[str]
 ) -> dict[str, bytes]:
-    """Per-scene PNGs: rendered vs dataset images of a few novel views, and final grasps on a real view."""
+    """Per-scene PNGs: rendered vs dataset images of a few novel views, and per branch the grasps of the
+    three sets (real | novel | real + novel) as grippers over the first real view."""
     from nvsgrasp.data.graspnet import DatasetError, load_scene
 
     out: dict[str, bytes] = {}
@@ -54,21 +56,21 @@ def _scene_visuals(
             out[f"scenes/{scene}/render_vs_dataset.png"] = rp.render_check_png(
                 ids, r["rgb"][idx], np.stack([sc.rgb(i) for i in ids]), r["depth"][idx],
                 np.stack([sc.depth(i) for i in ids]), seen=r["seen"][idx] if "seen" in r else None)
-    branch = VISUAL_BRANCH if VISUAL_BRANCH in branches else branches[0]
-    post, ev = refs.get(f"post-{branch}"), refs.get(f"eval-{branch}")
-    if post is not None and ev is not None:
-        grasps = codecs.read_grasps(store, post)
-        table, _ = codecs.read_eval(store, ev)
-        keep = np.asarray(grasps.extra["set"]).astype(str) == "real+nvs"
-        real = views[views["kind"] == "real"].iloc[0]
-        k = int(np.flatnonzero(r["view_ids"] == int(real["view_id"]))[0])
-        image = sc.rgb(int(real["view_id"])) if sc is not None else r["rgb"][k]
-        arrays, _ = codecs.read_scene(store, refs["load"])
-        fc = table["fc"].to_numpy(bool)[keep]
-        out[f"scenes/{scene}/grasps_{branch}.png"] = rp.grasps_png(
-            image, arrays["K"], codecs.column_to_poses(views.loc[[real.name], "pose"])[0], grasps.subset(keep), fc,
-            title=f"scene {scene}, view {int(real['view_id'])}: {int(keep.sum())} grasps ({branch}, real+nvs), "
-                  f"{int(fc.sum())} force-closure")
+    real = views[views["kind"] == "real"].iloc[0]
+    vid = int(real["view_id"])
+    k = int(np.flatnonzero(r["view_ids"] == vid)[0])
+    image = sc.rgb(vid) if sc is not None else r["rgb"][k]
+    K = codecs.read_scene(store, refs["load"])[0]["K"]
+    T = codecs.column_to_poses(views.loc[[real.name], "pose"])[0]
+    for branch in branches:
+        post, ev = refs.get(f"post-{branch}"), refs.get(f"eval-{branch}")
+        if post is None or ev is None:
+            continue
+        table, summary = codecs.read_eval(store, ev)
+        panels = rp.grasp_panels(codecs.read_grasps(store, post), table, summary)
+        source = "dataset image" if sc is not None else "splat render"
+        out[f"scenes/{scene}/grasps_{branch}.png"] = rp.grasp_sets_png(
+            image, K, T, panels, title=f"scene {scene}, branch {branch}: grasps over real view {vid} ({source})")
     return out
 
 
@@ -98,13 +100,14 @@ def write_report(
 
     Returns:
         report_dir, report_md (paths), files (relative name -> path), the report's tables as
-        records (counts, contributions, reconstruction) and ``figures`` (histogram name -> PNG bytes).
+        records (counts, contributions, reconstruction), ``figures`` (histogram name -> PNG bytes)
+        and ``pictures`` (every PNG of the report, relative name -> bytes).
     """
     store = ArtifactStore(artifacts)
     report_key = hash_key({
         "version": REPORT_VERSION, "branches": list(branches), "meta": dict(meta or {}), "failed": dict(failed),
         "completed": {s: {st: r.key for st, r in refs.items()} for s, refs in completed.items()},
-        "visual": [VISUAL_VIEWS, VISUAL_BRANCH],
+        "visual": [VISUAL_VIEWS, VISUAL_BRANCH, rp.MAX_DRAWN],
     })
     cached = None if force else current_report(store, run_key, report_key)
     if cached is not None:
@@ -120,7 +123,8 @@ def write_report(
     scene_figs: dict[str, list[str]] = {}
     for name in visuals:
         scene_figs.setdefault(name.split("/")[1], []).append(name)
-    report = rp.build_report(results, failed, branches, meta=meta, scene_figures=scene_figs)
+    report = rp.build_report(results, failed, branches, meta=meta, scene_figures=scene_figs,
+                             primary=VISUAL_BRANCH)
     files: dict[str, bytes] = {f"{name}.parquet": codecs.encode_table(df) for name, df in report.tables.items()}
     files.update(report.figures)
     files.update(visuals)
@@ -141,18 +145,18 @@ def _result(store: ArtifactStore, run_key: str, files: Mapping[str, bytes]) -> d
         "tables": {rel[:-len(".parquet")]: codecs.decode_table(data, rel).to_dict("records")
                    for rel, data in files.items() if rel.endswith(".parquet")},
         "figures": {rel: data for rel, data in files.items() if rel.startswith("fig") and rel.endswith(".png")},
+        "pictures": {rel: data for rel, data in files.items() if rel.endswith(".png")},
     }
 
 
 def data_uri(png: bytes) -> str:
-    """A PNG as a ``data:`` URI (renders inline in the Prefect UI; prefect.md §1)."""
-    return "data:image/png;base64," + base64.b64encode(png).decode()
+    """A PNG as a ``data:`` URI (renders inline in the Prefect UI): :func:`nvsgrasp.report.data_uri`."""
+    return rp.data_uri(png)
 
 
 def inline_figures(markdown: str, figures: Mapping[str, bytes]) -> str:
-    """report.md with its histogram links replaced by data URIs, for the Prefect UI."""
-    return re.sub(r"\]\(([\w.\-]+\.png)\)",
-                  lambda m: f"]({data_uri(figures[m.group(1)])})" if m.group(1) in figures else m.group(0), markdown)
+    """report.md as the Prefect UI shows it: every picture embedded (:func:`nvsgrasp.report.inline_pictures`)."""
+    return rp.inline_pictures(markdown, figures)
 
 
 @task(name="reduce", task_run_name="reduce-{run_key}", **STAGE_TASK_OPTIONS)
@@ -168,10 +172,11 @@ def reduce_task(
     """Write the dataset report and publish it in the Prefect UI; returns :func:`write_report`'s paths."""
     out = write_report(artifacts, run_key, completed, failed, inputs, branches, meta)
     figures = out.pop("figures")
+    pictures = out.pop("pictures")
     for name, png in figures.items():
         create_image_artifact(image_url=data_uri(png), key=name.removesuffix(".png").replace("_", "-"),
                               description=f"{name} ({REPORT_DIR}/{name})")
-    create_markdown_artifact(key="nvs-grasp-report", markdown=inline_figures(out.pop("markdown"), figures),
+    create_markdown_artifact(key="nvs-grasp-report", markdown=inline_figures(out.pop("markdown"), pictures),
                              description=f"report.md of run {run_key}")
     contrib = out["tables"]["contributions"]
     if contrib:

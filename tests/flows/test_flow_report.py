@@ -1,8 +1,13 @@
 """nvsgrasp.report on hand-made tables whose answers are known on paper."""
 
+import base64
+import io
+import re
+
 import numpy as np
 import pandas as pd
 import pytest
+from PIL import Image
 
 from nvsgrasp import report as rp
 from nvsgrasp.grasps import GraspSet
@@ -79,11 +84,7 @@ def test_empty_report_still_builds():
 
 
 def test_visual_checks_are_pngs():
-    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
-    T = np.eye(4)  # camera at the origin looking along +z
-    g = GraspSet.create(np.stack([np.eye(3)] * 2), [[0, 0, 0.5], [0.05, 0, 0.5]], width=0.04)
     rgb = np.zeros((48, 64, 3), np.uint8)
-    assert rp.grasps_png(rgb, K, T, g, np.array([True, False])).startswith(PNG)
     depth = np.ones((2, 48, 64), np.float32)
     four = rp.render_check_png([3, 4], np.stack([rgb] * 2), np.stack([rgb] * 2), depth, depth)
     assert four.startswith(PNG)
@@ -99,3 +100,90 @@ def test_visual_checks_are_pngs():
 def test_markdown_table():
     df = pd.DataFrame({"a": [1, 2], "b": [0.5, np.nan]})
     assert rp.markdown_table(df) == "| a | b |\n|---|---|\n| 1 | 0.500 |\n| 2 | – |\n"
+
+
+def _decode(png: bytes) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+
+
+def test_grasp_sets_png_draws_grippers_in_outcome_colours():
+    K = np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
+    T = np.eye(4)  # camera at the origin looking along +z; grasps approach along +z (x axis = +z)
+    R = np.column_stack([[0.0, 0, 1], [1.0, 0, 0], [0.0, 1, 0]])
+    g = GraspSet.create(np.stack([R] * 3), [[-0.05, 0, 0.5], [0, 0, 0.5], [0.05, 0, 0.5]], width=0.04,
+                        score=[3.0, 2.0, 1.0])
+    fc = np.array([True, True, False])
+    coll = np.array([False, True, None], dtype=object)
+    rgb = np.full((48, 64, 3), 90, np.uint8)
+    panels = [rp.GraspPanel("real views", g.subset([0]), fc[:1], coll[:1], n_covered=1, n_objects=2),
+              rp.GraspPanel("novel views", g.subset([1, 2]), fc[1:], coll[1:]),
+              rp.GraspPanel("real + novel views", g, fc, coll)]
+    img = _decode(rp.grasp_sets_png(rgb, K, T, panels, title="t"))
+    assert img.shape[1] > 3 * img.shape[0] / 2  # three panels side by side
+    for c in ((44, 160, 44), (255, 127, 14), (214, 39, 40)):  # the legend's patches, exact colours
+        assert (img == c).all(axis=2).sum() > 20, c
+    with pytest.raises(ValueError, match="at least one panel"):
+        rp.grasp_sets_png(rgb, K, T, [])
+
+
+def test_spread_by_object_takes_objects_in_turn():
+    score = np.array([9.0, 8.0, 7.0, 1.0, 0.5, 6.0])
+    owner = np.array([0, 0, 0, 1, 2, 0])
+    # best of each object first (0: 9.0, 1: 1.0, 2: 0.5, by score), then the second best of each, ...
+    assert rp.spread_by_object(score, owner, 4).tolist() == [0, 3, 4, 1]
+    assert sorted(rp.spread_by_object(score, owner, 10).tolist()) == list(range(6))
+    assert rp.spread_by_object(np.zeros(0), np.zeros(0, int), 5).tolist() == []
+
+
+def test_grasp_panels_split_the_sets():
+    g = GraspSet.create(np.stack([np.eye(3)] * 4), np.zeros((4, 3)),
+                        extra={"set": np.array(["real", "nvs", "real+nvs", "real+nvs"], dtype=object)})
+    table = pd.DataFrame({"fc": [True, False, True, False], "owner_object_id": [0, -1, 0, -1],
+                          "collision": pd.array([False, pd.NA, False, True], dtype="boolean")})
+    panels = rp.grasp_panels(g, table, _summary(1, 1, 1, 1))
+    assert [p.label for p in panels] == ["real views", "novel views", "real + novel views"]
+    assert [len(p.grasps) for p in panels] == [1, 1, 2]
+    assert panels[2].fc.tolist() == [True, False] and panels[0].n_covered == 1 and panels[0].n_objects == 4
+
+
+def test_headline_answers_from_the_counts():
+    counts = rp.counts_table(_results())
+    text = rp.headline(counts, ["raw", "nms"])
+    # nms: FC gains 1 and 0 -> +0.5; covered gains 0 and 0; raw: FC 4 and 7 -> +5.5, covered 1 and 3 -> +2.0
+    assert text.startswith("Over 2 scenes, adding the novel views to the real ones (real+nvs vs real) adds on "
+                           "average +0.5 force-closure grasps and +0.0 covered objects per scene with the nms "
+                           "branch (raw: +5.5 and +2.0).")
+    assert text.endswith("Coverage grew in 0 of 2 scenes with nms (raw: 2 of 2).")
+    assert text.count(". ") == 1  # two sentences
+    assert rp.headline(counts, ["raw", "nms"], primary="raw").startswith(
+        "Over 2 scenes, adding the novel views to the real ones (real+nvs vs real) adds on average +5.5")
+    assert rp.headline(rp.counts_table([]), ["raw"]).startswith("No scene finished")
+
+
+def test_report_opens_with_the_answer_before_any_table():
+    md = rp.build_report(_results(), {}, ["raw", "nms"], meta={"run": "abc"}).markdown
+    body = [line for line in md.splitlines() if line.strip()]
+    assert body[0] == "# nvsgrasp report"
+    assert body[1] == rp.headline(rp.counts_table(_results()), ["raw", "nms"])
+    assert md.index("Coverage grew in") < md.index("|")
+
+
+def test_inline_pictures_embeds_every_linked_picture_as_a_thumbnail():
+    wide = io.BytesIO()
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (300, 1500, 3), dtype=np.uint8)).save(wide, "PNG")
+    small = rp.histogram_png([1, 2, 2], "t", "x")
+    files = {"fig3_fc_gain_raw.png": small, "scenes/0000/grasps_nms.png": wide.getvalue(),
+             "scenes/0000/render_vs_dataset.png": small}
+    md = rp.build_report(_results(), {}, ["raw"], scene_figures={"0000": ["scenes/0000/grasps_nms.png",
+                                                                          "scenes/0000/render_vs_dataset.png"]}).markdown
+    assert "![grasps nms](scenes/0000/grasps_nms.png)" in md  # report.md keeps relative links
+    ui = rp.inline_pictures(md + "\n[a link](scenes/0000/grasps_nms.png) [not ours](other.png)", files)
+    linked = set(re.findall(r"\]\(([^()\s]+\.png)\)", md))
+    assert {"fig3_fc_gain_raw.png", "scenes/0000/grasps_nms.png", "scenes/0000/render_vs_dataset.png"} <= linked
+    assert not set(re.findall(r"\]\(([^()\s]+\.png)\)", ui)) & set(files)  # no relative link to ours is left
+    assert "[not ours](other.png)" in ui
+    uris = re.findall(r"!\[[^\]]*\]\(data:image/png;base64,([A-Za-z0-9+/=]+)\)", ui)
+    assert len(uris) == sum(md.count(f"]({n})") for n in files) + 1
+    widths = {Image.open(io.BytesIO(base64.b64decode(u))).width for u in uris}
+    assert max(widths) <= 800 and 800 in widths  # the wide picture became an 800 px thumbnail
+    assert rp.thumbnail_png(b"not a png") == b"not a png"

@@ -1,0 +1,168 @@
+"""The report's pictures and ``nvsgrasp show`` on a real smoke run (one scene, in-process flow).
+
+The module runs the nvs-grasp flow once (smoke profile, scene 0 of the session's smoke dataset)
+against the session's Prefect test server, then checks what a person looks at: the per-branch
+grasp pictures, the report's opening answer, the Prefect markdown artifact, and the .glb scene.
+"""
+
+import base64
+import io
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import trimesh
+from PIL import Image
+
+from nvsgrasp import report as rp
+from nvsgrasp.gripper import CATEGORY_COLORS, grasp_colors
+from storage import ArtifactStore, codecs
+
+BRANCHES = ("raw", "nms", "cluster")
+PICTURE_LINK = re.compile(r"\]\(([^()\s]+\.png)\)")
+
+
+@pytest.fixture(scope="module")
+def run(prefect_api, smoke_dataset, tmp_path_factory):
+    from flows.nvs_grasp import run_pipeline
+
+    root = tmp_path_factory.mktemp("show") / "artifacts"
+    result = run_pipeline(dataset=str(smoke_dataset), num_scenes=1, profile="smoke", artifacts=str(root))
+    doc = json.loads(Path(result["run_json"]).read_text())
+    return {"root": root, "result": result, "doc": doc, "report": Path(result["report_dir"])}
+
+
+def _refs(run, scene="0000"):
+    store = ArtifactStore(run["root"])
+    arts = run["doc"]["scenes"][scene]["artifacts"]
+    return store, {st: store.ref(st, scene, a["key"]) for st, a in arts.items()}
+
+
+def test_grasp_picture_per_branch_for_every_finished_scene(run):
+    finished = [s for s, e in run["doc"]["scenes"].items() if e["status"] == "completed"]
+    assert finished == ["0000"]
+    md = (run["report"] / "report.md").read_text()
+    for sid in finished:
+        for b in BRANCHES:
+            name = f"scenes/{sid}/grasps_{b}.png"
+            img = np.asarray(Image.open(run["report"] / name).convert("RGB"))
+            assert img.shape[0] > 200 and img.shape[1] > 2 * img.shape[0]  # three panels side by side
+            assert len(np.unique(img.reshape(-1, 3), axis=0)) > 500  # an image behind, not a blank canvas
+            for cat in ("fc_free", "fc_colliding", "not_fc"):  # the legend, in its exact colours
+                assert (img == CATEGORY_COLORS[cat][:3]).all(axis=2).sum() > 20, (b, cat)
+            assert f"]({name})" in md
+
+
+def test_report_opens_with_the_answer_from_the_counts(run):
+    md = (run["report"] / "report.md").read_text()
+    counts = pd.read_parquet(run["report"] / "counts.parquet")
+    first = [line for line in md.splitlines() if line.strip()][1]
+    assert md.index(first) < md.index("|")  # before any table
+    assert first == rp.headline(counts, list(BRANCHES), "nms")
+    wide = counts.pivot_table(index=["scene", "branch"], columns="set", values=["n_fc", "n_covered"])
+    for b in BRANCHES:
+        w = wide.xs(b, level="branch")
+        fc_gain = float((w[("n_fc", "real+nvs")] - w[("n_fc", "real")]).mean())
+        cov_gain = float((w[("n_covered", "real+nvs")] - w[("n_covered", "real")]).mean())
+        grew = int((w[("n_covered", "real+nvs")] > w[("n_covered", "real")]).sum())
+        if b == "nms":
+            assert f"average {fc_gain:+.1f} force-closure grasps and {cov_gain:+.1f} covered objects" in first
+            assert f"Coverage grew in {grew} of 1 scene with nms" in first
+        else:
+            assert f"{b}: {fc_gain:+.1f} and {cov_gain:+.1f}" in first and f"{b}: {grew} of 1" in first
+
+
+def test_markdown_artifact_embeds_every_picture(run):
+    md = (run["report"] / "report.md").read_text()
+    linked = set(PICTURE_LINK.findall(md))
+    assert {f"scenes/0000/grasps_{b}.png" for b in BRANCHES} | {"scenes/0000/render_vs_dataset.png"} <= linked
+    pictures = {n: (run["report"] / n).read_bytes() for n in linked}
+    ui = rp.inline_pictures(md, pictures)
+    assert not PICTURE_LINK.findall(ui)  # every picture link became a data URI
+    uris = re.findall(r"\(data:image/png;base64,([A-Za-z0-9+/=]+)\)", ui)
+    assert len(uris) == sum(md.count(f"]({n})") for n in linked)
+    assert all(Image.open(io.BytesIO(base64.b64decode(u))).width <= 800 for u in uris)
+    # and that is what the flow published in the Prefect UI
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+
+    with get_client(sync_client=True) as client:
+        arts = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["nvs-grasp-report"])))
+    mine = [a for a in arts if a.description == f"report.md of run {run['doc']['run_key']}"]
+    assert mine and mine[-1].data == ui
+
+
+def test_show_writes_a_glb_of_the_scene(run, tmp_path, capsys):
+    from flows.cli import main
+
+    store, refs = _refs(run)
+    _, objects = codecs.read_scene(store, refs["load"])
+    grasps = codecs.read_grasps(store, refs["post-raw"])
+    table, _ = codecs.read_eval(store, refs["eval-raw"])
+    keep = np.asarray(grasps.extra["set"]).astype(str) == "real"
+    assert keep.any()
+    out = tmp_path / "deep" / "scene.glb"
+    rc = main(["show", "--scene", "0", "--branch", "raw", "--set", "real", "--artifacts", str(run["root"]),
+               "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    assert f"{int(keep.sum())} grippers (raw, real)" in capsys.readouterr().out
+    scene = trimesh.load(out)
+    names = sorted(scene.geometry)
+    assert len([n for n in names if n.startswith("object_")]) == len(objects)
+    assert {f"object_{i}" for i in objects["object_id"]} <= set(names)
+    assert isinstance(scene.geometry["cloud"], trimesh.PointCloud) and len(scene.geometry["cloud"].vertices) > 100
+    grippers = [n for n in names if n.startswith("grasp_")]
+    assert len(grippers) == int(keep.sum())
+    want = grasp_colors(table["fc"].to_numpy(bool)[keep], table["collision"].to_numpy(object)[keep])
+    for i, c in enumerate(want):
+        assert (scene.geometry[f"grasp_{i}"].visual.vertex_colors == c).all(), i
+    # the object meshes sit at their poses (node transforms)
+    poses = codecs.column_to_poses(objects["pose"])
+    node_T = {scene.graph[n][1]: scene.graph[n][0] for n in scene.graph.nodes_geometry}
+    for oid, T in zip(objects["object_id"], poses):
+        np.testing.assert_allclose(node_T[f"object_{oid}"], T, atol=1e-6)
+
+
+def test_show_default_is_nms_real_plus_nvs(run, tmp_path, capsys):
+    from flows.cli import main
+
+    store, refs = _refs(run)
+    grasps = codecs.read_grasps(store, refs["post-nms"])
+    n = int((np.asarray(grasps.extra["set"]).astype(str) == "real+nvs").sum())
+    out = tmp_path / "s.glb"
+    assert main(["show", "--scene", "0000", "--artifacts", str(run["root"]), "--out", str(out)]) == 0
+    assert len([g for g in trimesh.load(out).geometry if g.startswith("grasp_")]) == n
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--scene", "9"], "--scene 9: not in run"),
+    (["--scene", "0", "--branch", "best"], "--branch best: not in run"),
+    (["--scene", "0", "--set", "novel"], "--set novel: expected one of real, nvs, real+nvs"),
+    (["--scene", "0", "--run", "0123456789abcdef"], "--run 0123456789abcdef:"),
+    (["--scene", "0", "--out-of-place"], None),
+])
+def test_show_errors_name_the_parameter(run, tmp_path, capsys, extra, message):
+    from flows.cli import main
+
+    argv = ["show", "--artifacts", str(run["root"]), "--out", str(tmp_path / "x.glb"), *extra]
+    if message is None:  # an unknown option: argparse's own usage error
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        return
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"nvsgrasp: error: {message}") and "\n" not in err
+    assert not (tmp_path / "x.glb").exists()
+
+
+def test_show_out_that_cannot_be_written(run, tmp_path, capsys):
+    from flows.cli import main
+
+    folder = tmp_path / "taken.glb"
+    folder.mkdir()
+    assert main(["show", "--scene", "0", "--artifacts", str(run["root"]), "--out", str(folder)]) == 2
+    assert capsys.readouterr().err.startswith(f"nvsgrasp: error: --out {folder}: cannot write")
