@@ -6,7 +6,7 @@ ARTIFACTS ?= ./artifacts
 PORT ?= 4200
 POOL ?= local
 
-.PHONY: setup demo test test-all bench serve pool deploy worker trigger clean
+.PHONY: setup demo test test-all bench lock serve pool deploy worker trigger clean
 
 setup:
 	@bash scripts/setup.sh
@@ -15,9 +15,19 @@ setup:
 demo: setup
 	$(BIN)/nvsgrasp run --dataset synthetic --profile demo --artifacts $(ARTIFACTS)
 
-## The default test suite (what CI runs).
+## The default test suite (what CI runs), after the linter.
 test: setup
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+## Upgrade: re-resolve every dependency to the newest versions pyproject.toml allows and write them to
+## constraints.txt (then run `make test` and commit the file). torch stays at the pinned CPU wheel.
+lock:
+	@test -x $(BIN)/python || python3 -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade --upgrade-strategy eager "torch==2.13.0" -e ".[dev]"
+	@{ echo "# The versions the test suite ran on; scripts/setup.sh installs with these. Regenerate: make lock"; \
+	  $(BIN)/python -m pip freeze --exclude-editable | sed -E 's/^(torch==[^+]+)\+.*/\1/' | grep -v '^nvsgrasp'; } > constraints.txt
+	@echo "constraints.txt: $$(grep -vc '^#' constraints.txt) packages"
 
 bench: setup
 	@for b in bench/bench_*.py; do echo "== $$b"; $(BIN)/python -m bench.$$(basename $$b .py) || exit 1; done

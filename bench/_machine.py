@@ -40,7 +40,7 @@ def describe() -> str:
             mem = f", {kb / 2**20:.0f} GiB RAM"
     except (OSError, ValueError, IndexError):
         pass
-    load = ", load avg %.2f/%.2f/%.2f" % os.getloadavg() if hasattr(os, "getloadavg") else ""
+    load = ", load avg {:.2f}/{:.2f}/{:.2f}".format(*os.getloadavg()) if hasattr(os, "getloadavg") else ""
     try:
         import torch
 

@@ -23,7 +23,7 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DO_NOT_TRACK", "1")
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
 
-from bench._machine import describe  # noqa: E402
+from bench._machine import describe
 
 STAGE_ORDER = ["dataset", "load", "views", "splat", "render", "detect", "post", "eval", "reduce"]
 
@@ -72,7 +72,7 @@ def main() -> None:
     args = p.parse_args()
 
     root = args.artifacts or tempfile.mkdtemp(prefix="bench-flow-")
-    kwargs = dict(dataset=args.dataset, num_scenes=args.num_scenes, profile=args.profile, artifacts=root)
+    kwargs = {"dataset": args.dataset, "num_scenes": args.num_scenes, "profile": args.profile, "artifacts": root}
     print(describe())
     print(f"profile {args.profile}, dataset {args.dataset}, scenes {args.num_scenes or 'profile default'}, root {root}")
     try:

@@ -19,14 +19,17 @@ from __future__ import annotations
 
 import os
 import queue
-import time
-from datetime import datetime, timezone
+from collections.abc import Callable
+from datetime import UTC, datetime
 from typing import Any, Literal
 
 from prefect import flow
 from prefect.artifacts import create_progress_artifact, create_table_artifact, update_progress_artifact
 from prefect.states import Completed
 
+from flows import progress
+from flows.prefect_server import prefect_api
+from flows.runners import make_task_runner
 from nvsgrasp.config import PipelineConfig, build_config, config_to_dict
 from storage import ArtifactRef, ArtifactStore, make_run_key, scene_dir_name, write_run
 from storage.runs import list_runs, read_run
@@ -34,7 +37,6 @@ from tasks.common import SceneInput, logger
 from tasks.dataset import dataset_task
 from tasks.reduce import reduce_task, write_report
 from tasks.stages import detect_task, eval_task, load_task, post_task, render_task, splat_task, views_task
-from flows.runners import make_task_runner
 
 
 class ScenesFailed(RuntimeError):
@@ -56,11 +58,11 @@ def _select_scenes(dataset_root: str, scenes: list[int] | None, num_scenes: int 
 
     present = list_scenes(dataset_root)
     if scenes:
-        missing = sorted(set(int(s) for s in scenes) - set(present))
+        missing = sorted({int(s) for s in scenes} - set(present))
         if missing:
             raise ValueError(f"scenes {missing}: not in dataset {dataset_root} (has {present[:10]}"
                              f"{' ...' if len(present) > 10 else ''})")
-        return sorted(set(int(s) for s in scenes))
+        return sorted({int(s) for s in scenes})
     if num_scenes is not None:
         if num_scenes < 1:
             raise ValueError(f"num_scenes must be >= 1, got {num_scenes}")
@@ -84,6 +86,7 @@ class _Scheduler:
     def _submit(self, scene: str, stage: str, task: Any, **params: Any) -> None:
         fut = self.runner.submit(task, parameters={"artifacts": self.artifacts, "scene": scene, **params})
         self.inflight[scene] += 1
+        progress.current().stage_started(scene, stage)
         fut.add_done_callback(lambda f: self.events.put((scene, stage, f)))
 
     def start(self, scene: str) -> None:
@@ -123,6 +126,7 @@ class _Scheduler:
         """Wait for one task to finish, record it, submit what follows; returns its scene."""
         scene, stage, fut = self.events.get()
         self.inflight[scene] -= 1
+        progress.current().stage_finished(scene, stage)
         value = fut.result(raise_on_failure=False)
         if isinstance(value, BaseException) or not isinstance(value, ArtifactRef):
             if scene not in self.failed:
@@ -144,7 +148,7 @@ def _run_doc(run_key: str, dataset_root: str, profile: str, cfg: PipelineConfig,
             "error": sched.failed.get(s),
             "artifacts": {st: {"key": ref.key, "path": ref.uri} for st, ref in sched.refs[s].items()},
         }
-    return {"run_key": run_key, "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    return {"run_key": run_key, "created": datetime.now(UTC).isoformat(timespec="seconds"),
             "dataset": dataset_root, "profile": profile, "config": config_to_dict(cfg), "scenes": scenes,
             "report": report_path}
 
@@ -188,8 +192,10 @@ def nvs_grasp(
     log.info("run %s: %d scene(s) of %s, profile %s, artifacts %s", run_key, len(ids), dataset_root, profile,
              artifacts)
 
-    progress = create_progress_artifact(progress=0.0, key="nvs-grasp-progress",
-                                        description=f"scenes finished of {len(ids)} (run {run_key})")
+    ui_progress = create_progress_artifact(progress=0.0, key="nvs-grasp-progress",
+                                           description=f"scenes finished of {len(ids)} (run {run_key})")
+    observer = progress.current()
+    observer.run_started(run_key, list(inputs))
     waiting = list(inputs)
     active: set[str] = set()
     with make_task_runner(cfg.run) as runner:
@@ -203,7 +209,8 @@ def nvs_grasp(
             if scene in active and sched.finished(scene):
                 active.discard(scene)
                 done = len(sched.completed) + len(sched.failed)
-                update_progress_artifact(progress, progress=100.0 * done / len(ids))
+                update_progress_artifact(ui_progress, progress=100.0 * done / len(ids))
+                observer.scene_finished(scene, sched.failed.get(scene))
                 log.info("scene %s %s (%d/%d)", scene, "failed" if scene in sched.failed else "finished", done,
                          len(ids))
 
@@ -213,6 +220,7 @@ def nvs_grasp(
     doc = _run_doc(run_key, dataset_root, profile, cfg, sched, out["report_md"])
     run_json = write_run(store, doc)
     _scene_table(doc, out["tables"]["counts"])
+    observer.run_finished()
     result = {**doc, "run_json": run_json, "report_dir": out["report_dir"]}
     log.info("run.json: %s", run_json)
     log.info("report:   %s", out["report_md"])
@@ -248,17 +256,26 @@ def run_pipeline(
     profile: str = "demo",
     config: dict[str, Any] | None = None,
     artifacts: str = "./artifacts",
+    observer: progress.RunObserver | None = None,
+    say: Callable[[str], None] = lambda _m: None,
 ) -> dict:
     """Run the flow in this process and return run.json's content plus ``run_json`` and ``report_dir``.
+
+    What can be checked without Prefect (the dataset folder, the scene ids) is checked first; then
+    the flow runs against ``PREFECT_API_URL`` or a temporary server of this process
+    (:func:`flows.prefect_server.prefect_api`). ``observer`` sees the run's progress; ``say``
+    gets one-line notes (e.g. while a temporary server starts).
 
     Scene failures do not raise: they are in the result's ``scenes`` (status ``failed`` and error).
 
     Raises:
-        Whatever stopped the flow itself (bad config, missing dataset), with its message.
+        Whatever stopped the flow itself (bad config, missing dataset), with its message;
+        :class:`~flows.prefect_server.PrefectServerError` when no Prefect API could be had.
     """
-    state = nvs_grasp(dataset=dataset, scenes=scenes, num_scenes=num_scenes, profile=profile, config=config,
-                      artifacts=os.fspath(artifacts), return_state=True)
-    _let_temporary_server_settle()
+    check_inputs(dataset, scenes, num_scenes)
+    with prefect_api(say=say), progress.observing(observer or progress.RunObserver()):
+        state = nvs_grasp(dataset=dataset, scenes=scenes, num_scenes=num_scenes, profile=profile, config=config,
+                          artifacts=os.fspath(artifacts), return_state=True)
     value = state.result(raise_on_failure=False)
     if isinstance(value, ScenesFailed) and value.result is not None:
         return value.result
@@ -267,24 +284,24 @@ def run_pipeline(
     return value
 
 
-def _let_temporary_server_settle(seconds: float = 1.5) -> None:
-    """With Prefect's temporary (ephemeral) server, hand it the last events before the process exits.
+def check_inputs(dataset: str, scenes: list[int] | None, num_scenes: int | None) -> None:
+    """The checks a run can make before Prefect starts: scene count, dataset folder, scene ids.
 
-    Prefect 3.9.4 stops the temporary server at interpreter exit; events still on their way then
-    make its task-run recorder log "Error flushing 1 events" with a traceback (harmless, but it
-    reads like a failure at the end of every ``nvsgrasp run``). Draining the client's event and log
-    workers and giving the server a moment removed it in 3 of 3 tries (0 of 3 without).
+    Raises:
+        ValueError / FileNotFoundError / DatasetError: naming the parameter or the file and what is wrong.
     """
-    from prefect.settings import get_current_settings
+    if num_scenes is not None and num_scenes < 1:
+        raise ValueError(f"num_scenes must be >= 1, got {num_scenes}")
+    if scenes is not None and any(int(s) < 0 for s in scenes):
+        raise ValueError(f"scenes {sorted(scenes)}: scene ids are >= 0")
+    if dataset == "synthetic":
+        return
+    from pathlib import Path
 
-    if get_current_settings().api.url:
-        return  # a real server outlives this process: nothing to do
-    from prefect.events.worker import EventsWorker
-    from prefect.logging.handlers import APILogWorker
-
-    EventsWorker.drain_all(timeout=10)
-    APILogWorker.drain_all(timeout=10)
-    time.sleep(seconds)
+    if not Path(dataset).expanduser().is_dir():
+        raise FileNotFoundError(f"dataset {dataset!r}: no such folder (give a GraspNet-layout root or 'synthetic')")
+    if not _select_scenes(str(Path(dataset).expanduser()), scenes, num_scenes):
+        raise ValueError(f"dataset {dataset}: no scenes to run (no scenes/scene_NNNN folders)")
 
 
 def rebuild_report(artifacts: str = "./artifacts", run_key: str | None = None) -> str:
@@ -313,4 +330,4 @@ def rebuild_report(artifacts: str = "./artifacts", run_key: str | None = None) -
     return out["report_md"]
 
 
-__all__ = ["ScenesFailed", "nvs_grasp", "run_pipeline", "rebuild_report", "write_report"]
+__all__ = ["ScenesFailed", "nvs_grasp", "rebuild_report", "run_pipeline", "write_report"]

@@ -187,6 +187,31 @@ class DetectConfig(_Stage):
     antipodal_min_normal_consistency: float = Field(0.95, ge=0.0, le=1.0)
     """antipodal: contacts need mean |n·n_j| over their 10 nearest neighbours >= this (rejects
     edges and corners, where estimated normals are blurred; our choice)."""
+    max_input_points: int = Field(1_000_000, ge=2048)
+    """Memory bound, points: a user cloud (``nvsgrasp detect --cloud``, ``detect_cloud``) with more
+    points is first subsampled to this many (seeded random, with a warning). Default 1,000,000: more
+    than one full 1280x720 view (921,600 pixels), so no single camera view is ever thinned."""
+    reestimate_max_points: int = Field(250_000, ge=1000)
+    """Memory bound, points: contact_graspnet's width/centre re-estimation (its surface-component
+    pair search and per-grasp neighbour lists) runs on at most this many cloud points (seeded random
+    subsample, with a warning). Default 250,000: more than a whole 640x360 view (230,400 pixels) and
+    12x the pipeline's 20,000-point views, so those are measured on every point, as before."""
+    reestimate_max_pairs: int = Field(30_000_000, ge=10_000)
+    """Time bound, linked point pairs: the re-estimation's surface-component search (points within
+    1 cm linked) runs on few enough points that they form about this many pairs (estimated from
+    4096 random points' neighbours; seeded random subsample, with a warning). Pairs grow with the
+    square of the density: a whole 640x360 synthetic view has 23-25 M (kept whole by the default);
+    250,000 points of a 5 M-point plane-and-box cloud have ~100 M. 30 M take ~5-7 s on 2 shared cores."""
+    antipodal_max_points: int = Field(200_000, ge=100)
+    """Memory bound, points: antipodal keeps at most this many of the voxel-downsampled points for
+    normals, neighbour consistency, connected pieces and the contact search (seeded random, with a
+    warning). Default 200,000: 3x the 62,500 voxels of a whole 1 m x 1 m table top at 4 mm."""
+    neighbour_batch_pairs: int = Field(1_000_000, ge=10_000)
+    """Memory bound, neighbour pairs held at once by the radius searches (surface components,
+    re-estimation, antipodal contacts): they run in batches of about this many (point, neighbour)
+    pairs, ~25 bytes each, so ~25-100 MB per batch with its temporaries. Results do not depend on it
+    (tested). A whole 640x360 view links ~24 M pairs within 1 cm: held at once they took
+    ``nvsgrasp detect`` to 1.6 GB, in batches 0.5 GB."""
 
 
 class PostprocessConfig(_Stage):
@@ -267,7 +292,7 @@ class PipelineConfig(_Stage):
     run: RunConfig = RunConfig()
 
     @model_validator(mode="after")
-    def _dask_needs_address(self) -> "PipelineConfig":
+    def _dask_needs_address(self) -> PipelineConfig:
         if self.run.task_runner == "dask" and not self.run.dask_address:
             raise ValueError("run.dask_address is required when run.task_runner = 'dask'")
         return self
@@ -286,12 +311,13 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         # of them are surfaces no real view observed); docs/splat.md.
         "splat": {"iterations": 75, "init_stride": 1, "mapping": "joint", "lr_scale": 4.0},
     },
-    # Tiny images, few iterations: seconds per scene, for tests.
+    # Small images, few iterations, the pretrained detector: seconds per scene, and still FC grasps
+    # and covered objects in every scene, branch and set (tested; the figures are in docs/flow.md).
     "smoke": {
-        "dataset": {"synthetic_scenes": 2, "synthetic_width": 96, "synthetic_height": 54},
+        "dataset": {"synthetic_scenes": 2, "synthetic_width": 160, "synthetic_height": 90},
         "views": {"num_novel": 4},
         "splat": {"iterations": 20, "init_stride": 2, "mapping": "joint", "lr_scale": 4.0},
-        "detect": {"detector": "antipodal", "num_points": 2048, "max_grasps_per_view": 200},
+        "detect": {"num_points": 4096, "max_grasps_per_view": 200},
     },
 }
 

@@ -15,19 +15,19 @@ import numpy as np
 
 __all__ = [
     "as_pose",
-    "invert",
-    "transform_points",
-    "transform_directions",
-    "make_pose",
-    "quat_wxyz_to_matrix",
-    "matrix_to_quat_wxyz",
-    "rotation_angle",
-    "pairwise_rotation_angle",
-    "look_at",
     "backproject",
-    "project",
     "crop_workspace",
+    "invert",
     "is_rotation",
+    "look_at",
+    "make_pose",
+    "matrix_to_quat_wxyz",
+    "pairwise_rotation_angle",
+    "project",
+    "quat_wxyz_to_matrix",
+    "rotation_angle",
+    "transform_directions",
+    "transform_points",
 ]
 
 
@@ -203,7 +203,7 @@ def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None
             raise ValueError(f"mask: shape {mask.shape} does not match depth {depth.shape}")
         valid &= mask
     idx = np.flatnonzero(valid)
-    H, W = depth.shape
+    _H, W = depth.shape
     v, u = np.divmod(idx, W)
     z = depth.reshape(-1)[idx].astype(np.float64)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]

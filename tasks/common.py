@@ -11,9 +11,10 @@ from __future__ import annotations
 import logging
 import math
 import platform
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any, Callable, Mapping
+from typing import Any
 
 from prefect import get_run_logger
 from prefect.cache_policies import NO_CACHE
@@ -29,7 +30,7 @@ STAGE_VERSIONS: dict[str, int] = {
 
 #: Options every stage task shares: the artifact store is the only cache (DESIGN §5), so Prefect
 #: neither caches nor persists results; Prefect still records each task run and its state.
-STAGE_TASK_OPTIONS: dict[str, Any] = dict(cache_policy=NO_CACHE, persist_result=False)
+STAGE_TASK_OPTIONS: dict[str, Any] = {"cache_policy": NO_CACHE, "persist_result": False}
 
 
 @dataclass(frozen=True)
@@ -65,13 +66,13 @@ def retry_if_transient(task: Any, task_run: Any, state: Any) -> bool:
     """Prefect ``retry_condition_fn``: retry only when :func:`is_transient` says so."""
     try:
         state.result()
-    except BaseException as exc:  # the task's own exception, re-raised by Prefect
+    except BaseException as exc:  # noqa: BLE001 (the task's own exception, whatever it is, re-raised by Prefect)
         return is_transient(exc)
     return False
 
 
 #: Retry settings for stage tasks (transient causes only).
-RETRY_OPTIONS: dict[str, Any] = dict(retries=2, retry_delay_seconds=5, retry_condition_fn=retry_if_transient)
+RETRY_OPTIONS: dict[str, Any] = {"retries": 2, "retry_delay_seconds": 5, "retry_condition_fn": retry_if_transient}
 
 
 @lru_cache(maxsize=1)

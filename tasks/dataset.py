@@ -12,6 +12,7 @@ from nvsgrasp.config import DatasetConfig
 from storage import ArtifactStore, hash_key
 from tasks.common import RETRY_OPTIONS, STAGE_TASK_OPTIONS, logger
 
+
 def _synthetic_params(cfg: DatasetConfig) -> dict:
     from nvsgrasp.data.synthetic import GENERATOR_VERSION
 

@@ -12,7 +12,8 @@ COMMANDS = ["synth", "run", "detect", "artifacts", "report", "weights"]
 
 
 def nvsgrasp(*args: str, cwd=None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "flows.cli", *args], capture_output=True, text=True, cwd=cwd)
+    return subprocess.run([sys.executable, "-m", "flows.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          check=False)
 
 
 @pytest.mark.parametrize("command", [None, *COMMANDS])
@@ -49,3 +50,159 @@ def test_detect_bad_cloud(tmp_path):
 def test_unknown_command_is_usage_error():
     r = nvsgrasp("fly")
     assert r.returncode == 2 and "invalid choice" in r.stderr
+
+
+# ---------------------------------------------------------------------------- artifacts and report
+RUN_KEY = "82dccf75f7f95df6"
+K1, K2 = "1111111111111111", "2222222222222222"
+
+
+def _artifact_root(tmp_path):
+    """An artifact root with two views artifacts and one run that uses the first."""
+    from storage import ArtifactStore, write_run
+
+    root = tmp_path / "art"
+    store = ArtifactStore(root)
+    for k in (K1, K2):
+        store.save("views", "0000", k, {"views.parquet": k.encode() * 10})
+    write_run(store, {
+        "run_key": RUN_KEY, "created": "2099-01-01T00:00:00+00:00", "dataset": "d", "profile": "smoke",
+        "config": {}, "report": None,
+        "scenes": {"0000": {"status": "completed", "error": None,
+                            "artifacts": {"views": {"key": K1, "path": store.ref("views", "0000", K1).uri}}}},
+    })
+    return root
+
+
+def _files(root):
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+
+
+@pytest.mark.parametrize("args", [
+    ["artifacts", "ls"], ["artifacts", "show", "--stage", "views", "--scene", "0000"],
+    ["artifacts", "path", "--stage", "views", "--scene", "0000", "--key", K1], ["artifacts", "gc"],
+    ["report"], ["report", "--run", RUN_KEY],
+])
+def test_artifact_root_that_is_a_regular_file(tmp_path, args):
+    f = tmp_path / "file"
+    f.write_text("x")
+    _one_line_error(nvsgrasp(*args, "--artifacts", str(f)), f"{f}: ", "not a directory")
+    _one_line_error(nvsgrasp(*args, "--artifacts", str(f / "below")), f"{f}", "not a directory")
+
+
+def test_gc_stops_on_an_unreadable_run_json(tmp_path):
+    root = _artifact_root(tmp_path)
+    run_json = root / "runs" / RUN_KEY / "run.json"
+    run_json.write_text("garbage{{{")
+    before = _files(root)
+    for extra in ([], ["--dry-run"]):
+        _one_line_error(nvsgrasp("artifacts", "gc", "--artifacts", str(root), *extra), f"{run_json}: ",
+                        "not valid JSON", "--ignore-unreadable-runs")
+    assert _files(root) == before
+    # With the flag gc goes on; with no readable run left, no artifact can be proven unused.
+    r = nvsgrasp("artifacts", "gc", "--artifacts", str(root), "--ignore-unreadable-runs")
+    assert r.returncode == 0 and str(run_json) in r.stderr and r.stdout.strip() == "", r.stderr
+    assert _files(root) == before
+
+
+def test_gc_cli_removes_what_no_run_uses(tmp_path):
+    root = _artifact_root(tmp_path)
+    r = nvsgrasp("artifacts", "gc", "--artifacts", str(root))
+    assert r.returncode == 0 and r.stdout.split() == ["removed", str(root / "scenes/0000/views" / K2)], r.stderr
+
+
+@pytest.mark.parametrize("text, words", [("{}", "expected fields"), ("garbage{{{", "not valid JSON")])
+def test_report_on_a_bad_run_json(tmp_path, text, words):
+    root = _artifact_root(tmp_path)
+    run_json = root / "runs" / RUN_KEY / "run.json"
+    run_json.write_text(text)
+    _one_line_error(nvsgrasp("report", "--artifacts", str(root)), f"{run_json}: ", words)
+    _one_line_error(nvsgrasp("report", "--artifacts", str(root), "--run", RUN_KEY), f"{run_json}: ", words)
+
+
+def test_ls_marks_a_malformed_manifest_and_goes_on(tmp_path):
+    import json
+
+    root = _artifact_root(tmp_path)
+    mpath = root / "scenes/0000/views" / K1 / "manifest.json"
+    for files in ({"views.parquet": 160}, {"../../x": {"size": 1, "sha256": "0" * 64}}):
+        doc = json.loads(mpath.read_text())
+        doc["files"] = files
+        mpath.write_text(json.dumps(doc))
+        r = nvsgrasp("artifacts", "ls", "--artifacts", str(root))
+        assert r.returncode == 0, r.stderr
+        status = {ln.split()[2]: ln.split()[-1] for ln in r.stdout.splitlines()}
+        assert status == {K1: "corrupt", K2: "valid"}
+        assert str(mpath) in r.stderr
+
+
+def test_path_warns_on_a_bit_flipped_payload(tmp_path):
+    root = _artifact_root(tmp_path)
+    payload = root / "scenes/0000/views" / K2 / "views.parquet"
+    b = bytearray(payload.read_bytes())
+    b[3] ^= 0xFF
+    payload.write_bytes(bytes(b))
+    for key in ([], ["--key", K2]):
+        r = nvsgrasp("artifacts", "path", "--artifacts", str(root), "--stage", "views", "--scene", "0000", *key)
+        assert r.returncode == 0 and r.stdout.strip() == str(payload.parent), r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("nvsgrasp: warning:") and "sha256" in lines[0], r.stderr
+        assert str(payload) in lines[0]
+    r = nvsgrasp("artifacts", "path", "--artifacts", str(root), "--stage", "views", "--scene", "0000", "--key", K1)
+    assert r.returncode == 0 and r.stderr == ""
+    _one_line_error(nvsgrasp("artifacts", "path", "--artifacts", str(root), "--stage", "views", "--scene", "0000",
+                             "--key", "3333333333333333"), "no such artifact")
+
+
+def _run_unprivileged(*args: str) -> subprocess.CompletedProcess:
+    """Run nvsgrasp so that file permissions apply (as root: without the capabilities that override them)."""
+    import os
+    import shutil
+
+    cmd = [sys.executable, "-m", "flows.cli", *args]
+    if os.geteuid() == 0:
+        if not shutil.which("setpriv"):
+            pytest.skip("running as root without setpriv: cannot drop the permission override")
+        cmd = ["setpriv", "--bounding-set=-dac_override,-dac_read_search,-fowner", *cmd]
+    return subprocess.run(cmd, capture_output=True, text=True, check=False)
+
+
+def test_read_only_root(tmp_path):
+    root = _artifact_root(tmp_path)
+    before = _files(root)
+    paths = [root, root / "runs", root / "runs" / RUN_KEY, root / "scenes/0000/views"]
+    for p in paths:
+        p.chmod(0o555)
+    try:
+        r = _run_unprivileged("artifacts", "gc", "--artifacts", str(root))
+        if r.returncode == 0 and not r.stdout.strip():
+            pytest.skip("permissions are not enforced here")
+        _one_line_error(r, str(root / "scenes/0000/views"), "ermission denied")
+        assert _files(root) == before  # not one payload file lost
+        r = _run_unprivileged("report", "--artifacts", str(root))
+        _one_line_error(r, str(root / "runs" / RUN_KEY), "ermission denied")
+        r = _run_unprivileged("artifacts", "ls", "--artifacts", str(root))
+        assert r.returncode == 0 and len(r.stdout.splitlines()) == 2, r.stderr
+    finally:
+        for p in paths:
+            p.chmod(0o755)
+
+
+def test_detect_cloud_that_is_not_a_plain_array(tmp_path):
+    out = str(tmp_path / "o.parquet")
+    np.save(tmp_path / "pickled.npy", np.array([{"a": 1}, None], dtype=object), allow_pickle=True)
+    _one_line_error(nvsgrasp("detect", "--cloud", str(tmp_path / "pickled.npy"), "--out", out),
+                    f"--cloud {tmp_path / 'pickled.npy'}: ")
+    (tmp_path / "garbage.npy").write_bytes(b"\x93NUMPY garbage" * 10)
+    _one_line_error(nvsgrasp("detect", "--cloud", str(tmp_path / "garbage.npy"), "--out", out),
+                    f"--cloud {tmp_path / 'garbage.npy'}: ")
+    np.savez(tmp_path / "arch.npz", a=np.zeros((3, 3)))
+    _one_line_error(nvsgrasp("detect", "--cloud", str(tmp_path / "arch.npz"), "--out", out),
+                    f"--cloud {tmp_path / 'arch.npz'}: ")
+    np.save(tmp_path / "nan.npy", np.full((5, 3), np.nan))
+    _one_line_error(nvsgrasp("detect", "--cloud", str(tmp_path / "nan.npy"), "--out", out),
+                    f"--cloud {tmp_path / 'nan.npy'}: ", "non-finite")
+    np.save(tmp_path / "cloud.npy", np.zeros((10, 3)))
+    (tmp_path / "pose.npy").write_bytes(b"junk")
+    _one_line_error(nvsgrasp("detect", "--cloud", str(tmp_path / "cloud.npy"), "--cam-pose", str(tmp_path / "pose.npy"),
+                             "--out", out), f"--cam-pose {tmp_path / 'pose.npy'}: ")

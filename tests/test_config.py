@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+from pydantic import ValidationError
 
 from nvsgrasp.config import PROFILES, ConfigError, PipelineConfig, build_config, load_config, parse_override
 
@@ -26,7 +27,7 @@ def test_every_field_is_documented():
 
 def test_frozen_and_extra_forbid():
     c = PipelineConfig()
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError, match="frozen"):
         c.views.num_real = 5  # type: ignore[misc]
     with pytest.raises(ConfigError, match=r"views\.num_rel: unknown field"):
         build_config(overrides={"views": {"num_rel": 2}})

@@ -44,7 +44,7 @@ def _post(url: str, body: dict):
         return json.loads(r.read())
 
 
-def _wait_healthy(api: str, proc: subprocess.Popen, log: Path, timeout: float = 120.0) -> None:
+def _wait_healthy(api: str, proc: subprocess.Popen, log: Path, timeout: float = 600.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -88,7 +88,7 @@ def prefect_stack(tmp_path):
         return procs[name]
 
     def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-        return subprocess.run([*PREFECT, *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+        return subprocess.run([*PREFECT, *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout, check=False)
 
     server = spawn("server", "server", "start", "--host", "127.0.0.1", "--port", str(port))
     try:

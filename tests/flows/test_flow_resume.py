@@ -1,6 +1,6 @@
 """The nvs-grasp flow in-process on a smoke dataset: outputs, resume (a)-(d) of issue 6, isolation of a bad scene.
 
-Every test runs the real stages (smoke profile: antipodal detector, 96x54 images, 20 splat
+Every test runs the real stages (smoke profile: the pretrained detector, 160x90 images, 20 splat
 iterations) against a Prefect test server; the module runs the uninterrupted base run once and
 each test works on a copy of its artifact root.
 """
@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-
 from flow_test_helpers import manifests
 
+from nvsgrasp.config import build_config
 from storage import ArtifactStore, codecs
 
 REPO = Path(__file__).resolve().parents[2]
@@ -67,7 +67,7 @@ def test_base_run_outputs(base, smoke_dataset):
     doc = json.loads(Path(result["run_json"]).read_text())
     assert set(doc) == {"run_key", "created", "dataset", "profile", "config", "scenes", "report"}
     assert doc["dataset"] == str(smoke_dataset) and doc["profile"] == "smoke"
-    assert doc["config"]["detect"]["detector"] == "antipodal"
+    assert doc["config"]["detect"]["detector"] == "contact_graspnet"
     assert sorted(doc["scenes"]) == ["0000", "0001"]
     store = ArtifactStore(root)
     for sid, entry in doc["scenes"].items():
@@ -80,7 +80,8 @@ def test_base_run_outputs(base, smoke_dataset):
         views = codecs.read_views(store, refs["views"])
         assert (views["kind"] == "real").sum() == 3 and (views["kind"] == "novel").sum() == 4
         r = codecs.read_render(store, refs["render"])
-        assert r["rgb"].shape == (7, 54, 96, 3) and r["rgb"].dtype == np.uint8
+        ds = build_config("smoke").dataset
+        assert r["rgb"].shape == (7, ds.synthetic_height, ds.synthetic_width, 3) and r["rgb"].dtype == np.uint8
         np.testing.assert_array_equal(r["view_ids"], views["view_id"].to_numpy())
         grasps = codecs.read_grasps(store, refs["detect"])
         assert set(grasps.view_kind) <= {"real", "novel"}
@@ -92,6 +93,10 @@ def test_base_run_outputs(base, smoke_dataset):
             assert list(summary["set"][:3]) == ["real", "nvs", "real+nvs"]
     rep = base["report"]
     assert set(rep["counts"]["branch"]) == set(BRANCHES)
+    # The smoke profile exercises every stage on real grasps: FC grasps and covered objects in every
+    # scene, branch and set (it once found none at all, and every histogram was one bar at 0).
+    for r in rep["counts"].itertuples():
+        assert r.n_fc > 0 and r.n_covered > 0, (r.scene, r.branch, r.set)
     assert len(rep["contributions"]) == 2 * len(BRANCHES)
     assert {"all", "real", "novel"} <= set(rep["reconstruction"]["kind"])
     rdir = Path(result["report_dir"])
@@ -219,7 +224,7 @@ def test_cli_inspects_the_artifacts(base, tmp_path):
 
     def cli(*args):
         r = subprocess.run([sys.executable, "-m", "flows.cli", *args, "--artifacts", str(root)],
-                           capture_output=True, text=True)
+                           capture_output=True, text=True, check=False)
         assert r.returncode == 0, r.stderr
         return r.stdout
 
@@ -234,8 +239,8 @@ def test_cli_inspects_the_artifacts(base, tmp_path):
     report = Path(cli("report").strip())
     assert report.name == "report.md" and report.is_file()
     r = subprocess.run([sys.executable, "-m", "flows.cli", "artifacts", "show", "--artifacts", str(root)],
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, check=False)
     assert r.returncode == 2 and "--stage and --scene required" in r.stderr
     r = subprocess.run([sys.executable, "-m", "flows.cli", "artifacts", "show", "--stage", "detect", "--scene", "0099",
-                        "--artifacts", str(root)], capture_output=True, text=True)
+                        "--artifacts", str(root)], capture_output=True, text=True, check=False)
     assert r.returncode == 2 and r.stderr.startswith("nvsgrasp: error:") and len(r.stderr.strip().splitlines()) == 1

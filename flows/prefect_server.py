@@ -1,0 +1,250 @@
+"""The Prefect API an nvsgrasp command talks to: the user's server, or a temporary one it owns.
+
+``nvsgrasp run`` needs a Prefect API. When ``PREFECT_API_URL`` is set, that server is used (and
+checked first, so a dead address is one line, not a traceback). Otherwise nvsgrasp starts a
+temporary server of its own instead of Prefect's built-in ephemeral one, for three reasons
+(docs/flow.md, "The temporary Prefect server"):
+
+* **Patience.** A first start creates and migrates a SQLite database; on a busy 2-core laptop that
+  took about 70 s, and Prefect's ephemeral server gives up after 20 s
+  (``PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS``). nvsgrasp waits
+  :data:`DEFAULT_STARTUP_TIMEOUT_S` unless the user set that variable, and says what it is waiting
+  for after a few seconds.
+* **No orphans.** The server runs in its own process group, under a small supervisor (this
+  module's ``__main__``) that stops it when its parent dies: Linux's parent-death signal
+  (``prctl(PR_SET_PDEATHSIG)``) where available, and a watchdog thread that polls the parent PID
+  everywhere. ``kill -9`` of the command takes the server with it.
+* **Quiet and offline.** Prefect's server analytics are off for the servers nvsgrasp starts
+  (unless the user set ``PREFECT_SERVER_ANALYTICS_ENABLED``); the server's own log goes to a file
+  under ``$PREFECT_HOME`` and is quoted only when it fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+#: Seconds to wait for a temporary server when the user did not set STARTUP_TIMEOUT_ENV.
+DEFAULT_STARTUP_TIMEOUT_S = 600
+STARTUP_TIMEOUT_ENV = "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS"
+ANALYTICS_ENV = "PREFECT_SERVER_ANALYTICS_ENABLED"
+#: After this many seconds of waiting, say why (a first start migrates a new database).
+_SAY_WAITING_AFTER_S = 5.0
+_PORT_IN_USE_EXIT = 3  # uvicorn's exit status when it cannot bind
+
+
+class PrefectServerError(RuntimeError):
+    """No Prefect API could be reached or started; the message is one line with what to do."""
+
+
+_WHAT_TO_DO = ("or run a server yourself (`make serve`) and point nvsgrasp at it with "
+               "PREFECT_API_URL=http://127.0.0.1:4200/api")
+
+
+def startup_timeout() -> float:
+    """The user's STARTUP_TIMEOUT_ENV if set (a positive number), else DEFAULT_STARTUP_TIMEOUT_S."""
+    raw = os.environ.get(STARTUP_TIMEOUT_ENV)
+    if raw is None or not raw.strip():
+        return float(DEFAULT_STARTUP_TIMEOUT_S)
+    try:
+        value = float(raw)
+    except ValueError:
+        raise PrefectServerError(f"{STARTUP_TIMEOUT_ENV}={raw!r}: expected a number of seconds") from None
+    if value <= 0:
+        raise PrefectServerError(f"{STARTUP_TIMEOUT_ENV}={raw!r}: expected a positive number of seconds")
+    return value
+
+
+def server_env() -> dict[str, str]:
+    """The environment of a temporary server: the user's, their Prefect settings, analytics off."""
+    from prefect.settings import get_current_settings
+
+    env = {**os.environ, **get_current_settings().to_environment_variables(exclude_unset=True)}
+    env.setdefault(ANALYTICS_ENV, "false")
+    # As Prefect's own ephemeral server: no UI, ephemeral mode (no background services it does not need).
+    env.update({"PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1", "PREFECT__SERVER_FINAL": "1"})
+    env.pop("PREFECT_API_URL", None)
+    return env
+
+
+def _healthy(api_url: str, timeout: float = 2.0) -> bool:
+    import httpx
+
+    try:
+        return httpx.get(f"{api_url}/health", timeout=timeout).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
+def _free_port() -> int:
+    with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_STREAM)) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _tail(path: Path, lines: int = 3) -> str:
+    try:
+        text = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return " | ".join(t.strip() for t in text[-lines:])
+
+
+class TemporaryServer:
+    """A Prefect server subprocess on a free loopback port that dies with this process."""
+
+    def __init__(self, log_dir: Path, say: Callable[[str], None] = lambda _m: None) -> None:
+        self.log_path = log_dir / f"nvsgrasp-server-{os.getpid()}.log"
+        self.say = say
+        self.proc: subprocess.Popen | None = None
+        self.port = 0
+
+    @property
+    def api_url(self) -> str:
+        return f"http://127.0.0.1:{self.port}/api"
+
+    def _spawn(self) -> None:
+        self.port = _free_port()
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.log_path, "wb") as log:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "flows.prefect_server", "--port", str(self.port),
+                 "--parent", str(os.getpid())],
+                env=server_env(), stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                start_new_session=True,  # its own process group: a terminal's Ctrl-C does not hit it mid-run
+            )
+
+    def start(self, timeout: float) -> str:
+        """Start the server and wait until it answers; returns the API URL."""
+        self._spawn()
+        t0 = time.monotonic()
+        said = False
+        while True:
+            assert self.proc is not None
+            code = self.proc.poll()
+            if code == _PORT_IN_USE_EXIT:  # someone took the port between our probe and its bind
+                self._spawn()
+                continue
+            if code is not None:
+                raise PrefectServerError(
+                    f"the temporary Prefect server exited with status {code} before answering "
+                    f"({_tail(self.log_path) or 'no output'}; full log {self.log_path}); {_WHAT_TO_DO}")
+            if _healthy(self.api_url):
+                return self.api_url
+            waited = time.monotonic() - t0
+            if waited > timeout:
+                self.stop(keep_log=True)
+                raise PrefectServerError(
+                    f"the temporary Prefect server did not answer within {timeout:g} s (log {self.log_path}); "
+                    f"set {STARTUP_TIMEOUT_ENV} to wait longer, {_WHAT_TO_DO}")
+            if not said and waited > _SAY_WAITING_AFTER_S:
+                self.say(f"waiting for the temporary Prefect server on 127.0.0.1:{self.port} (a first start "
+                         f"creates its database; up to {timeout:g} s, {STARTUP_TIMEOUT_ENV})")
+                said = True
+            time.sleep(0.25)
+
+    def stop(self, keep_log: bool = False) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(timeout=10)
+        if not keep_log:
+            with contextlib.suppress(OSError):
+                self.log_path.unlink()
+
+
+def _drain_client() -> None:
+    """Hand the server the client's last events and logs before it stops."""
+    from prefect.events.worker import EventsWorker
+    from prefect.logging.handlers import APILogWorker
+
+    EventsWorker.drain_all(timeout=10)
+    APILogWorker.drain_all(timeout=10)
+
+
+@contextlib.contextmanager
+def prefect_api(say: Callable[[str], None] = lambda _m: None) -> Iterator[str]:
+    """The API URL for this command, with Prefect's settings pointed at it for the duration.
+
+    ``PREFECT_API_URL`` set: that server, checked to answer. Otherwise a :class:`TemporaryServer`,
+    stopped on the way out (and by its supervisor if this process dies first).
+
+    Raises:
+        PrefectServerError: the user's server does not answer, or a temporary one did not start.
+    """
+    from prefect.settings import PREFECT_API_URL, get_current_settings, temporary_settings
+
+    url = get_current_settings().api.url
+    if url:
+        if not _healthy(url.rstrip("/"), timeout=10):
+            raise PrefectServerError(f"PREFECT_API_URL={url}: no Prefect server answers there; start it "
+                                     "(`make serve`) or unset PREFECT_API_URL to let nvsgrasp start a temporary one")
+        yield url
+        return
+    home = Path(get_current_settings().home).expanduser()
+    server = TemporaryServer(home, say=say)
+    previous = os.environ.get("PREFECT_API_URL")
+    try:
+        api = server.start(startup_timeout())
+        os.environ["PREFECT_API_URL"] = api  # for any subprocess this command starts
+        with temporary_settings(updates={PREFECT_API_URL: api}):
+            try:
+                yield api
+            finally:
+                _drain_client()
+    finally:
+        if previous is None:
+            os.environ.pop("PREFECT_API_URL", None)
+        else:
+            os.environ["PREFECT_API_URL"] = previous
+        server.stop()
+
+
+# ---------------------------------------------------------------------------- the supervisor
+def _die_with_parent(parent: int) -> None:
+    """Stop this process (gracefully, then hard) as soon as ``parent`` is gone."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+    if os.getppid() != parent:  # the parent died before the signal was armed
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os.kill(os.getpid(), signal.SIGTERM)  # uvicorn shuts down on SIGTERM
+        time.sleep(15)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
+
+
+def _serve(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m flows.prefect_server")
+    p.add_argument("--port", type=int, required=True)
+    p.add_argument("--parent", type=int, required=True, help="PID whose death stops this server")
+    args = p.parse_args(argv)
+    _die_with_parent(args.parent)
+    import uvicorn
+
+    uvicorn.run("prefect.server.api.server:create_app", factory=True, host="127.0.0.1", port=args.port,
+                log_level="error", lifespan="on")
+
+
+if __name__ == "__main__":
+    _serve()

@@ -1,0 +1,96 @@
+"""`nvsgrasp run` the way a newcomer meets it: a fresh Prefect home, a busy machine, an interrupted run.
+
+* A first run on a fresh Prefect home creates and migrates the server's database; while two busy
+  loops held both cores that took longer than Prefect's 20 s ephemeral-server wait, and the run
+  died with "Timed out while attempting to connect to ephemeral Prefect API server" and a
+  "database is locked" traceback. It must finish.
+* A run killed with SIGKILL or SIGTERM must not leave its temporary Prefect server running (it did
+  in 7 of 7 tries, ~200 MB each), and that server must have Prefect's analytics off.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+pytestmark = pytest.mark.e2e
+
+ROOT = Path(__file__).resolve().parents[2]
+NVSGRASP = [sys.executable, "-m", "flows.cli"]
+
+
+def _fresh_env(home: Path) -> dict[str, str]:
+    """The user's environment without any Prefect setting, and a new, empty Prefect home."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
+    env.update(PREFECT_HOME=str(home), PYTHONUNBUFFERED="1")
+    return env
+
+
+@pytest.fixture
+def busy_cores():
+    """Two sibling processes that keep both cores busy for the duration of the test."""
+    loops = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        yield loops
+    finally:
+        for p in loops:
+            p.kill()
+            p.wait()
+
+
+def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores):
+    home = tmp_path / "prefect-home"
+    assert not home.exists()
+    r = subprocess.run([*NVSGRASP, "run", "--profile", "smoke", "--num-scenes", "1", "--artifacts",
+                        str(tmp_path / "artifacts")], cwd=ROOT, env=_fresh_env(home), capture_output=True,
+                       text=True, timeout=1500, check=False)
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, out[-6000:]
+    assert "Traceback" not in out, out[-6000:]
+    assert list((tmp_path / "artifacts").glob("runs/*/run.json")), out[-3000:]
+    assert all(p.poll() is None for p in busy_cores)  # the cores really were busy throughout
+
+
+def _descendants_when_flow_started(proc: subprocess.Popen, log: Path, timeout: float = 600) -> list[psutil.Process]:
+    """Wait until the flow has begun (so its server answered), then list every process below ``proc``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"run exited early ({proc.returncode}):\n{log.read_text()[-3000:]}")
+        if "Beginning flow run" in log.read_text(errors="replace"):
+            return psutil.Process(proc.pid).children(recursive=True)
+        time.sleep(0.5)
+    raise AssertionError(f"the flow did not start within {timeout} s:\n{log.read_text()[-3000:]}")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["kill-9", "sigterm"])
+def test_a_killed_run_leaves_no_server_behind(tmp_path, sig):
+    log = tmp_path / "run.log"
+    with log.open("w") as fh:
+        proc = subprocess.Popen([*NVSGRASP, "run", "--profile", "smoke", "--num-scenes", "1", "--artifacts",
+                                 str(tmp_path / "artifacts")], cwd=ROOT, env=_fresh_env(tmp_path / "home"),
+                                stdout=fh, stderr=subprocess.STDOUT)
+    children: list[psutil.Process] = []
+    try:
+        children = _descendants_when_flow_started(proc, log)
+        servers = [c for c in children if "uvicorn" in " ".join(c.cmdline()) or "prefect_server" in " ".join(c.cmdline())]
+        assert servers, [c.cmdline() for c in children]
+        analytics = {s.pid: s.environ().get("PREFECT_SERVER_ANALYTICS_ENABLED") for s in servers}
+        os.kill(proc.pid, sig)
+        proc.wait(timeout=60)
+        _gone, alive = psutil.wait_procs(children, timeout=30)
+        assert not alive, f"still running after the run was killed: {[p.cmdline() for p in alive]}"
+        # the server nvsgrasp started sends no telemetry (offline, it logs "Failed to send telemetry")
+        assert set(analytics.values()) == {"false"}, analytics
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for c in children:
+            if c.is_running():
+                c.kill()

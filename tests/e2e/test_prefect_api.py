@@ -1,0 +1,78 @@
+"""How `nvsgrasp run` gets its Prefect API, and the one line it prints when it cannot."""
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from flows.prefect_server import DEFAULT_STARTUP_TIMEOUT_S, PrefectServerError, startup_timeout
+
+ROOT = Path(__file__).resolve().parents[2]
+NVSGRASP = [sys.executable, "-m", "flows.cli"]
+
+
+def _run(tmp_path, *args, **env_over):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
+    env.update(PREFECT_HOME=str(tmp_path / "home"), **env_over)
+    t0 = time.monotonic()
+    r = subprocess.run([*NVSGRASP, "run", "--profile", "smoke", "--artifacts", str(tmp_path / "art"), *args],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=300, check=False)
+    return r, time.monotonic() - t0
+
+
+def _one_error_line(r) -> str:
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "Traceback" not in r.stderr, r.stderr
+    errors = [ln for ln in lines if ln.startswith("nvsgrasp: error: ")]
+    assert len(errors) == 1, r.stderr
+    return errors[0]
+
+
+def test_startup_timeout_default_and_user_setting(monkeypatch):
+    monkeypatch.delenv("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", raising=False)
+    assert startup_timeout() == DEFAULT_STARTUP_TIMEOUT_S
+    monkeypatch.setenv("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "45")
+    assert startup_timeout() == 45
+    for bad in ("soon", "0", "-3"):
+        monkeypatch.setenv("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", bad)
+        with pytest.raises(PrefectServerError, match="PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS"):
+            startup_timeout()
+
+
+def test_a_server_that_does_not_come_up_is_one_line_with_what_to_do(tmp_path):
+    r, _ = _run(tmp_path, "--num-scenes", "1", PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS="1")
+    line = _one_error_line(r)
+    assert "did not answer within 1 s" in line and "make serve" in line and "PREFECT_API_URL" in line, line
+    assert not list((tmp_path / "home").glob("nvsgrasp-server-*.log")) or "log " in line
+
+
+def test_a_dead_prefect_api_url_is_one_line(tmp_path):
+    r, _ = _run(tmp_path, "--num-scenes", "1", PREFECT_API_URL="http://127.0.0.1:9/api")
+    line = _one_error_line(r)
+    assert "PREFECT_API_URL=http://127.0.0.1:9/api" in line and "no Prefect server answers" in line, line
+
+
+@pytest.mark.parametrize("args, expect", [
+    (["--dataset", "/no/such/dataset"], "dataset '/no/such/dataset': no such folder"),
+    (["--num-scenes", "0"], "num_scenes must be >= 1"),
+    (["--scenes", "0,x"], "--scenes '0,x'"),
+])
+def test_bad_inputs_fail_before_prefect_starts(tmp_path, args, expect):
+    # A dead PREFECT_API_URL: had the command talked to Prefect first, it would report that instead.
+    r, _seconds = _run(tmp_path, *args, PREFECT_API_URL="http://127.0.0.1:9/api")
+    line = _one_error_line(r)
+    assert expect in line, line
+    assert not (tmp_path / "home").exists() or not list((tmp_path / "home").glob("nvsgrasp-server-*"))
+
+
+def test_unknown_scene_ids_fail_before_prefect_starts(tmp_path):
+    from nvsgrasp.data.synthetic import generate_dataset
+
+    generate_dataset(tmp_path / "ds", num_scenes=1, seed=0, num_views=256, width=64, height=36)
+    r, _ = _run(tmp_path, "--dataset", str(tmp_path / "ds"), "--scenes", "0,999",
+                PREFECT_API_URL="http://127.0.0.1:9/api")
+    assert "scenes [999]: not in dataset" in _one_error_line(r)
