@@ -13,6 +13,7 @@ from collections.abc import Mapping
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 
 from nvsgrasp.grasps import GRASPNET_COLUMNS, PROVENANCE_COLUMNS, GraspSet
 from nvsgrasp.views import poses_from_column
@@ -48,7 +49,9 @@ def encode_table(df: pd.DataFrame) -> bytes:
 def decode_table(data: bytes, source: str, required: list[str] | None = None) -> pd.DataFrame:
     """Parquet bytes as a DataFrame; ``source`` (the file) names it in errors."""
     try:
-        df = pd.read_parquet(io.BytesIO(data), engine="pyarrow")
+        # pyarrow's own buffer reader, not io.BytesIO: a pyarrow thread that releases a Python file
+        # object while the interpreter exits aborts the process (tests/storage/test_store_parquet_exit.py).
+        df = pd.read_parquet(pa.BufferReader(data), engine="pyarrow")
     except Exception as exc:  # noqa: BLE001 (pyarrow raises ArrowInvalid, OSError, ... for broken files)
         raise ArtifactError(f"{source}: not a readable Parquet file ({exc})") from None
     missing = [c for c in (required or []) if c not in df.columns]
