@@ -102,8 +102,11 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def child_splat(root: Path, iterations: int, render_views: int) -> None:
-    """The measured child: load the real views, fit (paper profile, ``iterations``), render novel views."""
+def child_splat(root: Path, iterations: int, render_views: int, backward_mib: float | None = None) -> None:
+    """The measured child: load the real views, fit (paper profile, ``iterations``), render novel views.
+
+    ``backward_mib``: ``splat.backward_memory_mib`` (None: the profile's).
+    """
     import torch
 
     from nvsgrasp.config import build_config
@@ -114,13 +117,16 @@ def child_splat(root: Path, iterations: int, render_views: int) -> None:
     torch.set_num_threads(2)
     cfg_all = build_config("paper")
     cfg = cfg_all.splat.model_copy(update={"iterations": iterations, "device": "cpu"})
+    if backward_mib is not None:
+        cfg = cfg.model_copy(update={"backward_memory_mib": backward_mib})
     sc = load_scene(root, 0)
     rid = real_view_ids(sc.num_views, cfg_all.views)
     nid = novel_dataset_view_ids(sc.poses, rid, cfg_all.views)[:render_views]
     rgbs = np.stack([sc.rgb(i) for i in rid])
     deps = np.stack([sc.depth(i) for i in rid])
     print(f"scene {sc.width}x{sc.height}, real views {rid.tolist()}, novel views rendered {nid.tolist()}")
-    print(f"splat config (paper profile, iterations={iterations}): mapping={cfg.mapping}, "
+    print(f"splat config (paper profile, iterations={iterations}, backward_memory_mib={cfg.backward_memory_mib:g}): "
+          f"mapping={cfg.mapping}, "
           f"init_stride={cfg.init_stride}, densify={cfg.densify}, backend={cfg.backend}")
     print(f"peak RSS after loading the views: {_rss_mb():,.0f} MiB", flush=True)
     t0 = time.perf_counter()
@@ -136,8 +142,11 @@ def child_splat(root: Path, iterations: int, render_views: int) -> None:
     print(f"peak RSS after the render: {_rss_mb():,.0f} MiB", flush=True)
 
 
-def child_raster(root: Path, step: int) -> None:
-    """The measured child: one forward + backward at view 128, every ``step``-th pixel."""
+def child_raster(root: Path, step: int, backward_mib: float | None) -> None:
+    """The measured child: one forward + backward at view 128, every ``step``-th pixel.
+
+    ``backward_mib``: the rasterizer's backward memory budget (``splat.backward_memory_mib``); None = keep all.
+    """
     import torch
 
     from nvsgrasp.config import build_config
@@ -146,6 +155,7 @@ def child_raster(root: Path, step: int) -> None:
     from nvsgrasp.splat import init_gaussians
     from nvsgrasp.splat.model import PARAM_KEYS
     from nvsgrasp.splat.rasterize import rasterize
+    from nvsgrasp.splat.render import saved_elements
 
     torch.set_num_threads(2)
     cfg = build_config("paper").splat
@@ -159,12 +169,14 @@ def child_raster(root: Path, step: int) -> None:
     t = {k: torch.as_tensor(p[k]).requires_grad_(True) for k in PARAM_KEYS}
     base = _rss_mb()
     t0 = time.perf_counter()
+    budget = None if backward_mib is None else saved_elements(cfg.model_copy(update={"backward_memory_mib": backward_mib}))
     out = rasterize(*[t[k] for k in PARAM_KEYS], torch.as_tensor(invert(sc.poses[v])), torch.as_tensor(K), W, H,
-                    near=cfg.near_m, tile=cfg.tile_size)
+                    near=cfg.near_m, tile=cfg.tile_size, max_saved_elements=budget)
     gt = torch.as_tensor(rgb).float() / 255
     loss = (out.rgb - gt).abs().mean() + (out.depth - torch.as_tensor(depth)).abs().mean()
     loss.backward()
-    print(f"{W}x{H}: {len(p['means']):,} Gaussians, {out.pairs:,} tile-Gaussian pairs, {out.elements:,} composited "
+    kept = "all kept" if backward_mib is None else f"backward budget {backward_mib:g} MiB"
+    print(f"{W}x{H} ({kept}): {len(p['means']):,} Gaussians, {out.pairs:,} tile-Gaussian pairs, {out.elements:,} composited "
           f"elements; fwd+bwd {time.perf_counter() - t0:.1f} s; peak RSS {_rss_mb():,.0f} MiB "
           f"({base:,.0f} MiB before the pass)")
 
@@ -181,26 +193,29 @@ def _dataset(root: Path | None) -> tuple[Path, tempfile.TemporaryDirectory | Non
     return Path(tmp.name), tmp
 
 
-def section_raster(root: Path) -> None:
-    print("\n## rasterizer at view 128, one Gaussian per valid pixel, one forward + backward per size")
+def section_raster(root: Path, budgets: list[str]) -> None:
+    print("\n## rasterizer at view 128, one Gaussian per valid pixel, one forward + backward per size and budget")
     for step in (4, 2, 1):
+        for mib in budgets:  # side by side, one child process each
+            print(f"  load avg before {_load()}")
+            cmd = [sys.executable, "-m", "bench.bench_memory", "--child-raster", str(root), "--step", str(step),
+                   "--backward-mib", mib]
+            rc, rss, wall, text = run_measured(cmd)
+            for ln in text.splitlines():
+                print(f"  {ln}")
+            print(f"  child (1/{step} resolution, budget {mib}): exit {rc}, peak RSS {rss:,.0f} MiB, wall {wall:.1f} s")
+
+
+def section_splat(root: Path, iterations: int, render_views: int, budgets: list[str]) -> None:
+    print(f"\n## splat at 1280x720: fit {iterations} iterations (paper profile otherwise) + render {render_views} views")
+    for mib in budgets:  # 'profile': the paper profile's splat.backward_memory_mib
         print(f"  load avg before {_load()}")
-        cmd = [sys.executable, "-m", "bench.bench_memory", "--child-raster", str(root), "--step", str(step)]
+        cmd = [sys.executable, "-m", "bench.bench_memory", "--child-splat", str(root),
+               "--iterations", str(iterations), "--render-views", str(render_views), "--backward-mib", mib]
         rc, rss, wall, text = run_measured(cmd)
         for ln in text.splitlines():
             print(f"  {ln}")
-        print(f"  child (1/{step} resolution): exit {rc}, peak RSS {rss:,.0f} MiB, wall {wall:.1f} s")
-
-
-def section_splat(root: Path, iterations: int, render_views: int) -> None:
-    print(f"\n## splat at 1280x720: fit {iterations} iterations (paper profile otherwise) + render {render_views} views")
-    print(f"  load avg before {_load()}")
-    cmd = [sys.executable, "-m", "bench.bench_memory", "--child-splat", str(root),
-           "--iterations", str(iterations), "--render-views", str(render_views)]
-    rc, rss, wall, text = run_measured(cmd)
-    for ln in text.splitlines():
-        print(f"  {ln}")
-    print(f"  splat child: exit {rc}, peak RSS {rss:,.0f} MiB, wall {wall:.1f} s")
+        print(f"  splat child (backward budget {mib}): exit {rc}, peak RSS {rss:,.0f} MiB, wall {wall:.1f} s")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -214,12 +229,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--child-splat", type=Path, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-raster", type=Path, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--step", type=int, default=1, help=argparse.SUPPRESS)
+    ap.add_argument("--backward-mib", nargs="+", default=["none", "1024", "256"],
+                    help="backward memory budgets to compare, MiB ('none': keep all in the raster section, "
+                         "the profile's setting in the splat section)")
     args = ap.parse_args(argv)
     if args.child_splat is not None:
-        child_splat(args.child_splat, args.iterations, args.render_views)
+        mib = args.backward_mib[0]
+        child_splat(args.child_splat, args.iterations, args.render_views,
+                    None if mib in ("none", "profile") else float(mib))
         return
     if args.child_raster is not None:
-        child_raster(args.child_raster, args.step)
+        mib = args.backward_mib[0]
+        child_raster(args.child_raster, args.step, None if mib == "none" else float(mib))
         return
     print(describe())
     if args.section in ("detect", "all"):
@@ -227,9 +248,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.section in ("splat", "raster", "all"):
         root, tmp = _dataset(args.root)
         if args.section in ("splat", "all"):
-            section_splat(root, args.iterations, args.render_views)
+            section_splat(root, args.iterations, args.render_views,
+                          ["profile" if m == "none" else m for m in args.backward_mib])
         if args.section in ("raster", "all"):
-            section_raster(root)
+            section_raster(root, args.backward_mib)
         if tmp is not None:
             tmp.cleanup()
     print(describe())

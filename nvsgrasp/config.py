@@ -127,6 +127,12 @@ class SplatConfig(_Stage):
     """Near plane: Gaussians closer to the camera are not rendered, m (gsplat: 0.01; Inria: 0.2)."""
     tile_size: Literal[4, 8, 16] = 8
     """Tile edge of the pure-PyTorch rasterizer, px (8: measured optimum for σ₂D ≈ 2 px)."""
+    backward_memory_mib: float = Field(1024.0, ge=0.0)
+    """Memory bound of one view's fit step, MiB: the torch rasterizer keeps the compositing weights
+    its backward needs (8 bytes per composited pixel-Gaussian element) up to this much and composites
+    the rest again in the backward (identical gradients, more time). 1024 MiB holds a whole 640x360
+    view's ~61 M elements, so fits up to that size are unchanged; a 1280x720 view composites
+    ~245 M (docs/splat.md, "Peak memory"). 0: recompute everything."""
     valid_alpha: float = Field(0.5, gt=0, lt=1)
     """A rendered pixel is valid (has depth) where the silhouette Σwᵢ exceeds this (SplaTAM's 0.5)."""
 

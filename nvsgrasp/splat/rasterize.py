@@ -16,7 +16,8 @@ The pipeline per view (specs.md §7):
    runs in blocks of 32 list entries with T carried across; tiles whose pixels have all stopped leave
    between blocks (per-tile early stop), in forward and backward. The backward
    uses dL/dlog α_k = s_k − α_k/(1−α_k)·Σ_{j>k} s_j with s = w·dL/dw, so only w and α/(1−α) per block
-   and each chunk's gathered (mx, my, a, b, c, log o, features) table are saved.
+   and each chunk's gathered (mx, my, a, b, c, log o, features) table are saved — for at most
+   ``max_saved_elements`` composited elements; the backward composites the other chunks again.
    As in the Inria rasterizer the 0.99 clamp is not differentiated.
 
 Outputs per pixel: colour Σ wᵢcᵢ (black background), depth Σ wᵢzᵢ (un-normalised, as SplaTAM),
@@ -322,6 +323,94 @@ def _coefficients(tab: torch.Tensor, tiles: torch.Tensor, tiles_x: int, tile: in
     return coef, mx, my
 
 
+class _ChunkCompositor:
+    """The forward compositing of one chunk of tiles, callable again from the backward.
+
+    The backward needs each block's weights w and α/(1−α): about 10 bytes per composited (pixel,
+    Gaussian) element. The forward keeps them for at most ``max_saved_elements`` elements; the
+    backward recomputes the remaining chunks with this same code (so the numbers are identical).
+    """
+
+    def __init__(self, table: torch.Tensor, plan: _Plan) -> None:
+        self.table, self.plan = table, plan
+        dtype = table.dtype
+        basis, _ = _tile_basis(plan.tile, dtype, table.device)
+        # The GEMM gives log₂ α (basis scaled by 1/ln 2): float32 exp2 runs about 3× faster than exp on
+        # this CPU (Sleef), and α = 2^(log α / ln 2) is the same number to a few ulp.
+        self.basis_t = (basis.T / math.log(2.0)).contiguous()  # (px, 6)
+        self.log2_amax = math.log2(ALPHA_MAX)
+        self.log2_amin = math.log2(ALPHA_MIN)
+        self.floor2 = (_LOG_ALPHA_FLOOR if dtype != torch.float64 else _LOG_ALPHA_FLOOR_F64) / math.log(2.0)
+        # α = o·e^{-σ} ≤ o, so the 0.99 clamp can only bind when some opacity reaches it.
+        self.clamp_max = table.shape[0] > 1 and float(table[:-1, 5].max()) >= math.log(ALPHA_MAX) - 1e-6
+
+    def run(self, tiles: torch.Tensor, lists: torch.Tensor, cnt: torch.Tensor, keep_blocks: bool):
+        """Composite one chunk: (acc (B, C, px), gathered table, blocks for the backward or [], elements)."""
+        plan, table = self.plan, self.table
+        tile, kb = plan.tile, plan.block
+        px = tile * tile
+        B, Kc = lists.shape
+        D = table.shape[1]
+        tab = table.index_select(0, lists.reshape(-1)).reshape(B, Kc, D)
+        coef_all, _, _ = _coefficients(tab[..., :6], tiles, plan.tiles_x, tile)  # (B, 6, K)
+        acc = None
+        carry = None
+        alive = None  # None: every tile of the chunk
+        blocks = []
+        done = 0
+        for k0 in range(0, Kc, kb):
+            k1 = min(k0 + kb, Kc)
+            if carry is not None:
+                # Per-tile early stop: a tile leaves once every pixel has stopped (carried T = 0)
+                # or its list is used up; later blocks only composite the live tiles.
+                ids = torch.arange(B, device=lists.device) if alive is None else alive
+                keep = (carry.amax(dim=1) > 0) & (cnt[ids] > k0)
+                if not bool(keep.all()):
+                    sel = torch.nonzero(keep).squeeze(1)
+                    if sel.numel() == 0:
+                        break
+                    alive = ids[sel]
+                    carry = carry[sel]
+            if alive is None:
+                coef = coef_all[:, :, k0:k1]
+                f_blk = tab[:, k0:k1, 6:]
+            else:
+                coef = coef_all[alive, :, k0:k1]
+                f_blk = tab[alive, k0:k1, 6:]
+            Bb = coef.shape[0]
+            la = torch.bmm(self.basis_t.expand(Bb, px, 6), coef)  # (Bb, px, kb) log₂ α before clamps
+            # α < 1/255 is skipped: such exponents go to the floor (α ≈ 1e-13, which changes no T in
+            # float32) in the same pass that keeps exp off its slow underflow path.
+            torch.threshold_(la, self.log2_amin, self.floor2)
+            if self.clamp_max:
+                la.clamp_(max=self.log2_amax)
+            alpha = la.exp2_()
+            onem = torch.sub(1.0, alpha)
+            q = alpha.div_(onem)  # α/(1−α) ≤ 99; also what the backward needs
+            if carry is not None:
+                onem[:, :, 0].mul_(carry)  # T carried in from the previous block
+            T = torch.cumprod(onem, dim=2)
+            del onem
+            # Early stop: the Gaussian that would take T to T_STOP or below, and all behind it, get no
+            # weight. Zeroing those T and using w = α/(1−α)·T_incl (= α·T_excl where kept) needs no mask.
+            torch.threshold_(T, T_STOP, 0.0)
+            carry = T[:, :, -1].clone()
+            w = T.mul_(q)
+            del T
+            part = torch.bmm(f_blk.transpose(1, 2), w.transpose(1, 2))  # (Bb, C, px)
+            if acc is None:
+                acc = part
+            elif alive is None:
+                acc.add_(part)
+            else:
+                acc.index_add_(0, alive, part)
+            done += Bb * px * (k1 - k0)
+            if keep_blocks:
+                # q of dropped pairs is not zeroed: their s and suffix terms are zero, so it never counts.
+                blocks.append((alive, k0, k1, w, q, f_blk))
+        return acc, tab, blocks, done
+
+
 class _Composite(torch.autograd.Function):
     """Front-to-back compositing over the tile plan with a hand-written backward.
 
@@ -331,92 +420,28 @@ class _Composite(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, geom, feats, plan: _Plan, height: int, width: int):
+    def forward(ctx, geom, feats, plan: _Plan, height: int, width: int, max_saved_elements: int | None = None):
         C = feats.shape[1]
-        tile = plan.tile
-        px = tile * tile
-        dtype = feats.dtype
-        basis, _ = _tile_basis(tile, dtype, feats.device)
-        # The GEMM gives log₂ α (basis scaled by 1/ln 2): float32 exp2 runs about 3× faster than exp on
-        # this CPU (Sleef), and α = 2^(log α / ln 2) is the same number to a few ulp.
-        basis_t = (basis.T / math.log(2.0)).contiguous()  # (px, 6)
+        px = plan.tile * plan.tile
         # One padding row (index P): log-opacity -100 (clamped to the floor, so α = 0), features 0.
         pad = geom.new_zeros(1, 6)
         pad[0, 5] = -100.0
         table = torch.cat([torch.cat([geom, pad]), torch.cat([feats, feats.new_zeros(1, C)])], dim=1)
         n_tiles = plan.tiles_x * plan.tiles_y
         out_tiles = feats.new_zeros(n_tiles, C, px)
-        saved = []
         need_grad = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
-        log_amax = math.log(ALPHA_MAX)
-        log2_amax = math.log2(ALPHA_MAX)
-        kb = plan.block
-        log2_amin = math.log2(ALPHA_MIN)
-        floor2 = (_LOG_ALPHA_FLOOR if dtype != torch.float64 else _LOG_ALPHA_FLOOR_F64) / math.log(2.0)
-        # α = o·e^{-σ} ≤ o, so the 0.99 clamp can only bind when some opacity reaches it.
-        clamp_max = geom.shape[0] > 0 and float(geom[:, 5].max()) >= log_amax - 1e-6
+        comp = _ChunkCompositor(table, plan)
+        saved: list = []  # per chunk: (tab, blocks) kept for the backward, or None (recomputed there)
+        budget = math.inf if max_saved_elements is None else max_saved_elements
         done = 0
         for tiles, lists, cnt in plan.chunks:
-            B, Kc = lists.shape
-            tab = table.index_select(0, lists.reshape(-1)).reshape(B, Kc, 6 + C)
-            coef_all, _, _ = _coefficients(tab[..., :6], tiles, plan.tiles_x, tile)  # (B, 6, K)
-            acc = None
-            carry = None
-            alive = None  # None: every tile of the chunk
-            blocks = []
-            for k0 in range(0, Kc, kb):
-                k1 = min(k0 + kb, Kc)
-                if carry is not None:
-                    # Per-tile early stop: a tile leaves once every pixel has stopped (carried T = 0)
-                    # or its list is used up; later blocks only composite the live tiles.
-                    ids = torch.arange(B, device=lists.device) if alive is None else alive
-                    keep = (carry.amax(dim=1) > 0) & (cnt[ids] > k0)
-                    if not bool(keep.all()):
-                        sel = torch.nonzero(keep).squeeze(1)
-                        if sel.numel() == 0:
-                            break
-                        alive = ids[sel]
-                        carry = carry[sel]
-                if alive is None:
-                    coef = coef_all[:, :, k0:k1]
-                    f_blk = tab[:, k0:k1, 6:]
-                else:
-                    coef = coef_all[alive, :, k0:k1]
-                    f_blk = tab[alive, k0:k1, 6:]
-                Bb = coef.shape[0]
-                la = torch.bmm(basis_t.expand(Bb, px, 6), coef)  # (Bb, px, kb) log₂ α before clamps
-                # α < 1/255 is skipped: such exponents go to the floor (α ≈ 1e-13, which changes no T in
-                # float32) in the same pass that keeps exp off its slow underflow path.
-                torch.threshold_(la, log2_amin, floor2)
-                if clamp_max:
-                    la.clamp_(max=log2_amax)
-                alpha = la.exp2_()
-                onem = torch.sub(1.0, alpha)
-                q = alpha.div_(onem)  # α/(1−α) ≤ 99; also what the backward needs
-                if carry is not None:
-                    onem[:, :, 0].mul_(carry)  # T carried in from the previous block
-                T = torch.cumprod(onem, dim=2)
-                del onem
-                # Early stop: the Gaussian that would take T to T_STOP or below, and all behind it, get no
-                # weight. Zeroing those T and using w = α/(1−α)·T_incl (= α·T_excl where kept) needs no mask.
-                torch.threshold_(T, T_STOP, 0.0)
-                carry = T[:, :, -1].clone()
-                w = T.mul_(q)
-                del T
-                part = torch.bmm(f_blk.transpose(1, 2), w.transpose(1, 2))  # (Bb, C, px)
-                if acc is None:
-                    acc = part
-                elif alive is None:
-                    acc.add_(part)
-                else:
-                    acc.index_add_(0, alive, part)
-                done += Bb * px * (k1 - k0)
-                if need_grad:
-                    # q of dropped pairs is not zeroed: their s and suffix terms are zero, so it never counts.
-                    blocks.append((alive, k0, k1, w, q, f_blk))
+            keep = need_grad and budget > 0
+            acc, tab, blocks, n = comp.run(tiles, lists, cnt, keep_blocks=keep)
             out_tiles[tiles] = acc
+            done += n
             if need_grad:
-                saved.append((tab, blocks))
+                saved.append((tab, blocks) if keep else None)
+                budget -= n if keep else 0
         plan.elements = done
         ctx.plan = plan
         ctx.saved_chunks = saved
@@ -441,7 +466,14 @@ class _Composite(torch.autograd.Function):
         qmax = float(amax / (1 - amax)) * (1 - 1e-6)
         log_omax = math.log(ALPHA_MAX) - 1e-6
         half = 0.5 * (tile - 1)
-        for (tiles, lists, _), (tab_f, blocks) in zip(plan.chunks, ctx.saved_chunks):
+        comp = None
+        for i, ((tiles, lists, cnt), kept) in enumerate(zip(plan.chunks, ctx.saved_chunks)):
+            ctx.saved_chunks[i] = None  # freed as soon as its gradients are added
+            if kept is None:  # over the forward's memory budget: composite this chunk again
+                comp = comp or _ChunkCompositor(table, plan)
+                _, tab_f, blocks, _ = comp.run(tiles, lists, cnt, keep_blocks=True)
+            else:
+                tab_f, blocks = kept
             if not blocks:
                 continue
             # Entries behind the chunk's last composited block have no gradient: leave them out.
@@ -500,8 +532,9 @@ class _Composite(torch.autograd.Function):
             torch.mul(g2, my, out=d_tab[4]).add_(g5, alpha=-0.5).addcmul_(g0y, my, value=-0.5)  # d c
             d_tab[5].copy_(g0)  # d log o
             d_table.index_add_(1, flat, d_tab.view(D, -1))
+            del tab_f, blocks
         ctx.saved_chunks = None
-        return d_table[:6, :-1].T, d_table[6:, :-1].T, None, None, None
+        return d_table[:6, :-1].T, d_table[6:, :-1].T, None, None, None, None
 
 
 def _untile(out_tiles: torch.Tensor, plan: _Plan, height: int, width: int) -> torch.Tensor:
@@ -553,6 +586,7 @@ def rasterize(
     near: float = 0.01,
     tile: int = 8,
     chunk_elements: int = 1 << 19,
+    max_saved_elements: int | None = None,
 ) -> RasterOutput:
     """Render colour, accumulated depth and silhouette of one view; differentiable w.r.t. all Gaussian tensors.
 
@@ -568,6 +602,9 @@ def rasterize(
         near: near-plane cull, m.
         tile: tile edge, px (8 is the measured optimum for σ₂D ≈ 2 px; 4 for 1-px Gaussians).
         chunk_elements: padded dense elements per compositing chunk (bounds temporaries).
+        max_saved_elements: composited elements whose weights the forward keeps for the backward
+            (8 bytes each); chunks past it are composited again in the backward (same numbers, more
+            time). None: keep all.
 
     Returns:
         :class:`RasterOutput`.
@@ -577,5 +614,5 @@ def rasterize(
     idx = proj.index
     feats = torch.cat([colors[idx], proj.depth[:, None], torch.ones_like(proj.depth)[:, None]], dim=1)
     geom = torch.cat([proj.mean2d, proj.conic, torch.log(proj.opacity)[:, None]], dim=1)
-    img = _Composite.apply(geom, feats, plan, height, width)
+    img = _Composite.apply(geom, feats, plan, height, width, max_saved_elements)
     return RasterOutput(img[..., :3], img[..., 3], img[..., 4], proj, plan.pairs, plan.elements)

@@ -84,8 +84,18 @@ def render_view(
         from nvsgrasp.splat.gsplat_backend import rasterize_gsplat
 
         return rasterize_gsplat(*args, T_cam_scene, K, width, height, near=cfg.near_m)
-    out = rasterize(*args, T_cam_scene, K, width, height, near=cfg.near_m, tile=cfg.tile_size)
+    out = rasterize(*args, T_cam_scene, K, width, height, near=cfg.near_m, tile=cfg.tile_size,
+                    max_saved_elements=saved_elements(cfg))
     return out.rgb, out.depth, out.alpha
+
+
+#: Bytes the backward keeps per composited (pixel, Gaussian) element: its weight and α/(1−α), float32.
+BYTES_PER_SAVED_ELEMENT = 8
+
+
+def saved_elements(cfg: SplatConfig) -> int:
+    """``cfg.backward_memory_mib`` as a number of composited elements the forward may keep."""
+    return int(cfg.backward_memory_mib * 2**20) // BYTES_PER_SAVED_ELEMENT
 
 
 def params_to_tensors(params: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:

@@ -151,3 +151,33 @@ def test_empty_view_renders_black():
         torch.eye(4), K, 16, 12,
     )
     assert out.rgb.shape == (12, 16, 3) and float(out.alpha.abs().max()) == 0.0
+
+
+def _saved_elements(out) -> int:
+    """Composited elements whose weights the forward kept for the backward (from the autograd node)."""
+    chunks = out.rgb.grad_fn.next_functions[0][0]  # rgb is a slice of the composited image
+    while not hasattr(chunks, "saved_chunks"):
+        chunks = chunks.next_functions[0][0]
+    return sum(w.numel() for kept in chunks.saved_chunks if kept for *_, w, _q, _f in kept[1])
+
+
+@pytest.mark.parametrize("aniso,stack", CASES[1:3])
+def test_a_backward_memory_budget_gives_identical_gradients(aniso, stack):
+    """Chunks past max_saved_elements are composited again in the backward: same numbers, less kept."""
+    W, H = 48, 32
+    params, T, K = _random_scene(400, W, H, aniso, torch.float32, seed=4, stack=stack)
+    weights = torch.randn(H, W, 5, generator=torch.Generator().manual_seed(5))
+    results = {}
+    for budget in (None, 20_000, 0):
+        out = rasterize(*params, T, K, W, H, chunk_elements=1 << 12, max_saved_elements=budget)
+        kept = _saved_elements(out)
+        grads = torch.autograd.grad((_image(out) * weights).sum(), params, allow_unused=True, materialize_grads=True)
+        results[budget] = (_image(out).detach(), grads, kept, out.elements)
+    img, grads, kept_all, elements = results[None]
+    assert kept_all == elements > 40_000  # no budget: every composited element is kept, as before
+    assert results[0][2] == 0
+    assert 0 < results[20_000][2] <= 20_000 + (1 << 12)  # at most one chunk past the budget
+    for budget in (20_000, 0):
+        assert torch.equal(results[budget][0], img)
+        for a, b in zip(results[budget][1], grads):
+            assert torch.equal(a, b)
