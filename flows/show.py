@@ -68,7 +68,7 @@ def cmd_show(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from storage import ArtifactStore, codecs, scene_dir_name
+    from storage import ArtifactStore, scene_dir_name
     from storage.keys import InvalidName
     from storage.store import ArtifactError
 
@@ -90,39 +90,25 @@ def cmd_show(args: argparse.Namespace) -> int:
         raise CLIError(f"--branch {args.branch}: not in run {doc['run_key']} (branches: {have})")
     refs = {st: store.ref(st, scene, arts[st]["key"]) for st in ("load", "views", f"post-{args.branch}",
                                                                  f"eval-{args.branch}")}
-    try:
-        views = codecs.read_views(store, refs["views"])
-        grasps = codecs.read_grasps(store, refs[f"post-{args.branch}"])
-        table, _ = codecs.read_eval(store, refs[f"eval-{args.branch}"])
-    except ArtifactError as exc:
-        raise CLIError(f"--scene {args.scene}: {exc}") from None
-
     from nvsgrasp.data.graspnet import load_scene
-    from nvsgrasp.evaluate.scene import scene_meshes
-    from nvsgrasp.gripper import CATEGORY_LABELS, grasp_categories
-    from nvsgrasp.viz import fuse_views, grasp_scene, scene_glb
+    from nvsgrasp.gripper import CATEGORY_LABELS
+    from tasks.reduce import scene_glb
 
     camera = doc["config"].get("dataset", {}).get("camera", "realsense")
     sc = load_scene(doc["dataset"], int(scene) if scene.isdigit() else scene, camera)
-    real = views[views["kind"] == "real"]
-    real_ids = real["view_id"].astype(int).tolist()
-    points, colors = fuse_views([sc.depth(v) for v in real_ids], [sc.rgb(v) for v in real_ids], sc.K,
-                                codecs.column_to_poses(real["pose"]), max_points=args.max_points)
-    keep = np.asarray(grasps.extra["set"]).astype(str) == args.grasp_set
-    chosen = grasps.subset(keep)
-    fc = table["fc"].to_numpy(bool)[keep]
-    collision = table["collision"].to_numpy(object)[keep]
-    meshes = scene_meshes(sc.objects)
-    glb = scene_glb(grasp_scene(meshes, chosen, fc, collision, points, colors))
+    try:
+        glb, what = scene_glb(store, scene, refs, sc, args.branch, args.grasp_set, args.max_points)
+    except ArtifactError as exc:
+        raise CLIError(f"--scene {args.scene}: {exc}") from None
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_bytes(glb)
     except OSError as exc:
         raise CLIError(f"--out {args.out}: cannot write ({exc.strerror or exc})") from None
-    cats = grasp_categories(fc, collision)
+    cats = what["categories"]
     tally = ", ".join(f"{int(np.sum(cats == c))} {CATEGORY_LABELS[c]}" for c in CATEGORY_LABELS if np.any(cats == c))
-    print(f"wrote {out}: {len(meshes)} object meshes, {len(points)} cloud points from real views "
-          f"{', '.join(map(str, real_ids))}, {len(chosen)} grippers ({args.branch}, {args.grasp_set})"
+    print(f"wrote {out}: {what['objects']} object meshes, {what['points']} cloud points from real views "
+          f"{', '.join(map(str, what['real_views']))}, {what['grasps']} grippers ({args.branch}, {args.grasp_set})"
           + (f": {tally}" if tally else ""))
     print("colours: green = force closure, collision-free; orange = force closure, gripper collides; "
           "blue = force closure, collision not checked; red = not force closure")

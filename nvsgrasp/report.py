@@ -489,6 +489,7 @@ def thumbnail_png(png: bytes, max_width: int = 800) -> bytes:
 
 
 _PICTURE = re.compile(r"!?\[([^\]]*)\]\(([^()\s]+\.png)\)")
+_FILE_LINK = re.compile(r"(?<!!)\[([^\]]*)\]\(([^()\s:]+\.glb)\)")
 
 
 def inline_pictures(markdown: str, pictures: Mapping[str, bytes], max_width: int = 800) -> str:
@@ -496,7 +497,8 @@ def inline_pictures(markdown: str, pictures: Mapping[str, bytes], max_width: int
 
     Both ``[text](name.png)`` and ``![text](name.png)`` become ``![text](data:image/png;base64,...)``
     of a thumbnail at most ``max_width`` px wide (:func:`thumbnail_png`); links to other files stay.
-    This is the report as the Prefect UI shows it: the UI has no file server for relative links.
+    This is the report as the Prefect UI shows it: the UI has no file server for relative links, so
+    links to the report's 3D scenes (``.glb``) become their names in the report folder, as code.
     """
     cache: dict[str, str] = {}
 
@@ -508,7 +510,8 @@ def inline_pictures(markdown: str, pictures: Mapping[str, bytes], max_width: int
             cache[name] = data_uri(thumbnail_png(pictures[name], max_width))
         return f"![{m.group(1)}]({cache[name]})"
 
-    return _PICTURE.sub(sub, markdown)
+    embedded = _PICTURE.sub(sub, markdown)
+    return _FILE_LINK.sub(lambda m: f"`{m.group(2)}` (in the run's report folder)", embedded)
 
 
 def _picture_title(name: str) -> str:
@@ -531,7 +534,8 @@ def build_report(
         results: finished scenes. failed: scene id -> error text.
         branches: post-processing branches, in display order.
         meta: extra lines for the header (dataset, profile, run key).
-        scene_figures: scene -> relative names of its visual-check PNGs (shown in the report, in that order).
+        scene_figures: scene -> relative names of its visual checks, in that order: PNGs (shown) and
+            .glb 3D scenes (linked).
         primary: the branch the opening sentences speak of first (:func:`headline`).
     """
     counts = counts_table(results)
@@ -575,7 +579,10 @@ def build_report(
         for sid in sorted(scene_figures):
             lines += [f"### Scene {sid}", ""]
             for n in scene_figures[sid]:
-                lines += [f"![{_picture_title(n)}]({n})", ""]
+                if n.endswith(".glb"):  # a 3D scene: a link (any glTF viewer; `nvsgrasp show` for other sets)
+                    lines += [f"3D scene (objects, real-view cloud, grippers of nms / real+nvs): [{n}]({n})", ""]
+                else:
+                    lines += [f"![{_picture_title(n)}]({n})", ""]
     tables = {"counts": counts, "contributions": contrib, "reconstruction": recon,
               "reconstruction_per_scene": recon_scene}
     return Report(tables=tables, figures=figures, markdown="\n".join(lines))

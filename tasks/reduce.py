@@ -26,8 +26,38 @@ from tasks.common import STAGE_TASK_OPTIONS, SceneInput, logger
 VISUAL_VIEWS = 3
 #: Branch the report's first sentence speaks of (falls back to the first branch); every branch is drawn.
 VISUAL_BRANCH = "nms"
+#: Cloud points in each scene's .glb in the report (every k-th of the fused real views): ~1.5 MB a scene.
+VISUAL_GLB_POINTS = 50_000
 #: Bump when the report's content or layout changes, so that current reports are rebuilt.
-REPORT_VERSION = 3
+REPORT_VERSION = 4
+
+
+def scene_glb(store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef], sc: Any, branch: str,
+              grasp_set: str, max_points: int) -> tuple[bytes, dict[str, Any]]:
+    """One scene as a .glb: object meshes at their poses, the real views' fused cloud, and the grippers
+    of ``branch`` / ``grasp_set`` coloured by outcome (nvsgrasp.viz); also what it holds, for a summary.
+
+    ``sc`` is the dataset scene (nvsgrasp.data.graspnet.Scene): meshes and the real views' images.
+    """
+    from nvsgrasp.evaluate.scene import scene_meshes
+    from nvsgrasp.gripper import grasp_categories
+    from nvsgrasp.viz import fuse_views, grasp_scene
+    from nvsgrasp.viz import scene_glb as encode
+
+    views = codecs.read_views(store, refs["views"])
+    grasps = codecs.read_grasps(store, refs[f"post-{branch}"])
+    table, _ = codecs.read_eval(store, refs[f"eval-{branch}"])
+    real = views[views["kind"] == "real"]
+    real_ids = real["view_id"].astype(int).tolist()
+    points, colors = fuse_views([sc.depth(v) for v in real_ids], [sc.rgb(v) for v in real_ids], sc.K,
+                                codecs.column_to_poses(real["pose"]), max_points=max_points)
+    keep = np.asarray(grasps.extra["set"]).astype(str) == grasp_set
+    fc = table["fc"].to_numpy(bool)[keep]
+    collision = table["collision"].to_numpy(object)[keep]
+    meshes = scene_meshes(sc.objects)
+    glb = encode(grasp_scene(meshes, grasps.subset(keep), fc, collision, points, colors))
+    return glb, {"objects": len(meshes), "points": len(points), "real_views": real_ids,
+                 "grasps": int(keep.sum()), "categories": grasp_categories(fc, collision)}
 
 
 def _scene_visuals(
@@ -71,6 +101,10 @@ def _scene_visuals(
         source = "dataset image" if sc is not None else "splat render"
         out[f"scenes/{scene}/grasps_{branch}.png"] = rp.grasp_sets_png(
             image, K, T, panels, title=f"scene {scene}, branch {branch}: grasps over real view {vid} ({source})")
+    branch = VISUAL_BRANCH if VISUAL_BRANCH in branches else branches[0]
+    if sc is not None and f"post-{branch}" in refs and f"eval-{branch}" in refs:
+        out[f"scenes/{scene}/scene_{branch}.glb"] = scene_glb(store, scene, refs, sc, branch, "real+nvs",
+                                                              VISUAL_GLB_POINTS)[0]
     return out
 
 
@@ -107,7 +141,7 @@ def write_report(
     report_key = hash_key({
         "version": REPORT_VERSION, "branches": list(branches), "meta": dict(meta or {}), "failed": dict(failed),
         "completed": {s: {st: r.key for st, r in refs.items()} for s, refs in completed.items()},
-        "visual": [VISUAL_VIEWS, VISUAL_BRANCH, rp.MAX_DRAWN],
+        "visual": [VISUAL_VIEWS, VISUAL_BRANCH, rp.MAX_DRAWN, VISUAL_GLB_POINTS],
     })
     cached = None if force else current_report(store, run_key, report_key)
     if cached is not None:

@@ -139,6 +139,7 @@ def test_deployment_run_completes(prefect_stack):
     rdir = Path(doc["report"]).parent
     counts = pd.read_parquet(rdir / "counts.parquet")
     assert set(counts["branch"]) == set(BRANCHES) and set(counts["set"]) == {"real", "nvs", "real+nvs"}
+    assert (counts["n_fc"] > 0).all() and (counts["n_covered"] > 0).all()  # the smoke profile finds real grasps
     assert len(pd.read_parquet(rdir / "contributions.parquet")) == len(BRANCHES)
     for b in BRANCHES:
         assert (rdir / f"fig3_fc_gain_{b}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

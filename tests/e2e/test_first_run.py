@@ -53,6 +53,8 @@ def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores):
     assert r.returncode == 0, out[-6000:]
     assert "Traceback" not in out, out[-6000:]
     assert list((tmp_path / "artifacts").glob("runs/*/run.json")), out[-3000:]
+    # stderr is a pipe here, so the progress comes as plain lines
+    assert "scene 0000: splat" in r.stderr and "scene 0000 finished — scenes 1/1 finished" in r.stderr, r.stderr[-3000:]
     assert all(p.poll() is None for p in busy_cores)  # the cores really were busy throughout
 
 

@@ -56,6 +56,27 @@ def test_grasp_picture_per_branch_for_every_finished_scene(run):
             assert f"]({name})" in md
 
 
+def test_the_report_has_a_3d_scene_for_every_finished_scene(run):
+    from tasks.reduce import VISUAL_GLB_POINTS
+
+    md = (run["report"] / "report.md").read_text()
+    for sid, entry in run["doc"]["scenes"].items():
+        if entry["status"] != "completed":
+            continue
+        name = f"scenes/{sid}/scene_nms.glb"
+        assert f"]({name})" in md
+        scene = trimesh.load(run["report"] / name)
+        store, refs = _refs(run, sid)
+        _, objects = codecs.read_scene(store, refs["load"])
+        grasps = codecs.read_grasps(store, refs["post-nms"])
+        n_all = int((np.asarray(grasps.extra["set"]).astype(str) == "real+nvs").sum())
+        assert len([n for n in scene.geometry if n.startswith("object_")]) == len(objects)
+        assert len([n for n in scene.geometry if n.startswith("grasp_")]) == n_all > 0
+        assert 100 < len(scene.geometry["cloud"].vertices) <= VISUAL_GLB_POINTS
+    ui = rp.inline_pictures(md, {})
+    assert ".glb)" not in ui and "`scenes/0000/scene_nms.glb` (in the run's report folder)" in ui
+
+
 def test_report_opens_with_the_answer_from_the_counts(run):
     md = (run["report"] / "report.md").read_text()
     counts = pd.read_parquet(run["report"] / "counts.parquet")
