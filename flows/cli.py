@@ -328,8 +328,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         restore_warnings = _one_line_warnings()
     if args.command == "run":
         from flows.prefect_server import PrefectServerError
+        from storage.store import ArtifactError
 
-        expected += (PrefectServerError,)
+        expected += (PrefectServerError, ArtifactError)
         _stop_on_sigterm()
     try:
         return func(args)

@@ -272,7 +272,7 @@ def run_pipeline(
         Whatever stopped the flow itself (bad config, missing dataset), with its message;
         :class:`~flows.prefect_server.PrefectServerError` when no Prefect API could be had.
     """
-    check_inputs(dataset, scenes, num_scenes)
+    check_inputs(dataset, scenes, num_scenes, artifacts)
     with prefect_api(say=say), progress.observing(observer or progress.RunObserver()):
         state = nvs_grasp(dataset=dataset, scenes=scenes, num_scenes=num_scenes, profile=profile, config=config,
                           artifacts=os.fspath(artifacts), return_state=True)
@@ -284,12 +284,19 @@ def run_pipeline(
     return value
 
 
-def check_inputs(dataset: str, scenes: list[int] | None, num_scenes: int | None) -> None:
-    """The checks a run can make before Prefect starts: scene count, dataset folder, scene ids.
+def check_inputs(dataset: str, scenes: list[int] | None, num_scenes: int | None, artifacts: str = "./artifacts") -> None:
+    """The checks a run can make before Prefect starts: scene count, artifact root, dataset folder, scene ids.
 
     Raises:
-        ValueError / FileNotFoundError / DatasetError: naming the parameter or the file and what is wrong.
+        ValueError / FileNotFoundError / DatasetError / ArtifactError: naming the parameter or the
+        file and what is wrong.
     """
+    from storage.store import ArtifactError
+
+    store = ArtifactStore(os.fspath(artifacts))  # a root that is (or lies below) a file fails here
+    problem = store.unwritable(store.root, deep=False)
+    if problem:
+        raise ArtifactError(f"artifacts {store.root}: {problem}")
     if num_scenes is not None and num_scenes < 1:
         raise ValueError(f"num_scenes must be >= 1, got {num_scenes}")
     if scenes is not None and any(int(s) < 0 for s in scenes):

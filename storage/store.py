@@ -423,12 +423,15 @@ class ArtifactStore:
                 times.append(t)
         return max(times) if times else None
 
-    def unwritable(self, path: str) -> str | None:
+    def unwritable(self, path: str, deep: bool = True) -> str | None:
         """Local roots: why ``path`` (a file or folder tree to remove or write into) cannot be changed,
-        naming the folder; None if it can (or the root is not local, where only trying tells)."""
+        naming the folder; None if it can (or the root is not local, where only trying tells).
+        ``deep=False``: only whether something can be created in ``path`` (not every folder inside it)."""
         if not self.local:
             return None
-        if os.path.exists(path):  # to remove or rewrite it: its folder, and every folder inside it
+        if os.path.exists(path) and not deep:
+            dirs = [path]
+        elif os.path.exists(path):  # to remove or rewrite it: its folder, and every folder inside it
             dirs = [os.path.dirname(path), *(d for d, _, _ in os.walk(path))]
         else:  # to create it: its nearest existing ancestor
             p = path

@@ -1,6 +1,7 @@
 """How `nvsgrasp run` gets its Prefect API, and the one line it prints when it cannot."""
 
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -76,3 +77,28 @@ def test_unknown_scene_ids_fail_before_prefect_starts(tmp_path):
     r, _ = _run(tmp_path, "--dataset", str(tmp_path / "ds"), "--scenes", "0,999",
                 PREFECT_API_URL="http://127.0.0.1:9/api")
     assert "scenes [999]: not in dataset" in _one_error_line(r)
+
+
+def test_an_artifact_root_that_is_a_file_fails_before_prefect_starts(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    r, _ = _run_with_root(tmp_path, str(tmp_path / "afile"))
+    assert f"{tmp_path / 'afile'}: not a directory" in _one_error_line(r)
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("setpriv"), reason="needs root and setpriv")
+def test_an_unwritable_artifact_root_fails_before_prefect_starts(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    # as root, without the capabilities that let root write anywhere
+    r, _ = _run_with_root(tmp_path, str(ro / "art"), prefix=["setpriv", "--bounding-set=-dac_override,-dac_read_search,-fowner"])
+    assert f"{ro}: not writable (Permission denied)" in _one_error_line(r)
+
+
+def _run_with_root(tmp_path, root, prefix=()):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
+    env.update(PREFECT_HOME=str(tmp_path / "home"), PREFECT_API_URL="http://127.0.0.1:9/api")
+    t0 = time.monotonic()
+    r = subprocess.run([*prefix, *NVSGRASP, "run", "--profile", "smoke", "--artifacts", root], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=300, check=False)
+    return r, time.monotonic() - t0
