@@ -3,7 +3,7 @@
 # from the repository root (docs/flow.md has the whole laptop path: server, pool, deploy, worker, run).
 # PROJECT_ROOT must be exported at deploy time (the Makefile does): the worker's flow-run process
 # starts in that folder. If it is unset, `prefect deploy` still succeeds but stores the literal
-# text, and runs then fail to find the folder (prefect.md §2.1).
+# text, and runs then fail to find the folder (docs/flow.md, "The deployment").
 name: nvsgrasp
 prefect-version: 3.9.4
 

@@ -2,7 +2,8 @@
 
 Run: ``.venv/bin/python -m bench.bench_detect [--repeats N] [--threads T]``. Prints figures and the
 machine line (with its load average: on a shared box, medians under load are far above the best).
-Targets (issue 4): contact_graspnet <= 0.8 s per view on 2 threads; antipodal <= 0.2 s per view.
+Targets (ours; docs/detect.md, Speed): contact_graspnet <= 0.8 s per view on 2 threads; antipodal <= 0.2 s
+per view.
 """
 
 from __future__ import annotations

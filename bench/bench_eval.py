@@ -18,8 +18,8 @@ from bench._machine import describe
 from nvsgrasp.config import EvaluateConfig, PostprocessConfig
 from nvsgrasp.evaluate import SceneMesh, evaluate_grasps
 from nvsgrasp.geometry import make_pose
-from nvsgrasp.grasps import GraspSet
-from nvsgrasp.postprocess import SETS, nms_indices, pose_nms
+from nvsgrasp.grasps import SETS, GraspSet
+from nvsgrasp.postprocess import nms_indices, pose_nms
 
 
 def eight_objects(rng: np.random.Generator) -> list[SceneMesh]:

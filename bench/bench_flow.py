@@ -6,8 +6,8 @@ Runs the flow in-process twice on the same (by default temporary) artifact root:
 (dataset generation included, in the ``dataset`` row), then again with every artifact cached.
 Per stage it prints the summed run time of that stage's Prefect task runs over all scenes (from
 the Prefect API; tasks of different scenes overlap, so the rows add up to more than the wall
-time when ``run.max_scenes_in_flight`` > 1), and the flow's wall time. Targets (issue 6): the demo
-≤ 5 min on 2 cores, a fully cached rerun ≤ 10 s.
+time when ``run.max_scenes_in_flight`` > 1), and the flow's wall time. Targets (ours; docs/flow.md, end of
+Tests): the demo ≤ 5 min on 2 cores, a fully cached rerun ≤ 10 s.
 """
 
 from __future__ import annotations
@@ -24,8 +24,9 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
 
 from bench._machine import describe
+from tasks.graph import STAGES
 
-STAGE_ORDER = ["dataset", "load", "views", "splat", "render", "detect", "post", "eval", "reduce"]
+STAGE_ORDER = ["dataset", *(s.name for s in STAGES), "reduce"]  # task names, in the declared graph's order
 
 
 def _task_times(flow_run_id) -> dict[str, tuple[int, float]]:

@@ -30,7 +30,7 @@ from nvsgrasp.data.graspnet import load_scene
 from nvsgrasp.data.synthetic import generate_dataset
 from nvsgrasp.geometry import invert
 from nvsgrasp.splat import fit_splat, image_metrics, init_gaussians, render_splat
-from nvsgrasp.splat.dense import rasterize_dense
+from nvsgrasp.splat._dense import rasterize_dense
 from nvsgrasp.splat.metrics import seen_mask
 from nvsgrasp.splat.model import PARAM_KEYS, concat_params
 from nvsgrasp.splat.rasterize import rasterize

@@ -1,4 +1,4 @@
-"""The ``nvsgrasp`` command line (DESIGN.md §6).
+"""The ``nvsgrasp`` command line (README, "The command line").
 
 The command line is the outermost layer: it runs flows and opens the artifact store, so it lives
 beside the flows rather than in the pure ``nvsgrasp`` package (which must not import prefect or
@@ -56,10 +56,11 @@ def _print_dataset_summary(root: Path, ids: Sequence[int]) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from nvsgrasp.config import load_config
+    from nvsgrasp.config import build_config, read_overrides
 
     # Validate the configuration before anything starts, so a typo fails in a second.
-    cfg = load_config(args.profile, args.config, args.set or [])
+    overrides = read_overrides(args.config, args.set or [])  # the YAML read and --set parsed once
+    build_config(args.profile, overrides, source=args.config or "config")
     scenes = _parse_scene_ids(args.scenes)
     from flows.nvs_grasp import run_pipeline
     from flows.progress import RunObserver, TerminalProgress
@@ -67,7 +68,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     observer = RunObserver() if args.quiet else TerminalProgress(sys.stderr)
     result = run_pipeline(
         dataset=args.dataset, scenes=scenes, num_scenes=args.num_scenes, profile=args.profile,
-        config=_overrides_dict(cfg, args), artifacts=args.artifacts, observer=observer, say=_progress,
+        config=overrides, artifacts=args.artifacts, observer=observer, say=_progress,
     )
     scenes_doc = result.get("scenes", {})
     failed = {k: v.get("error") for k, v in scenes_doc.items() if v.get("status") != "completed"}
@@ -111,20 +112,6 @@ def _print_run_table(report_dir: str | None) -> None:
     for r in g.itertuples():
         print(f"{r.branch:<8} {r.set:<9} {r.n_grasps:>8.1f} {r.n_fc:>8.1f} {r.n_fc_collision_free:>8.1f} "
               f"{r.n_covered:>4.1f}/{r.n_objects:<3.0f} {r.coverage:>9.1%}")
-
-
-def _overrides_dict(cfg, args: argparse.Namespace) -> dict:
-    """The user's overrides (file + --set) as a nested dict, so the flow can record them."""
-    import yaml
-
-    from nvsgrasp.config import _deep_merge, parse_override
-
-    data: dict = {}
-    if args.config:
-        data = yaml.safe_load(Path(args.config).read_text()) or {}
-    for s in args.set or []:
-        data = _deep_merge(data, parse_override(s))
-    return data
 
 
 def _load_array(option: str, path: str) -> np.ndarray:
@@ -236,6 +223,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
+    from tasks.graph import name_patterns  # no heavy imports: the declared stage graph only
+
     p = argparse.ArgumentParser(
         prog="nvsgrasp",
         description="Novel-view grasp generation from Gaussian splats: synthetic data, the pipeline, its artifacts.",
@@ -283,7 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("action", choices=["ls", "show", "path", "gc"])
     a.add_argument("--artifacts", default="./artifacts", help="artifact root (default ./artifacts)")
     a.add_argument("--scene", default=None, help="scene id")
-    a.add_argument("--stage", default=None, help="stage name (views, splat, render, detect, post-nms, eval-raw, ...)")
+    a.add_argument("--stage", default=None, help=f"stage name ({', '.join(name_patterns())}, e.g. post-nms)")
     a.add_argument("--key", default=None, help="artifact key (default: the latest)")
     a.add_argument("--dry-run", action="store_true", help="gc: only list what would be removed")
     a.add_argument("--keep-runs", type=int, default=1,

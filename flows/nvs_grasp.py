@@ -1,11 +1,12 @@
-"""The ``nvs-grasp`` flow: per-scene fan-out of the stage tasks, then one reduce (DESIGN.md §5).
+"""The ``nvs-grasp`` flow: per-scene fan-out of the stage tasks, then one reduce (docs/flow.md).
 
-Per scene: load → views → splat → render → detect → post-<branch> → eval-<branch> for every
-branch of ``nvsgrasp.postprocess.BRANCHES``; then ``reduce`` over the scenes that finished. The
-flow only wires: each stage is a task in :mod:`tasks.stages`, each result an ArtifactRef.
+Per scene, the stage graph of :mod:`tasks.graph`: load → views → splat → render → detect →
+post-<branch> → eval-<branch> for every branch of ``nvsgrasp.postprocess.BRANCHES``; then
+``reduce`` over the scenes that finished. The flow only wires: each stage is a task in
+:mod:`tasks.stages`, each result an ArtifactRef.
 
-Scheduling: at most ``run.max_scenes_in_flight`` scenes are active; a scene's next stage is
-submitted when the previous one finishes (no worker thread ever blocks waiting for an upstream
+Scheduling: at most ``run.max_scenes_in_flight`` scenes are active; a stage is submitted as soon
+as every upstream artifact it reads exists (no worker thread ever blocks waiting for an upstream
 task). A failing task marks its scene failed with the error; the other scenes go on. The flow's
 final state is Completed when every scene finished, Completed named ``Partially failed`` (with a
 message naming the failed scenes) when some did, and Failed (:class:`ScenesFailed`, after run.json
@@ -33,10 +34,10 @@ from flows.runners import make_task_runner
 from nvsgrasp.config import PipelineConfig, build_config, config_to_dict
 from storage import ArtifactRef, ArtifactStore, make_run_key, scene_dir_name, write_run
 from storage.runs import list_runs, read_run
+from tasks import graph
 from tasks.common import SceneInput, logger
 from tasks.dataset import dataset_task
 from tasks.reduce import reduce_task, write_report
-from tasks.stages import detect_task, eval_task, load_task, post_task, render_task, splat_task, views_task
 
 
 class ScenesFailed(RuntimeError):
@@ -78,46 +79,33 @@ class _Scheduler:
         self.runner, self.artifacts, self.cfg, self.inputs, self.branches = runner, artifacts, cfg, inputs, branches
         self.events: queue.Queue = queue.Queue()
         self.refs: dict[str, dict[str, ArtifactRef]] = {s: {} for s in inputs}
+        self.submitted: dict[str, set[str]] = {s: set() for s in inputs}
         self.inflight: dict[str, int] = {s: 0 for s in inputs}
         self.failed: dict[str, str] = {}
         self.completed: list[str] = []
-        self.evals_left: dict[str, int] = {s: len(branches) for s in inputs}
+        self.n_nodes = len(graph.nodes(branches))
 
-    def _submit(self, scene: str, stage: str, task: Any, **params: Any) -> None:
-        fut = self.runner.submit(task, parameters={"artifacts": self.artifacts, "scene": scene, **params})
-        self.inflight[scene] += 1
-        progress.current().stage_started(scene, stage)
-        fut.add_done_callback(lambda f: self.events.put((scene, stage, f)))
+    def _submit_ready(self, scene: str) -> None:
+        """Submit every stage of ``scene`` whose upstream artifacts are all there (tasks.graph)."""
+        r = self.refs[scene]
+        for node in graph.ready(set(r), self.submitted[scene], self.branches):
+            params = graph.task_parameters(node, r, self.cfg, self.inputs[scene], self.cfg.run.torch_threads)
+            fut = self.runner.submit(node.stage.task,
+                                     parameters={"artifacts": self.artifacts, "scene": scene, **params})
+            self.submitted[scene].add(node.name)
+            self.inflight[scene] += 1
+            progress.current().stage_started(scene, node.name)
+            fut.add_done_callback(lambda f, stage=node.name: self.events.put((scene, stage, f)))
 
     def start(self, scene: str) -> None:
-        self._submit(scene, "load", load_task, si=self.inputs[scene], cfg=self.cfg.dataset)
+        self._submit_ready(scene)
 
     def _advance(self, scene: str, stage: str, ref: ArtifactRef) -> None:
-        c, r, si, threads = self.cfg, self.refs[scene], self.inputs[scene], self.cfg.run.torch_threads
-        r[stage] = ref
-        if stage == "load":
-            self._submit(scene, "views", views_task, si=si, load_ref=ref, cfg=c.views)
-        elif stage == "views":
-            self._submit(scene, "splat", splat_task, si=si, load_ref=r["load"], views_ref=ref, cfg=c.splat,
-                         torch_threads=threads)
-        elif stage == "splat":
-            self._submit(scene, "render", render_task, si=si, load_ref=r["load"], views_ref=r["views"],
-                         splat_ref=ref, cfg=c.splat, torch_threads=threads)
-        elif stage == "render":
-            self._submit(scene, "detect", detect_task, si=si, load_ref=r["load"], views_ref=r["views"],
-                         render_ref=ref, cfg=c.detect, torch_threads=threads)
-        elif stage == "detect":
-            for b in self.branches:
-                self._submit(scene, f"post-{b}", post_task, load_ref=r["load"], detect_ref=ref, branch=b,
-                             cfg=c.postprocess)
-        elif stage.startswith("post-"):
-            b = stage[len("post-"):]
-            self._submit(scene, f"eval-{b}", eval_task, si=si, load_ref=r["load"], post_ref=ref, branch=b,
-                         cfg=c.evaluate)
-        elif stage.startswith("eval-"):
-            self.evals_left[scene] -= 1
-            if self.evals_left[scene] == 0:
-                self.completed.append(scene)
+        self.refs[scene][stage] = ref
+        if len(self.refs[scene]) == self.n_nodes:
+            self.completed.append(scene)
+        else:
+            self._submit_ready(scene)
 
     def finished(self, scene: str) -> bool:
         return self.inflight[scene] == 0 and (scene in self.failed or scene in self.completed)
@@ -146,7 +134,8 @@ def _run_doc(run_key: str, dataset_root: str, profile: str, cfg: PipelineConfig,
         scenes[s] = {
             "status": "failed" if failed else "completed",
             "error": sched.failed.get(s),
-            "artifacts": {st: {"key": ref.key, "path": ref.uri} for st, ref in sched.refs[s].items()},
+            "artifacts": {st: {"key": sched.refs[s][st].key, "path": sched.refs[s][st].uri}
+                          for st in graph.artifact_names(sched.branches) if st in sched.refs[s]},
         }
     return {"run_key": run_key, "created": datetime.now(UTC).isoformat(timespec="seconds"),
             "dataset": dataset_root, "profile": profile, "config": config_to_dict(cfg), "scenes": scenes,

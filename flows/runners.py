@@ -1,9 +1,9 @@
-"""Task runners for the nvs-grasp flow, chosen from ``RunConfig`` (DESIGN.md §5).
+"""Task runners for the nvs-grasp flow, chosen from ``RunConfig`` (docs/flow.md, Task runners).
 
 * ``threads`` (default): Prefect's ThreadPoolTaskRunner with ``max_scenes_in_flight`` workers.
   Each torch stage sets ``torch_threads`` intra-op threads, so a laptop uses about
-  ``max_scenes_in_flight × torch_threads`` cores (2 × 1 on a 2-core machine: prefect.md §4 measured
-  1.7× over serial for torch work, which releases the GIL).
+  ``max_scenes_in_flight × torch_threads`` cores (2 × 1 on a 2-core machine; threads suffice because
+  torch releases the GIL inside its operators: docs/flow.md, Task runners).
 * ``dask``: prefect-dask's DaskTaskRunner connected to a running scheduler at ``dask_address``.
   prefect-dask is an optional extra (``pip install 'nvsgrasp[dask]'``), imported only here and only
   when asked for. The artifact root must then be storage every Dask worker sees (a shared path or

@@ -15,8 +15,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-SETS = ("real", "nvs", "real+nvs")
-
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``show`` on the ``nvsgrasp`` sub-command parsers."""
@@ -57,6 +55,7 @@ def _run_doc(store, run_key: str | None) -> dict:
 
 def cmd_show(args: argparse.Namespace) -> int:
     from flows.cli import CLIError
+    from nvsgrasp.grasps import SETS
 
     out = Path(args.out)
     if out.suffix.lower() != ".glb":

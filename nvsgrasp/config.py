@@ -1,8 +1,9 @@
 """Typed, frozen configuration: one pydantic model per stage, composed into :class:`PipelineConfig`.
 
-Defaults are the paper's settings (Kashyap, Andreasson, Stoyanov, RSS 2024 workshop; DESIGN.md §1)
-unless a field says otherwise. Every field has its unit in its name or docstring. A typo in a YAML
-file or a ``--set`` override fails at load with the field's dotted name (``extra="forbid"``).
+Defaults are the paper's settings (Kashyap, Andreasson, Stoyanov, RSS 2024 workshop; the table in
+docs/architecture.md, "The paper's settings") unless a field says otherwise. Every field has its
+unit in its name or docstring. A typo in a YAML file or a ``--set`` override fails at load with the
+field's dotted name (``extra="forbid"``).
 
 Profiles (``paper``, ``demo``, ``smoke``) are sets of overrides on these defaults; see
 :data:`PROFILES` and :func:`load_config`.
@@ -22,7 +23,7 @@ class _Stage(BaseModel):
 
 
 class DatasetConfig(_Stage):
-    """Which scenes to read and how (GraspNet-1Billion layout, specs.md §1)."""
+    """Which scenes to read and how (GraspNet-1Billion layout, docs/dataset.md)."""
 
     camera: Literal["realsense", "kinect"] = "realsense"
     """Camera subfolder of each scene; GraspNet-1Billion has both, the synthetic twin writes realsense."""
@@ -41,7 +42,7 @@ class DatasetConfig(_Stage):
 
 
 class ViewsConfig(_Stage):
-    """Selection of the M real and N novel viewpoints (DESIGN.md §1, 'select views')."""
+    """Selection of the M real and N novel viewpoints (docs/architecture.md, "The paper's settings")."""
 
     num_real: int = Field(3, ge=1, le=64)
     """M: real views the splat is fitted from (paper: 3)."""
@@ -63,7 +64,7 @@ class ViewsConfig(_Stage):
 
 
 class SplatConfig(_Stage):
-    """Gaussian-splat fit (SplaTAM-style mapping with known poses, specs.md §6) and rendering."""
+    """Gaussian-splat fit (SplaTAM-style mapping with known poses, docs/splat.md, Fit) and rendering."""
 
     backend: Literal["auto", "torch", "gsplat"] = "auto"
     """Rasterizer: ``torch`` (pure PyTorch, CPU/GPU), ``gsplat`` (CUDA only), ``auto`` = gsplat if CUDA is there."""
@@ -89,7 +90,7 @@ class SplatConfig(_Stage):
     ``iterations`` // number of views (equal shares)."""
     init_scale_stride: bool = True
     """Initial σ = z / mean focal × ``init_stride`` (covers the gaps of a subsampled grid); ``False``
-    = SplaTAM's one-pixel footprint z / mean focal (specs.md §6.2) at any stride."""
+    = SplaTAM's one-pixel footprint z / mean focal (docs/splat.md, Fit) at any stride."""
     lr_means: float = Field(1e-4, ge=0)
     """Adam learning rate of the means, m (SplaTAM mapping: 1e-4); multiplied by ``lr_scale``."""
     lr_colors: float = Field(2.5e-3, ge=0)
@@ -107,7 +108,7 @@ class SplatConfig(_Stage):
     ssim_fraction: float = Field(0.2, ge=0, le=1)
     """Colour term = (1 − this)·L1 + this·(1 − SSIM) (SplaTAM mapping: 0.2)."""
     densify: bool = True
-    """Add Gaussians before mapping each later view only where the model is weak (specs.md §6.3);
+    """Add Gaussians before mapping each later view only where the model is weak (docs/splat.md, Fit);
     ``False`` = every later view adds its whole ``init_stride`` grid."""
     densify_silhouette: float = Field(0.5, gt=0, le=1)
     """Densify where the rendered silhouette is below this (SplaTAM: 0.5)."""
@@ -162,11 +163,11 @@ class DetectConfig(_Stage):
     """Torch device for the network."""
     keep_table_points: bool | None = None
     """Keep the table top in the detector's input: None = as the detector expects (contact_graspnet
-    yes, it was trained with the table in view, reference/contact-graspnet.md §3; others no)."""
+    yes, it was trained with the table in view: docs/detect.md, Conventions at the boundary; others no)."""
     table_band_m: float = Field(0.01, ge=0.0)
     """With the table kept, also keep points down to this far below the table plane (depth noise), m."""
     table_height_m: float | None = 0.0
-    """Height of the table plane in the detector's input frame, m: 0 in the scene frame (DESIGN §3);
+    """Height of the table plane in the detector's input frame, m: 0 in the scene frame (docs/dataset.md);
     None = unknown (``nvsgrasp detect --cloud`` without --cam-pose): no table filtering."""
     drop_table_contacts: bool = True
     """Drop grasps whose contact lies on the table (below table + workspace_min_height_m)."""
@@ -207,7 +208,8 @@ class DetectConfig(_Stage):
     1 cm linked) runs on few enough points that they form about this many pairs (estimated from
     4096 random points' neighbours; seeded random subsample, with a warning). Pairs grow with the
     square of the density: a whole 640x360 synthetic view has 23-25 M (kept whole by the default);
-    250,000 points of a 5 M-point plane-and-box cloud have ~100 M. 30 M take ~5-7 s on 2 shared cores."""
+    250,000 points of a 5 M-point plane-and-box cloud have ~100 M. What the default costs in time:
+    docs/detect.md, Memory bounds."""
     antipodal_max_points: int = Field(200_000, ge=100)
     """Memory bound, points: antipodal keeps at most this many of the voxel-downsampled points for
     normals, neighbour consistency, connected pieces and the contact search (seeded random, with a
@@ -216,8 +218,8 @@ class DetectConfig(_Stage):
     """Memory bound, neighbour pairs held at once by the radius searches (surface components,
     re-estimation, antipodal contacts): they run in batches of about this many (point, neighbour)
     pairs, ~25 bytes each, so ~25-100 MB per batch with its temporaries. Results do not depend on it
-    (tested). A whole 640x360 view links ~24 M pairs within 1 cm: held at once they took
-    ``nvsgrasp detect`` to 1.6 GB, in batches 0.5 GB."""
+    (tested). A whole 640x360 view links ~24 M pairs within 1 cm; the peak memory held at once and
+    in batches, with the command that measures it: docs/detect.md, Memory bounds."""
 
 
 class PostprocessConfig(_Stage):
@@ -236,17 +238,17 @@ class PostprocessConfig(_Stage):
 
 
 class EvaluateConfig(_Stage):
-    """Force-closure evaluation and coverage (Dex-Net 2.0 style, specs.md §5)."""
+    """Force-closure evaluation and coverage (Dex-Net 2.0 style, docs/evaluate.md §3)."""
 
     friction_coefficients: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
     """μ list: a grasp is force-closure if it is at any μ (paper); graspnetAPI's eval adds 1.2."""
     max_width_m: float = Field(0.1, gt=0)
     """Widths are clipped to [0, this] before evaluation, m (graspnetAPI: 0.1)."""
     check_collision: bool = True
-    """Also test the evaluation gripper (specs.md §3.3) against objects and table with python-fcl."""
+    """Also test the evaluation gripper (docs/evaluate.md §3) against objects and table with python-fcl."""
     finger_width_m: float = Field(0.01, gt=0)
     """Evaluation gripper: finger thickness along the closing axis, also the palm's thickness
-    along the approach, m (default 0.01: graspnetAPI eval_utils.collision_detection, specs.md §3.3)."""
+    along the approach, m (default 0.01: graspnetAPI eval_utils.collision_detection, docs/evaluate.md §3)."""
     gripper_height_m: float = Field(0.02, gt=0)
     """Evaluation gripper: extent of fingers and palm along the height axis, m (default 0.02,
     graspnetAPI; the grasp's own height column is not used, as there)."""
@@ -255,7 +257,7 @@ class EvaluateConfig(_Stage):
     behind that, m (default 0.02, graspnetAPI)."""
     table_half_extent_m: float = Field(0.5, gt=0)
     """Table slab for collision: |x|, |y| <= this in the scene frame, m (default 0.5: graspnetAPI's
-    1 m x 1 m table grid, specs.md §3.1)."""
+    1 m x 1 m table grid, docs/dataset.md, The table)."""
     table_thickness_m: float = Field(0.05, gt=0)
     """Table slab for collision: z in [-this, 0], m (default 0.05, graspnetAPI's table grid)."""
     collision_inside_test: bool = True
@@ -311,10 +313,10 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     # The README demo on the synthetic dataset: minutes on a laptop.
     "demo": {
         "dataset": {"synthetic_scenes": 3},
-        # bench_splat (320x180, 3 views): joint mapping, one Gaussian per pixel (~62 k), SplaTAM's
-        # learning rates x4; 75 iterations ~0.18 s each on 2 cores (~12 s). Novel-view PSNR ~30.7 dB /
-        # depth L1 ~2.4 mm over the pixels some real view sees, ~22 dB over all GT pixels (about 6 %
-        # of them are surfaces no real view observed); docs/splat.md.
+        # Joint mapping, one Gaussian per pixel, SplaTAM's learning rates x4, 75 iterations: chosen on
+        # bench_splat's fit curve (quality vs iterations and seconds) over the pixels some real view
+        # sees; the figures and the command that prints them: docs/splat.md, "Fit quality vs
+        # iterations and seconds".
         "splat": {"iterations": 75, "init_stride": 1, "mapping": "joint", "lr_scale": 4.0},
     },
     # Small images, few iterations, the pretrained detector: seconds per scene, and still FC grasps
@@ -399,22 +401,33 @@ def build_config(
         raise ConfigError(_format_error(exc, source)) from None
 
 
-def load_config(
-    profile: str = "paper", path: str | Path | None = None, sets: list[str] | tuple[str, ...] = ()
-) -> PipelineConfig:
-    """Build a config from a profile, an optional YAML file and ``--set`` overrides."""
+def read_overrides(path: str | Path | None = None, sets: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
+    """The user's overrides as one nested dict: a YAML file (read once) under ``--set`` values.
+
+    What a run records and passes on (the flow's ``config`` parameter); :func:`build_config` turns
+    it into a validated config.
+    """
     overrides: dict[str, Any] = {}
-    source = "config"
     if path is not None:
         p = Path(path)
-        source = str(p)
         if not p.is_file():
             raise ConfigError(f"{p}: config file not found")
         try:
             overrides = yaml.safe_load(p.read_text()) or {}
         except yaml.YAMLError as exc:
             raise ConfigError(f"{p}: not valid YAML: {exc}") from None
-    return build_config(profile, overrides, sets, source=source)
+        if not isinstance(overrides, dict):
+            raise ConfigError(f"{p}: expected a mapping of sections, got {type(overrides).__name__}")
+    for s in sets:
+        overrides = _deep_merge(overrides, parse_override(s))
+    return overrides
+
+
+def load_config(
+    profile: str = "paper", path: str | Path | None = None, sets: list[str] | tuple[str, ...] = ()
+) -> PipelineConfig:
+    """Build a config from a profile, an optional YAML file and ``--set`` overrides."""
+    return build_config(profile, read_overrides(path, sets), source=str(path) if path is not None else "config")
 
 
 def config_to_dict(cfg: BaseModel) -> dict[str, Any]:

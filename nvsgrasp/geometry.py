@@ -1,11 +1,12 @@
 """Rigid transforms, pinhole projection and back-projection, rotation distances.
 
-Conventions (DESIGN.md §3):
+Conventions (docs/architecture.md, Frames and conventions):
 
 * A pose ``T_a_b`` is a (4, 4) float64 matrix that maps points in frame ``b`` to frame ``a``
   (``p_a = T_a_b @ p_b``). ``T_scene_cam`` is a camera pose in the scene (table) frame.
 * Cameras follow OpenCV: x right, y down, z forward. Pixel ``(u, v)`` = (column, row); the
-  GraspNet back-projection uses integer pixel indices without a +0.5 offset (specs.md §1.8).
+  GraspNet back-projection uses integer pixel indices without a +0.5 offset (docs/dataset.md,
+  Pixels and back-projection).
 * Depth is float32 metres in memory, 0 means "no depth".
 """
 
@@ -181,7 +182,7 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Back-project a depth image to a camera-frame point cloud (GraspNet convention, specs.md §1.8).
+    """Back-project a depth image to a camera-frame point cloud (GraspNet convention, docs/dataset.md).
 
     x = (u - cx) / fx * z, y = (v - cy) / fy * z, with u the column and v the row index (no +0.5).
 
@@ -236,7 +237,7 @@ def crop_workspace(
     """Mask of scene-frame points above the table plane and within its extent.
 
     No ground-truth segmentation is used: the table is the plane z = 0 of the scene frame
-    (specs.md §1.1), and its extent is the square |x|, |y| <= ``half_extent_m``.
+    (docs/dataset.md, The table), and its extent is the square |x|, |y| <= ``half_extent_m``.
 
     Args:
         points: (N, 3) scene-frame points, metres.

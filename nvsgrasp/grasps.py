@@ -1,6 +1,6 @@
 """GraspSet: columnar 6-DoF parallel-jaw grasps in GraspNet-1Billion's 17-column convention.
 
-Convention (specs.md §2): columns score, width, height, depth, rotation (3x3 row-major),
+Convention (docs/evaluate.md §1.1): columns score, width, height, depth, rotation (3x3 row-major),
 translation, object_id. Rotation columns are the gripper axes in the frame of the set:
 x = approach, y = jaw closing (width) direction, z = x × y (height). Translation is the grasp
 centre; the finger tips reach ``translation + depth * approach``. All lengths in metres.
@@ -21,13 +21,16 @@ import pandas as pd
 
 from nvsgrasp.geometry import as_pose, invert, is_rotation
 
-#: The 17 GraspNet columns, in their on-disk order (specs.md §2.1).
+#: The 17 GraspNet columns, in their on-disk order (graspnetAPI's; docs/evaluate.md §1.1).
 ROTATION_COLUMNS = [f"r{i}{j}" for i in range(3) for j in range(3)]
 TRANSLATION_COLUMNS = ["tx", "ty", "tz"]
 GRASPNET_COLUMNS = ["score", "width", "height", "depth", *ROTATION_COLUMNS, *TRANSLATION_COLUMNS, "object_id"]
 #: Provenance columns that follow the 17 in every grasps table.
 PROVENANCE_COLUMNS = ["view_id", "view_kind", "detector"]
 VIEW_KINDS = ("real", "novel")
+#: The three grasp sets of the experiment, in report order: the real views' grasps, the novel views'
+#: grasps, and both together (post-processing, evaluation and the report keep this order).
+SETS: tuple[str, ...] = ("real", "nvs", "real+nvs")
 
 
 @dataclass(frozen=True, eq=False)
@@ -281,7 +284,7 @@ def to_graspnet_dumps(grasps: GraspSet, poses: Mapping[int, np.ndarray] | np.nda
     """Split scene-frame grasps by view into graspnetAPI dump arrays, each in its view's camera frame.
 
     graspnetAPI's evaluation reads one ``(N, 17)`` float array per view, in that view's camera
-    frame (specs.md §2.1); this returns those arrays so that a caller can save them (as
+    frame (docs/evaluate.md §1.1); this returns those arrays so that a caller can save them (as
     ``scene_%04d/<camera>/%04d.npy``) and run graspnetAPI's own evaluation on our grasps. A
     post-processed set carries a ``set`` column in which one grasp may appear several times:
     select one set (e.g. with :func:`nvsgrasp.postprocess.split_sets` or a mask) before exporting.

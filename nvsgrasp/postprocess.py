@@ -6,7 +6,7 @@ concatenates the results with a ``set`` column (so a grasp can appear once per s
 
 Definitions (docs/evaluate.md has the long form):
 
-* **nms** -- graspnetAPI's ``GraspGroup.nms`` / graspnet-baseline's ``grasp_nms`` (specs.md §4.1):
+* **nms** -- graspnetAPI's ``GraspGroup.nms`` / graspnms's ``nms_grasp`` (docs/evaluate.md §2.2):
   walk the grasps in descending score; keep the current grasp unless an earlier *kept* grasp is
   closer than ``t`` in translation **and** than ``r`` in geodesic rotation angle (both strict, no
   jaw-symmetry folding). Suppression only; kept rows come out in descending score order.
@@ -33,11 +33,10 @@ from scipy.spatial.transform import Rotation
 
 from nvsgrasp.config import PostprocessConfig
 from nvsgrasp.geometry import is_rotation
-from nvsgrasp.grasps import GraspSet, concat
+from nvsgrasp.grasps import SETS, GraspSet, concat
 
 __all__ = [
     "BRANCHES",
-    "SETS",
     "ClusterResult",
     "close_pairs",
     "cluster_filter",
@@ -51,11 +50,8 @@ __all__ = [
     "split_sets",
 ]
 
-#: The three grasp sets of the experiment, in report order.
-SETS: tuple[str, ...] = ("real", "nvs", "real+nvs")
-
-# view_kind of the grasps that make up each set (None = every grasp).
-_SET_KINDS: dict[str, str | None] = {"real": "real", "nvs": "novel", "real+nvs": None}
+# view_kind of the grasps that make up each set (None = every grasp), in SETS order.
+_SET_KINDS: dict[str, str | None] = dict(zip(SETS, ("real", "novel", None), strict=True))
 
 
 def split_sets(grasps: GraspSet) -> dict[str, GraspSet]:
@@ -120,7 +116,7 @@ class _JointIndex:
 def _exact_close(
     t: np.ndarray, R9: np.ndarray, i: np.ndarray, j: np.ndarray, translation_thresh_m: float, rotation_thresh_rad: float
 ) -> np.ndarray:
-    # graspnet-baseline's tests (specs.md §4.1): Euclidean distance and arccos of the clamped
+    # graspnms's tests (docs/evaluate.md §2.2): Euclidean distance and arccos of the clamped
     # (trace(R_i R_j^T) - 1) / 2, both strict.
     d = np.sqrt(((t[i] - t[j]) ** 2).sum(axis=1))
     trace = np.einsum("pk,pk->p", R9[i], R9[j])
@@ -133,7 +129,7 @@ def close_pairs(
 ) -> tuple[np.ndarray, np.ndarray]:
     """All pairs ``i < j`` with translation distance < t and geodesic angle < r (both strict).
 
-    The distance and angle are computed as graspnet-baseline's ``grasp_nms`` does (specs.md §4.1):
+    The distance and angle are computed as graspnms's ``nms_grasp`` does (docs/evaluate.md §2.2):
     Euclidean distance of the translations and arccos((trace(R_i R_j^T) - 1) / 2), trace clamped.
     A k-d tree in a joint translation + quaternion space finds the candidates (see
     :class:`_JointIndex`), so the cost grows with the number of close pairs, not with N².
@@ -371,7 +367,7 @@ def postprocess(grasps: GraspSet, branch: str, cfg: PostprocessConfig) -> GraspS
         cfg: post-processing settings.
 
     Returns:
-        The three results, in :data:`SETS` order, with ``extra['set']`` naming each row's set.
+        The three results, in :data:`nvsgrasp.grasps.SETS` order, with ``extra['set']`` naming each row's set.
 
     Raises:
         ValueError: unknown branch, bad view_kind, or the input already has a ``set`` column.

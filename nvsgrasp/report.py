@@ -34,10 +34,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from nvsgrasp.grasps import GraspSet
+from nvsgrasp.grasps import SETS, GraspSet
 
-SETS = ("real", "nvs", "real+nvs")
 COUNT_COLUMNS = ["n_grasps", "n_fc", "n_fc_collision_free", "n_objects", "n_covered", "coverage"]
+#: The render stage's metrics, the columns of its metrics table after view_id and kind (storage.codecs).
 METRIC_COLUMNS = ["psnr", "ms_ssim", "lpips", "depth_l1", "psnr_seen", "depth_l1_seen", "seen_fraction"]
 
 

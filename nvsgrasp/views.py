@@ -1,4 +1,4 @@
-"""Real and novel view selection (DESIGN.md §1, 'select views').
+"""Real and novel view selection (docs/architecture.md, "The paper's settings", 'select views').
 
 The paper's setting is an eye-in-hand camera that moves little: M real views close together on
 the dataset's 256-view sweep, and N novel viewpoints near them with similar orientation.
@@ -16,7 +16,7 @@ the dataset's 256-view sweep, and N novel viewpoints near them with similar orie
   elevation by up to ``synth_spread_deg``), all looking at the point the real views look at. They
   get view ids ``num_views, num_views + 1, ...`` and no ground truth.
 
-The result is the views table of DESIGN §4: ``view_id`` (int64), ``kind`` (``real``/``novel``),
+The result is the views table of docs/formats.md: ``view_id`` (int64), ``kind`` (``real``/``novel``),
 ``pose`` (16 floats, T_scene←cam row-major), ``has_gt`` (bool), ``source``
 (``dataset``/``synthesized``). Real views come first, then novel views.
 """
@@ -167,8 +167,3 @@ def poses_from_column(column) -> np.ndarray:
     if len(column) == 0:
         return np.zeros((0, 4, 4))
     return np.stack([np.asarray(p, dtype=np.float64).reshape(4, 4) for p in column])
-
-
-def view_poses(views: pd.DataFrame) -> np.ndarray:
-    """(V, 4, 4) float64 poses from a views table's ``pose`` column."""
-    return poses_from_column(views["pose"])

@@ -15,16 +15,17 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
+from nvsgrasp.evaluate.coverage import SUMMARY_COLUMNS
 from nvsgrasp.grasps import GRASPNET_COLUMNS, PROVENANCE_COLUMNS, GraspSet
-from nvsgrasp.views import poses_from_column
+from nvsgrasp.report import METRIC_COLUMNS
+from nvsgrasp.views import VIEW_COLUMNS, poses_from_column
 from storage.store import ArtifactError, ArtifactRef, ArtifactStore
 
-# Required columns per table payload (docs/formats.md); extra columns are allowed.
-VIEWS_COLUMNS = ["view_id", "kind", "pose", "has_gt", "source"]
+# Required columns per table payload (docs/formats.md); extra columns are allowed. The views table's
+# (VIEW_COLUMNS), the render metrics' and the eval summary's (SUMMARY_COLUMNS) are defined once, in nvsgrasp.
 OBJECTS_COLUMNS = ["object_id", "name", "mesh_path", "pose"]
-METRICS_COLUMNS = ["view_id", "kind", "psnr", "ms_ssim", "lpips", "depth_l1", "psnr_seen", "depth_l1_seen", "seen_fraction"]
+METRICS_COLUMNS = ["view_id", "kind", *METRIC_COLUMNS]
 EVAL_COLUMNS = ["set", "owner_object_id", "min_mu", "fc", "collision", "fc_collision_free"]
-SUMMARY_COLUMNS = ["set", "n_grasps", "n_fc", "n_fc_collision_free", "n_objects", "n_covered", "coverage"]
 GRASP_COLUMNS = [*GRASPNET_COLUMNS, *PROVENANCE_COLUMNS]
 
 # File names of the payloads (docs/formats.md).
@@ -128,17 +129,39 @@ def read_scene(store: ArtifactStore, ref: ArtifactRef) -> tuple[dict[str, np.nda
     return arrays, read_table(store, ref, OBJECTS_PARQUET, OBJECTS_COLUMNS)
 
 
+def read_loaded_scene(store: ArtifactStore, ref: ArtifactRef):
+    """The dataset scene as its ``load`` artifact recorded it: K, image size, poses and objects from
+    the artifact (nothing re-parsed), images read from the dataset's files on demand.
+
+    Returns:
+        nvsgrasp.data.graspnet.Scene (object meshes at the dataset root + their recorded paths).
+    """
+    from pathlib import Path
+
+    from nvsgrasp.data.graspnet import ObjectPose, Scene
+
+    arrays, objects = read_scene(store, ref)
+    manifest = store.manifest(ref)
+    root = Path(manifest["inputs"]["dataset_root"])
+    poses = poses_from_column(objects["pose"])
+    objs = tuple(ObjectPose(int(r.object_id), str(r.name), root / str(r.mesh_path), T)
+                 for r, T in zip(objects.itertuples(index=False), poses))
+    width, height = (int(v) for v in arrays["image_size"])
+    return Scene(root=root, scene_id=int(manifest["inputs"]["scene_id"]), camera=str(manifest["config"]["camera"]),
+                 K=arrays["K"], width=width, height=height, poses=arrays["poses"], objects=objs)
+
+
 # ---------------------------------------------------------------------- views
 def encode_views(views: pd.DataFrame) -> dict[str, bytes]:
     """Payload of the ``views`` stage (views.parquet); checks the required columns first."""
-    missing = [c for c in VIEWS_COLUMNS if c not in views.columns]
+    missing = [c for c in VIEW_COLUMNS if c not in views.columns]
     if missing:
         raise ValueError(f"views table: missing column(s) {missing}")
     return {VIEWS_PARQUET: encode_table(views)}
 
 
 def read_views(store: ArtifactStore, ref: ArtifactRef) -> pd.DataFrame:
-    return read_table(store, ref, VIEWS_PARQUET, VIEWS_COLUMNS)
+    return read_table(store, ref, VIEWS_PARQUET, VIEW_COLUMNS)
 
 
 # ---------------------------------------------------------------------- splat

@@ -60,7 +60,7 @@ def artifact_key(
     stage_version: int | str,
     config: Mapping[str, Any],
     upstream: Mapping[str, str],
-    fingerprint: str,
+    fingerprint: str | None = None,
 ) -> str:
     """Key of one stage's artifact for one scene.
 
@@ -69,7 +69,8 @@ def artifact_key(
         stage_version: bumped by hand when the stage's algorithm or payload changes.
         config: the stage's own configuration as plain data (``config_to_dict(cfg.splat)``).
         upstream: upstream stage name -> key of the artifact this one was computed from.
-        fingerprint: the scene's input fingerprint (``Scene.fingerprint``).
+        fingerprint: the scene's input fingerprint (``Scene.fingerprint``): given to the stage that reads
+            the dataset's scene description (``load``); the others chain to it through ``upstream``.
 
     Returns:
         16 lowercase hex digits.
@@ -83,8 +84,9 @@ def artifact_key(
         "stage_version": stage_version,
         "config": config,
         "upstream": dict(upstream),
-        "fingerprint": fingerprint,
     }
+    if fingerprint is not None:
+        doc["fingerprint"] = fingerprint
     return hashlib.sha256(canonical_json(doc).encode()).hexdigest()[:KEY_LENGTH]
 
 

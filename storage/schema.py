@@ -83,7 +83,7 @@ class Inputs(BaseModel):
 
     model_config = ConfigDict(strict=True, extra="allow")
     upstream: dict[StageName, Key] = Field(default_factory=dict)
-    fingerprint: str
+    fingerprint: str | None = None  # the load stage's; later stages chain to it through upstream
 
 
 class Manifest(_Strict):

@@ -8,8 +8,8 @@ Layout under a root (a local path or an fsspec URL such as ``memory://x`` or ``s
 An artifact *exists* only when its manifest exists, validates against the manifest schema
 (:class:`storage.schema.Manifest`), and every payload file it lists has the listed size and sha256.
 Anything else (no manifest, a missing or truncated payload, an unreadable or schema-invalid
-manifest) is *corrupt or partial*: :meth:`ArtifactStore.check` says so, :meth:`ArtifactStore.find`
-warns and returns None so that the caller recomputes, and nothing ever decodes such a payload.
+manifest) is *corrupt or partial*: :meth:`ArtifactStore.check` says so (the stage task then
+recomputes it, tasks.common.run_stage), and nothing ever decodes such a payload.
 
 Writes (local roots): the whole artifact is written into a private temporary directory
 ``<stage>/.tmp-<key>-<random>/`` (payload files first, manifest last) and that directory is
@@ -31,7 +31,7 @@ import shutil
 import time
 import warnings
 from collections.abc import Iterator, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any, Self
 
@@ -71,9 +71,6 @@ class ArtifactRef:
     scene: str
     key: str
     uri: str
-
-    def to_dict(self) -> dict[str, str]:
-        return asdict(self)
 
 
 @dataclass(frozen=True)
@@ -223,15 +220,6 @@ class ArtifactStore:
                 if sha256_hex(data) != meta["sha256"]:
                     return ArtifactStatus("corrupt", f"{self.uri_of(fpath)}: sha256 does not match the manifest")
         return ArtifactStatus("valid")
-
-    def find(self, stage: str, scene: str, key: str) -> ArtifactRef | None:
-        """The artifact's ref if it exists and is intact; None if missing; None plus a warning if corrupt."""
-        status = self.check(stage, scene, key)
-        if status.state == "valid":
-            return self.ref(stage, scene, key)
-        if status.state == "corrupt":
-            warn_corrupt(f"ignoring corrupt artifact, it will be recomputed: {status.problem}")
-        return None
 
     def manifest(self, ref: ArtifactRef) -> dict:
         """The artifact's manifest (not re-verified; use :meth:`read_bytes` for payloads)."""

@@ -1,6 +1,6 @@
 """What every stage task shares: the key → reuse-or-compute → save protocol, versions, retry policy.
 
-A stage task body is always the same five steps (STYLE §8.10): compute the artifact key, return
+A stage task body is always the same five steps (docs/flow.md, Stage tasks): compute the artifact key, return
 the existing artifact if it is valid, otherwise call one nvsgrasp function, save the payload
 through storage, return an :class:`~storage.ArtifactRef`. :func:`run_stage` is those steps; the
 task modules only say which nvsgrasp function to call and how to encode its output.
@@ -22,13 +22,9 @@ from prefect.exceptions import MissingContextError
 
 from storage import ArtifactRef, ArtifactStore, artifact_key
 from storage.store import timed
+from tasks.graph import version_of
 
-#: Bump a stage's version when its algorithm or payload changes: old artifacts then stop matching.
-STAGE_VERSIONS: dict[str, int] = {
-    "load": 1, "views": 1, "splat": 1, "render": 2, "detect": 1, "post": 1, "eval": 1,
-}
-
-#: Options every stage task shares: the artifact store is the only cache (DESIGN §5), so Prefect
+#: Options every stage task shares: the artifact store is the only cache (docs/flow.md), so Prefect
 #: neither caches nor persists results; Prefect still records each task run and its state.
 STAGE_TASK_OPTIONS: dict[str, Any] = {"cache_policy": NO_CACHE, "persist_result": False}
 
@@ -97,11 +93,6 @@ def set_torch_threads(n: int) -> None:
         torch.set_num_threads(n)
 
 
-def fingerprint_of(store: ArtifactStore, load_ref: ArtifactRef) -> str:
-    """The scene input fingerprint recorded by the load stage."""
-    return store.manifest(load_ref)["inputs"]["fingerprint"]
-
-
 def _plain(value: Any) -> Any:
     """Summary figures as strict JSON: numpy scalars to Python, NaN/inf to None (null)."""
     if isinstance(value, Mapping):
@@ -121,21 +112,22 @@ def run_stage(
     scene: str,
     config: Mapping[str, Any],
     upstream: Mapping[str, ArtifactRef],
-    fingerprint: str,
     compute: Callable[[], tuple[dict[str, bytes], dict[str, Any]]],
+    fingerprint: str | None = None,
     inputs: Mapping[str, Any] | None = None,
 ) -> ArtifactRef:
     """Return the valid artifact for these inputs, computing and saving it if needed.
 
     Args:
-        stage: stage name (``post-nms``); its version is ``STAGE_VERSIONS[stage.split('-')[0]]``.
+        stage: artifact name (``post-nms``); its version is its stage's in tasks.graph.
         config: the stage's own config as plain data (part of the key and of the manifest).
         upstream: upstream stage name -> ref (their keys are part of the key).
-        fingerprint: the scene's input fingerprint.
+        fingerprint: the scene's input fingerprint, for the stage that reads the scene description
+            (load); every later key chains to load's through ``upstream``.
         compute: called only when no valid artifact exists; returns (payload files, summary figures).
         inputs: extra facts for the manifest's ``inputs`` (not part of the key).
     """
-    version = STAGE_VERSIONS[stage.split("-")[0]]
+    version = version_of(stage)
     up_keys = {name: ref.key for name, ref in upstream.items()}
     key = artifact_key(stage, version, config, up_keys, fingerprint)
     log = logger()
@@ -149,7 +141,7 @@ def run_stage(
         files, summary = compute()
     manifest = {
         "stage_version": version,
-        "inputs": {"upstream": up_keys, "fingerprint": fingerprint, **dict(inputs or {})},
+        "inputs": {"upstream": up_keys, **({"fingerprint": fingerprint} if fingerprint else {}), **dict(inputs or {})},
         "config": dict(config),
         "code_version": code_versions(),
         "duration_s": round(t.seconds, 4),

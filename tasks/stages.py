@@ -28,7 +28,6 @@ from tasks.common import (
     RETRY_OPTIONS,
     STAGE_TASK_OPTIONS,
     SceneInput,
-    fingerprint_of,
     run_stage,
     set_torch_threads,
 )
@@ -37,15 +36,14 @@ _OPTS = {**STAGE_TASK_OPTIONS, **RETRY_OPTIONS}
 
 
 def open_scene(si: SceneInput):
-    """The dataset scene (lazy images); cheap: reads calibration, poses and the object list."""
+    """The dataset scene (lazy images): reads and checks calibration, poses and the object list.
+
+    Only ``load`` opens it; every later stage gets these facts from load's artifact
+    (:func:`storage.codecs.read_loaded_scene`) and reads only the images or meshes it needs.
+    """
     from nvsgrasp.data.graspnet import load_scene
 
     return load_scene(si.dataset_root, si.scene_id, si.camera)
-
-
-def _opt_float(v: Any) -> float | None:
-    """A metric value as float, None where the metric could not be computed (stored as null)."""
-    return None if v is None else float(v)
 
 
 # ---------------------------------------------------------------------- load
@@ -70,31 +68,30 @@ def load_task(artifacts: str, scene: str, si: SceneInput, cfg: DatasetConfig) ->
 
     # Only the camera decides what is read from a given dataset; the synthetic_* fields decide
     # which dataset exists, and that is already in the fingerprint.
-    return run_stage(store, "load", scene, {"camera": cfg.camera}, {}, fp, compute,
+    return run_stage(store, "load", scene, {"camera": cfg.camera}, {}, compute, fingerprint=fp,
                      inputs={"dataset_root": si.dataset_root, "scene_id": si.scene_id})
 
 
 # ---------------------------------------------------------------------- views
 @task(name="views", task_run_name="views-{scene}", **_OPTS)
-def views_task(artifacts: str, scene: str, si: SceneInput, load_ref: ArtifactRef, cfg: ViewsConfig) -> ArtifactRef:
-    """Select the M real and N novel viewpoints (nvsgrasp.views.select_views)."""
+def views_task(artifacts: str, scene: str, load_ref: ArtifactRef, cfg: ViewsConfig) -> ArtifactRef:
+    """Select the M real and N novel viewpoints (nvsgrasp.views.select_views) from load's poses."""
     from nvsgrasp.views import select_views
 
     store = ArtifactStore(artifacts)
 
     def compute():
-        views = select_views(open_scene(si), cfg)
+        views = select_views(codecs.read_scene(store, load_ref)[0]["poses"], cfg)
         kinds = views["kind"].value_counts().to_dict()
         return codecs.encode_views(views), {"n_real": int(kinds.get("real", 0)), "n_novel": int(kinds.get("novel", 0))}
 
-    return run_stage(store, "views", scene, config_to_dict(cfg), {"load": load_ref}, fingerprint_of(store, load_ref),
-                     compute)
+    return run_stage(store, "views", scene, config_to_dict(cfg), {"load": load_ref}, compute)
 
 
 # ---------------------------------------------------------------------- splat
 @task(name="splat", task_run_name="splat-{scene}", **_OPTS)
 def splat_task(
-    artifacts: str, scene: str, si: SceneInput, load_ref: ArtifactRef, views_ref: ArtifactRef, cfg: SplatConfig,
+    artifacts: str, scene: str, load_ref: ArtifactRef, views_ref: ArtifactRef, cfg: SplatConfig,
     torch_threads: int = 1,
 ) -> ArtifactRef:
     """Fit the Gaussian splat to the real views' RGB-D images (nvsgrasp.splat.fit_splat)."""
@@ -104,7 +101,7 @@ def splat_task(
         from nvsgrasp.splat import fit_splat
 
         set_torch_threads(torch_threads)
-        sc = open_scene(si)
+        sc = codecs.read_loaded_scene(store, load_ref)
         real = codecs.read_views(store, views_ref).query("kind == 'real'")
         ids = real["view_id"].to_numpy(np.int64)
         rgbs = np.stack([sc.rgb(int(i)) for i in ids])
@@ -115,63 +112,41 @@ def splat_task(
             summary["final_loss"] = float(fit.history["loss"][-1])
         return codecs.encode_splat(fit.params, fit.history), summary
 
-    return run_stage(store, "splat", scene, config_to_dict(cfg), {"load": load_ref, "views": views_ref},
-                     fingerprint_of(store, load_ref), compute)
+    return run_stage(store, "splat", scene, config_to_dict(cfg), {"load": load_ref, "views": views_ref}, compute)
 
 
 # ---------------------------------------------------------------------- render
 @task(name="render", task_run_name="render-{scene}", **_OPTS)
 def render_task(
-    artifacts: str, scene: str, si: SceneInput, load_ref: ArtifactRef, views_ref: ArtifactRef,
-    splat_ref: ArtifactRef, cfg: SplatConfig, torch_threads: int = 1,
+    artifacts: str, scene: str, load_ref: ArtifactRef, views_ref: ArtifactRef, splat_ref: ArtifactRef,
+    cfg: SplatConfig, torch_threads: int = 1,
 ) -> ArtifactRef:
     """Render every selected view from the splat; score renders that have a dataset image."""
     store = ArtifactStore(artifacts)
 
     def compute():
-        from nvsgrasp.splat import image_metrics, render_splat, seen_mask
+        from nvsgrasp.splat import render_splat, score_renders
 
         set_torch_threads(torch_threads)
-        sc = open_scene(si)
+        sc = codecs.read_loaded_scene(store, load_ref)
         views = codecs.read_views(store, views_ref)
         params, _ = codecs.read_splat(store, splat_ref)
         poses = codecs.column_to_poses(views["pose"])
         out = render_splat(params, poses, sc.K, sc.width, sc.height, cfg)
-        rgb, depth = out.rgb, out.depth
-        real = (views["kind"] == "real").to_numpy()
-        # Each dataset depth image read once: real views (for the seen masks) and every view scored.
-        gt_depths = {int(v): sc.depth(int(v)) for v in views["view_id"][real | views["has_gt"].to_numpy()]}
-        real_depths = np.stack([gt_depths[int(v)] for v in views["view_id"][real]])
-        rows = []
-        seen = np.zeros(depth.shape, bool)  # stays False for views without a dataset image
-        for k, row in enumerate(views.itertuples(index=False)):
-            if not row.has_gt:
-                continue
-            gt_depth = gt_depths[int(row.view_id)]
-            seen[k] = seen_mask(gt_depth, poses[k], sc.K, real_depths, poses[real])
-            m = image_metrics(rgb[k], depth[k], sc.rgb(int(row.view_id)), gt_depth, seen=seen[k])
-            rows.append({"view_id": int(row.view_id), "kind": row.kind,
-                         **{c: _opt_float(m.get(c)) for c in codecs.METRICS_COLUMNS[2:]}})
-        metrics = pd.DataFrame(rows, columns=codecs.METRICS_COLUMNS).astype(
-            {"view_id": "int64", **{c: "float64" for c in codecs.METRICS_COLUMNS[2:]}})
-        summary = {f"mean_{c}_{kind}": float(metrics.loc[metrics["kind"] == kind, c].mean())
-                   for kind in ("real", "novel") for c in ("psnr", "ms_ssim", "depth_l1", "psnr_seen", "depth_l1_seen")
-                   if (metrics["kind"] == kind).any()}
-        summary["n_views"] = len(views)
-        files = codecs.encode_render(views["view_id"].to_numpy(np.int64), rgb, depth, out.valid, metrics,
-                                     alpha=out.alpha, seen=seen)
-        return files, summary
+        scores = score_renders(out.rgb, out.depth, poses, sc.K, views, sc.rgb, sc.depth)
+        files = codecs.encode_render(views["view_id"].to_numpy(np.int64), out.rgb, out.depth, out.valid,
+                                     scores.metrics, alpha=out.alpha, seen=scores.seen)
+        return files, {**scores.summary, "n_views": len(views)}
 
     return run_stage(store, "render", scene, config_to_dict(cfg),
-                     {"load": load_ref, "views": views_ref, "splat": splat_ref}, fingerprint_of(store, load_ref),
-                     compute)
+                     {"load": load_ref, "views": views_ref, "splat": splat_ref}, compute)
 
 
 # ---------------------------------------------------------------------- detect
 @task(name="detect", task_run_name="detect-{scene}", **_OPTS)
 def detect_task(
-    artifacts: str, scene: str, si: SceneInput, load_ref: ArtifactRef, views_ref: ArtifactRef,
-    render_ref: ArtifactRef, cfg: DetectConfig, torch_threads: int = 1,
+    artifacts: str, scene: str, load_ref: ArtifactRef, views_ref: ArtifactRef, render_ref: ArtifactRef,
+    cfg: DetectConfig, torch_threads: int = 1,
 ) -> ArtifactRef:
     """Detect grasps on every rendered RGB-D view, in the scene frame, with view provenance."""
     store = ArtifactStore(artifacts)
@@ -193,14 +168,13 @@ def detect_task(
         return codecs.encode_grasps(grasps), summary
 
     return run_stage(store, "detect", scene, config_to_dict(cfg),
-                     {"load": load_ref, "views": views_ref, "render": render_ref}, fingerprint_of(store, load_ref),
-                     compute)
+                     {"load": load_ref, "views": views_ref, "render": render_ref}, compute)
 
 
 # ---------------------------------------------------------------------- post-<branch>
 @task(name="post", task_run_name="post-{branch}-{scene}", **_OPTS)
 def post_task(
-    artifacts: str, scene: str, load_ref: ArtifactRef, detect_ref: ArtifactRef, branch: str, cfg: PostprocessConfig
+    artifacts: str, scene: str, detect_ref: ArtifactRef, branch: str, cfg: PostprocessConfig
 ) -> ArtifactRef:
     """One post-processing branch on the three sets real / nvs / real+nvs (nvsgrasp.postprocess)."""
     from nvsgrasp.postprocess import BRANCHES, postprocess
@@ -214,15 +188,13 @@ def post_task(
         sets = pd.Series(out.extra["set"]).value_counts().to_dict() if "set" in out.extra else {}
         return codecs.encode_grasps(out), {"n_grasps": len(out), **{f"n_{k}": int(v) for k, v in sets.items()}}
 
-    return run_stage(store, f"post-{branch}", scene, config_to_dict(cfg), {"detect": detect_ref},
-                     fingerprint_of(store, load_ref), compute)
+    return run_stage(store, f"post-{branch}", scene, config_to_dict(cfg), {"detect": detect_ref}, compute)
 
 
 # ---------------------------------------------------------------------- eval-<branch>
 @task(name="eval", task_run_name="eval-{branch}-{scene}", **_OPTS)
 def eval_task(
-    artifacts: str, scene: str, si: SceneInput, load_ref: ArtifactRef, post_ref: ArtifactRef, branch: str,
-    cfg: EvaluateConfig,
+    artifacts: str, scene: str, load_ref: ArtifactRef, post_ref: ArtifactRef, branch: str, cfg: EvaluateConfig,
 ) -> ArtifactRef:
     """Force closure (and gripper collision) of every grasp against the true object meshes; coverage."""
     store = ArtifactStore(artifacts)
@@ -230,7 +202,7 @@ def eval_task(
     def compute():
         from nvsgrasp.evaluate import evaluate_grasps, scene_meshes
 
-        objects = scene_meshes(open_scene(si).objects)
+        objects = scene_meshes(codecs.read_loaded_scene(store, load_ref).objects)
         result = evaluate_grasps(codecs.read_grasps(store, post_ref), objects, cfg)
         summary = {str(r["set"]): {k: (float(v) if isinstance(v, (float, np.floating)) else int(v))
                                    for k, v in r.items() if k != "set"}
@@ -238,4 +210,4 @@ def eval_task(
         return codecs.encode_eval(result.table, result.summary), summary
 
     return run_stage(store, f"eval-{branch}", scene, config_to_dict(cfg), {"load": load_ref, "post": post_ref},
-                     fingerprint_of(store, load_ref), compute)
+                     compute)

@@ -7,7 +7,7 @@ import pytest
 
 from nvsgrasp.config import ViewsConfig
 from nvsgrasp.geometry import is_rotation, look_at
-from nvsgrasp.views import real_view_ids, select_views, view_poses
+from nvsgrasp.views import poses_from_column, real_view_ids, select_views
 
 
 def sweep_poses(n_rows: int = 8, per_row: int = 32, radius: float = 0.5) -> np.ndarray:
@@ -44,7 +44,7 @@ def test_dataset_strategy_properties():
     assert list(real.view_id) == [126, 128, 130] and len(novel) == 16
     assert df.has_gt.all() and (df.source == "dataset").all()
     assert not set(novel.view_id) & set(real.view_id) and novel.view_id.is_unique
-    P = view_poses(df)
+    P = poses_from_column(df["pose"])
     np.testing.assert_allclose(P, POSES[df.view_id.to_numpy()])
     # Real views are close together (eye-in-hand: little motion).
     rc = P[:3, :3, 3]
@@ -73,7 +73,7 @@ def test_synthesized_strategy():
     novel = df[df.kind == "novel"]
     assert len(novel) == 10 and not novel.has_gt.any() and (novel.source == "synthesized").all()
     assert list(novel.view_id) == list(range(256, 266))
-    P = view_poses(df)
+    P = poses_from_column(df["pose"])
     assert all(is_rotation(T[:3, :3]) for T in P)
     # Near the real cameras, looking at the same point (the origin for this sweep).
     rc = P[:3, :3, 3]

@@ -5,7 +5,7 @@ through it in large batches, so 256 views cost one pass over ~15 M rays at 320×
 is the square |x|, |y| <= 0.5 m of the plane z = 0, intersected analytically (exact depth, and
 no ray slips through a tessellation vertex).
 
-Image model (DESIGN.md §3, specs.md §1.8):
+Image model (docs/architecture.md, Frames and conventions; docs/dataset.md, Pixels and back-projection):
 
 * Pinhole camera, OpenCV axes (x right, y down, z forward). The ray of pixel (u, v) (column, row)
   passes through camera-frame direction ((u − cx)/fx, (v − cy)/fy, 1): integer pixel indices,
@@ -50,7 +50,7 @@ __all__ = [
 LIGHT_DIR_TABLE = np.array([0.35, 0.25, 0.9]) / np.linalg.norm([0.35, 0.25, 0.9])
 #: Ambient share of the shading in [0, 1]: faces turned away from the light keep this much albedo.
 AMBIENT = 0.35
-#: Half side of the square table top, metres (GraspNet's eval builds a 1 m × 1 m table, specs.md §1.1).
+#: Half side of the square table top, metres (GraspNet's eval builds a 1 m × 1 m table: docs/dataset.md).
 TABLE_HALF_EXTENT_M = 0.5
 #: Texel spacing of the table texture, metres (sampled once per process, then looked up).
 TABLE_TEXEL_M = 0.001

@@ -2,7 +2,7 @@
 
 :func:`generate_dataset` writes ``scenes/scene_%04d/realsense/{rgb,depth,label,meta,annotations}``,
 ``camK.npy``, ``camera_poses.npy``, ``cam0_wrt_table.npy``, ``object_id_list.txt`` and
-``models/%03d/{nontextured.ply,textured.obj}`` (specs.md §1), so that
+``models/%03d/{nontextured.ply,textured.obj}`` (docs/dataset.md), so that
 :func:`nvsgrasp.data.graspnet.load_scene` reads it like the real dataset. The default twin is exact:
 depth PNGs hold the ray-cast z rounded to the millimetre, labels are exact, and the annotation
 poses are written with 10 decimals.
@@ -16,7 +16,7 @@ Pieces (each usable on its own):
 * :func:`scaled_realsense_K`: GraspNet's RealSense intrinsics scaled to the image size.
 * :func:`nvsgrasp.data.raycast.render_scene_views`: batched ray casting of all views.
 
-Frames (DESIGN.md §3): the table frame has its origin at the table centre, z up; camera poses
+Frames (docs/architecture.md): the table frame has its origin at the table centre, z up; camera poses
 are OpenCV; ``camera_poses[i]`` = T_cam0←cam_i and ``cam0_wrt_table`` = T_table←cam0.
 """
 
@@ -66,7 +66,7 @@ __all__ = [
     "sweep_camera_poses",
 ]
 
-#: GraspNet-1Billion's RealSense D435 intrinsics at 1280×720 (specs.md §1.7).
+#: GraspNet-1Billion's RealSense D435 intrinsics at 1280×720 (graspnetAPI; docs/dataset.md, Intrinsics).
 REALSENSE_K_1280x720 = np.array([[927.17, 0.0, 651.32], [0.0, 927.37, 349.62], [0.0, 0.0, 1.0]])
 #: Camera distance from the table centre, metres: GraspNet's cameras are about 0.4–0.7 m away.
 SWEEP_RADIUS_M = 0.55
@@ -96,8 +96,9 @@ CAMERA = "realsense"
 def scaled_realsense_K(width: int, height: int) -> np.ndarray:
     """GraspNet's RealSense intrinsics (1280×720) scaled to a ``width`` × ``height`` image.
 
-    Pixel indices are the sample positions (specs.md §1.8), so a pixel's centre maps as
-    c' = (c + 0.5) · s − 0.5 with s the size ratio along that axis; focal lengths scale by s.
+    Pixel indices are the sample positions (docs/dataset.md, Pixels and back-projection), so a pixel's
+    centre maps as c' = (c + 0.5) · s − 0.5 with s the size ratio along that axis; focal lengths scale
+    by s.
 
     Returns:
         (3, 3) float64.
@@ -266,7 +267,7 @@ def _mat_bytes(poses_cam: np.ndarray, cls_indexes: np.ndarray, K: np.ndarray) ->
 
 
 def _xml_text(objects: Sequence[tuple[int, str, np.ndarray]]) -> str:
-    """annotations/%04d.xml (specs.md §1.5): obj_id, obj_name, obj_path, pos_in_world, ori_in_world (wxyz)."""
+    """annotations/%04d.xml (docs/dataset.md): obj_id, obj_name, obj_path, pos_in_world, ori_in_world wxyz."""
     lines = ['<?xml version="1.0" encoding="utf-8"?>', "<scene>"]
     for oid, name, T in objects:
         q = matrix_to_quat_wxyz(T[:3, :3])

@@ -1,4 +1,4 @@
-"""6-DoF grasp detection behind one interface (DESIGN.md §1 'detect', docs/detect.md).
+"""6-DoF grasp detection behind one interface (docs/detect.md).
 
 Registry: :data:`DETECTORS` maps a name to a factory; :func:`get_detector` returns the (cached)
 instance. Detectors:
@@ -14,8 +14,6 @@ A step that subsamples a cloud to stay within its memory bound warns with
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 from nvsgrasp.detect.base import (
     CloudSubsampledWarning,
     Detector,
@@ -23,6 +21,7 @@ from nvsgrasp.detect.base import (
     detect_views,
     prepare_view_cloud,
 )
+from nvsgrasp.detect.registry import DETECTORS, get_detector
 
 __all__ = [
     "DETECTORS",
@@ -33,43 +32,3 @@ __all__ = [
     "get_detector",
     "prepare_view_cloud",
 ]
-
-
-def _contact_graspnet() -> Detector:
-    from nvsgrasp.detect.contact_graspnet import ContactGraspNetDetector
-
-    return ContactGraspNetDetector()
-
-
-def _antipodal() -> Detector:
-    from nvsgrasp.detect.antipodal import AntipodalDetector
-
-    return AntipodalDetector()
-
-
-def _graspnet_baseline() -> Detector:
-    from nvsgrasp.detect.graspnet_baseline import GraspNetBaselineDetector
-
-    return GraspNetBaselineDetector()
-
-
-#: Detector name -> factory (imports torch models lazily).
-DETECTORS: dict[str, Callable[[], Detector]] = {
-    "contact_graspnet": _contact_graspnet,
-    "antipodal": _antipodal,
-    "graspnet_baseline": _graspnet_baseline,
-}
-_INSTANCES: dict[str, Detector] = {}
-
-
-def get_detector(name: str) -> Detector:
-    """The detector registered as ``name`` (one instance per process).
-
-    Raises:
-        ValueError: unknown name, listing the registered ones.
-    """
-    if name not in DETECTORS:
-        raise ValueError(f"detect.detector: unknown detector {name!r}; choose one of {sorted(DETECTORS)}")
-    if name not in _INSTANCES:
-        _INSTANCES[name] = DETECTORS[name]()
-    return _INSTANCES[name]

@@ -31,6 +31,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from nvsgrasp.detect.registry import get_detector
 from nvsgrasp.geometry import as_pose, backproject, crop_workspace, transform_points
 from nvsgrasp.grasps import VIEW_KINDS, GraspSet, concat
 
@@ -41,7 +42,6 @@ __all__ = [
     "check_points",
     "neighbour_batches",
     "prepare_view_cloud",
-    "resolve_device",
     "sample_points",
     "view_seed",
     "with_provenance",
@@ -150,17 +150,6 @@ def sample_points(n: int, num: int, rng: np.random.Generator, min_points: int = 
     return idx.astype(np.int64)
 
 
-def resolve_device(device: str) -> str:
-    """``auto`` → ``cuda`` if available else ``cpu``; ``cuda`` without CUDA is an error."""
-    import torch
-
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("detect.device: 'cuda' requested but torch.cuda.is_available() is False")
-    return device
-
-
 def view_seed(seed: int, view_id: int) -> int:
     """Per-view seed, so that a view's grasps do not depend on which other views are processed."""
     return int(np.random.SeedSequence([int(seed), int(view_id) & 0x7FFFFFFF]).generate_state(1)[0])
@@ -189,8 +178,6 @@ def prepare_view_cloud(
         points (P, 3) float32 scene frame, colors (P, 3) float32 in [0, 1]; P <= cfg.num_points
         (more only if the detector needs a minimum), in random order.
     """
-    from nvsgrasp.detect import get_detector
-
     rgb = np.asarray(rgb)
     depth = np.asarray(depth)
     if depth.ndim != 2:
@@ -254,8 +241,6 @@ def detect_views(
         ``view_id``, ``view_kind`` and ``detector`` set. Each view is sampled with its own seed
         (:func:`view_seed`), so its grasps do not depend on the other views.
     """
-    from nvsgrasp.detect import get_detector
-
     rgbs = np.asarray(rgbs)
     depths = np.asarray(depths)
     poses = np.asarray(poses, dtype=np.float64)
@@ -304,8 +289,6 @@ def detect_cloud(
     Returns:
         GraspSet (view_id -1, view_kind "", detector set).
     """
-    from nvsgrasp.detect import get_detector
-
     pts = check_points(points)
     if colors is not None:
         colors = np.asarray(colors, dtype=np.float32)

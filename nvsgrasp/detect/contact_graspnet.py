@@ -1,6 +1,6 @@
 """Contact-GraspNet (PyTorch port ``cgn-pytorch`` 0.4.3 weights) re-implemented in plain PyTorch.
 
-Architecture, conventions and quirks follow reference/contact-graspnet.md §2–§3 and §9 (measured):
+Architecture, conventions and quirks follow the cgn-pytorch 0.4.3 wheel, as docs/detect.md describes:
 a 3-level multi-scale-grouping PointNet++ (2048 / 512 / 128 centres), three feature-propagation
 steps back to the 2048 level-1 points, and four per-point heads (score, closing direction,
 approach, width). Every MLP block is Linear → ReLU → BatchNorm (eval statistics).
@@ -20,7 +20,7 @@ The detector (:class:`ContactGraspNetDetector`) takes a z-up cloud, mean-centres
 runs the network, converts the Panda-convention grasps to GraspNet's convention once
 (:func:`panda_to_graspnet`), and re-estimates each grasp's opening and centre from the cloud
 (:func:`reestimate_width_centre`), because the network's widths are poor and its closing-axis
-sign arbitrary (reference §8).
+sign arbitrary (docs/detect.md, contact_graspnet).
 """
 
 from __future__ import annotations
@@ -54,12 +54,12 @@ __all__ = [
 
 #: Distance from the Panda hand base to the contact (finger-tip) plane, m. The value the
 #: network was trained with and ``forward``/``inference`` default to; the config's 0.035 is unused
-#: (reference/contact-graspnet.md §3).
+#: (docs/detect.md, Conventions at the boundary).
 GRIPPER_DEPTH_M = 0.1034
 #: Width clamp of the width head in ``forward``'s defaults (the training path), m.
 WIDTH_CLAMP_M = 0.08
 
-# Architecture of the checkpoint (checkpoints/config.yaml, reference §2).
+# Architecture of the checkpoint (checkpoints/config.yaml; docs/detect.md, Architecture).
 SA_CENTRES = (2048, 512, 128)
 SA_RADII = ((0.02, 0.04, 0.08), (0.04, 0.08, 0.16), (0.08, 0.16, 0.32))
 SA_MLPS = (
@@ -146,7 +146,7 @@ def _fps_levels(points: torch.Tensor, rng: np.random.Generator | None, fps_index
 class ContactGraspNetModel(nn.Module):
     """The checkpoint's modules, named so that its ``state_dict`` loads with ``strict=True``.
 
-    Key layout (reference §9.5): ``set_abstract_msg.{level}.{scale}.conv.local_nn.{block}.{0,2}``,
+    Key layout (docs/detect.md): ``set_abstract_msg.{level}.{scale}.conv.local_nn.{block}.{0,2}``,
     ``set_abstract_final.{block}.{0,2}`` (unused at inference), ``feat_prop.{0,1,2}.nn.{block}.{0,2}``,
     ``multihead.{0..3}.{0 conv1, 1 BN, 2 dropout, 3 conv2}``.
     """
@@ -461,7 +461,7 @@ def assemble_panda_poses(
     contact: np.ndarray, z1: np.ndarray, z2: np.ndarray, width_raw: np.ndarray,
     width_clamp_m: float = WIDTH_CLAMP_M, depth_m: float = GRIPPER_DEPTH_M,
 ) -> dict[str, np.ndarray]:
-    """Panda-frame grasp poses from the heads (reference §2 "Grasp assembly").
+    """Panda-frame grasp poses from the heads (docs/detect.md, Conventions at the boundary).
 
     b = z1/|z1| (closing), a = z2 orthogonalised against b (approach), y = a × b, R = [b | y | a];
     w = clamp(width_raw, -2g, g); t = c − depth·a + (w/2)·b with the clamped, not yet ReLU'd w.
@@ -492,7 +492,7 @@ def panda_to_graspnet(
     Panda frame: z = approach, x = closing (contact finger → other finger), origin at the hand
     base, the fingertip (contact) plane at z = ``panda_depth_m``; the fingers' closing line runs
     through ``t + panda_depth_m·z + (−w/2 … +w/2)·x``.
-    GraspNet frame (specs.md §2.2): x = approach, y = closing, z = x × y; the closing line runs
+    GraspNet frame (docs/evaluate.md §1.1): x = approach, y = closing, z = x × y; the closing line runs
     through ``translation + depth·x`` along y. So R_gn = [z_p | x_p | y_p] (a cyclic permutation,
     det +1) and translation = (t + panda_depth·z_p) − graspnet_depth·z_p.
 
@@ -742,7 +742,7 @@ class ContactGraspNetDetector:
     """Pretrained Contact-GraspNet on a z-up cloud; GraspNet-convention grasps out (same frame).
 
     ``keep_table`` is True: the network was trained on clouds where 70–85 % of the points are the
-    table (reference §3), so the input preparation keeps the table top; grasps whose contact lies
+    table (docs/detect.md), so the input preparation keeps the table top; grasps whose contact lies
     on it are dropped after detection.
     """
 
@@ -757,7 +757,8 @@ class ContactGraspNetDetector:
         pass, score threshold, Panda → GraspNet conversion, width/centre re-estimation, table filter,
         best ``cfg.max_grasps_per_view``.
         """
-        from nvsgrasp.detect.base import check_points, resolve_device, sample_points
+        from nvsgrasp.detect.base import check_points, sample_points
+        from nvsgrasp.device import resolve_device
 
         pts = check_points(points)
         n_distinct = len(np.unique(pts, axis=0)) if len(pts) else 0
@@ -772,7 +773,7 @@ class ContactGraspNetDetector:
         if len(x) == 0:
             return GraspSet.empty()
         mean = x.astype(np.float64).mean(0)
-        _, fast = load_model(resolve_device(cfg.device))
+        _, fast = load_model(resolve_device(cfg.device, "detect.device"))
         raw = fast(torch.from_numpy((x - mean).astype(np.float32)), rng=rng)
         return self.grasps_from_raw(raw, mean, pts, cfg)
 
@@ -783,7 +784,7 @@ class ContactGraspNetDetector:
         ood_width = float(np.mean(np.abs(w_raw) > 0.1))
         frac_pos = float(np.mean(score > 0.5))
         if ood_width > 0.1 or frac_pos > 0.15:
-            # Health check (reference §7): this signals input unlike the training data.
+            # Health check (docs/detect.md, Conventions at the boundary): input unlike the training data.
             warnings.warn(
                 f"contact_graspnet: input looks out of distribution ({frac_pos:.0%} of points score > 0.5, "
                 f"{ood_width:.0%} raw widths outside ±0.1 m); is the cloud z-up in metres?",

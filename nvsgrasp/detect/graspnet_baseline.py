@@ -1,8 +1,9 @@
 """graspnet-baseline (GraspNet-1Billion's network, the paper's detector) in plain PyTorch.
 
-Architecture and decoding after reference/specs.md §4.3 (sizes) and §4.5 (state-dict key
-names). **Not checked against real weights here**: the checkpoints (``checkpoint-rs.tar`` /
-``checkpoint-kn.tar``) are distributed only through a file host this project cannot depend on.
+Architecture and decoding after graspnet-baseline's ``models/`` (sizes and state-dict key names:
+docs/detect.md, graspnet_baseline). **Not checked against real weights here**: the checkpoints
+(``checkpoint-rs.tar`` / ``checkpoint-kn.tar``) are distributed only through a file host this project
+cannot depend on.
 What is tested: the state dict of a fresh instance has exactly the documented key names and
 shapes, and :func:`decode` turns hand-made head outputs into the right grasps.
 
@@ -21,7 +22,7 @@ Pipeline (camera frame, metres):
 * OperationNet (12 scores, 12 angle-class logits, 12 widths per seed and depth) and ToleranceNet
   (12 per seed and depth): 256 → 128 → 128 → out.
 
-The input is the camera frame (specs §4.2): the detector converts the z-up cloud with the view's
+The input is the camera frame (docs/detect.md): the detector converts the z-up cloud with the view's
 camera pose if it is given, else with a virtual camera looking at the cloud from 0.6 m at 50°
 elevation (documented choice; the network was trained on real camera frames).
 """
@@ -218,7 +219,7 @@ class _GraspGenerator(nn.Module):
 
 
 class GraspNetBaseline(nn.Module):
-    """graspnet-baseline's ``GraspNet`` at test time; state-dict keys as in specs.md §4.5."""
+    """graspnet-baseline's ``GraspNet`` at test time; state-dict keys as docs/detect.md lists them."""
 
     def __init__(self):
         super().__init__()
@@ -252,7 +253,7 @@ class GraspNetBaseline(nn.Module):
 
 
 def expected_state_dict_shapes() -> dict[str, tuple[int, ...]]:
-    """Every key and shape of the ``model_state_dict`` (specs.md §4.3/§4.5), written out by rule.
+    """Every key and shape of the ``model_state_dict`` (docs/detect.md), written out by rule.
 
     Built from the documented layer sizes, not from a module instance, so that a test can compare
     the two.
@@ -305,7 +306,7 @@ def grasp_views(n: int = NUM_VIEW) -> np.ndarray:
 
 
 def viewpoint_to_matrix(approach: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """GraspNet rotations from approach vectors (N, 3) and in-plane angles (N,) (specs.md §2.2).
+    """GraspNet rotations from approach vectors (N, 3) and in-plane angles (N,) (docs/evaluate.md §1.1).
 
     x = normalise(approach); y0 = normalise([−x_y, x_x, 0]) ([0, 1, 0] if that is zero);
     z0 = x × y0; R = [x y0 z0] · Rx(angle).
@@ -326,7 +327,7 @@ def viewpoint_to_matrix(approach: np.ndarray, angle: np.ndarray) -> np.ndarray:
 
 
 def decode(heads: dict) -> GraspSet:
-    """Grasps from head outputs, as graspnet-baseline's ``pred_decode`` (specs.md §4.3).
+    """Grasps from head outputs, as graspnet-baseline's ``pred_decode`` (docs/detect.md).
 
     Per seed and depth: angle class = argmax of the 12 angle logits (angle = class·π/12), and the
     score, width and tolerance of that class; then the depth class = argmax of that score over the
@@ -399,7 +400,8 @@ class GraspNetBaselineDetector:
 
     def detect(self, points: np.ndarray, colors: np.ndarray | None, cfg, T_scene_cam: np.ndarray | None = None) -> GraspSet:
         """Grasps for ``points`` (N, 3) z-up frame; ``T_scene_cam`` the view's camera pose, if known."""
-        from nvsgrasp.detect.base import check_points, resolve_device, sample_points
+        from nvsgrasp.detect.base import check_points, sample_points
+        from nvsgrasp.device import resolve_device
         from nvsgrasp.geometry import invert, look_at, transform_points
 
         if self._model is None or self._model[0] != str(cfg.checkpoint):
@@ -409,7 +411,7 @@ class GraspNetBaselineDetector:
         if len(pts) == 0:
             return GraspSet.empty()
         rng = np.random.default_rng(cfg.seed)
-        # The baseline duplicates points when there are fewer than num_points (specs §4.2).
+        # The baseline duplicates points when there are fewer than num_points (docs/detect.md).
         idx = sample_points(len(pts), cfg.num_points, rng, min_points=cfg.num_points)
         x = pts[idx]
         if T_scene_cam is None:
@@ -417,7 +419,7 @@ class GraspNetBaselineDetector:
             eye = c + 0.6 * np.array([-np.cos(np.deg2rad(50)), 0.0, np.sin(np.deg2rad(50))])
             T_scene_cam = look_at(eye, c)
         cam = transform_points(invert(T_scene_cam), x).astype(np.float32)
-        dev = resolve_device(cfg.device)
+        dev = resolve_device(cfg.device, "detect.device")
         model = model.to(dev)
         gs = decode(model.forward_heads(torch.from_numpy(cam).to(dev))).transformed(T_scene_cam)
         gs = gs.subset(gs.score >= cfg.min_score).sorted_by_score()

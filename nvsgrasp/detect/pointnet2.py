@@ -1,7 +1,7 @@
 """PointNet++ neighbourhood ops in plain numpy/PyTorch (no torch_cluster / torch_geometric).
 
 These reproduce the exact semantics the Contact-GraspNet checkpoint was trained with
-(reference/contact-graspnet.md §2, §9), which differ from "textbook" PointNet++:
+(docs/detect.md, contact_graspnet), which differ from "textbook" PointNet++:
 
 * :func:`farthest_point_sample`: greedy FPS from a given start index, centres kept in
   *selection order*, squared Euclidean distances, first maximum wins ties.

@@ -31,8 +31,7 @@ from nvsgrasp.evaluate.coverage import SUMMARY_COLUMNS, summarize
 from nvsgrasp.evaluate.force_closure import FCResult, contact_angles, force_closure
 from nvsgrasp.evaluate.scene import MeshIndex, SceneMesh, scene_meshes
 from nvsgrasp.geometry import is_rotation
-from nvsgrasp.grasps import GraspSet
-from nvsgrasp.postprocess import SETS
+from nvsgrasp.grasps import SETS, GraspSet
 
 __all__ = [
     "SUMMARY_COLUMNS",

@@ -14,7 +14,7 @@ def assign_owners(contacts: JawContacts, translation: np.ndarray, index: MeshInd
     """Owner object id (N,) int64 of N grasps.
 
     The object both jaws touch when they touch the same one; otherwise the object whose surface
-    is nearest the grasp translation (graspnetAPI's rule, specs.md §3.2, which uses the nearest of
+    is nearest the grasp translation (graspnetAPI's rule, docs/evaluate.md §3, which uses the nearest of
     its 8 mm-downsampled model points; we use the exact closest point on the mesh surfaces).
 
     Args:

@@ -1,6 +1,6 @@
 """Gripper collision: graspnetAPI's evaluation gripper as three boxes, against every object and the table.
 
-The gripper (specs.md §3.3, in gripper coordinates x = approach, y = closing, z = height; w =
+The gripper (docs/evaluate.md §3, in gripper coordinates x = approach, y = closing, z = height; w =
 width, d = depth, fw = finger width 0.01 m, db = depth base 0.02 m, h = height 0.02 m; the
 grasp's own ``height`` column is not used, as in graspnetAPI):
 

@@ -1,6 +1,6 @@
 """Jaw contacts by ray casting: close the two jaws of every grasp onto the object meshes.
 
-Follows graspnetAPI's conversion to a Dex-Net grasp (specs.md §3.4-3.5): the closing line passes
+Follows graspnetAPI's conversion to a Dex-Net grasp (docs/evaluate.md §3): the closing line passes
 through the finger-tip centre ``c = translation + depth * approach`` along the closing axis ``a``
 (rotation column 1); jaw 1 starts at ``c - (w/2) a`` and travels along ``+a`` to ``c``, jaw 2
 starts at ``c + (w/2) a`` and travels along ``-a`` to ``c``. A jaw's contact is the first mesh

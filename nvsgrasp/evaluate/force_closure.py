@@ -1,4 +1,4 @@
-"""Two-contact force closure under Coulomb friction (Dex-Net's fast antipodal test, specs.md §5).
+"""Two-contact force closure under Coulomb friction (Dex-Net's fast antipodal test, docs/evaluate.md §3).
 
 .. note::
     Dex-Net (``quality.PointGraspMetrics3D.force_closure``, "fast force closure test, Nguyen 1988"),

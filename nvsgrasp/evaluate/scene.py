@@ -1,7 +1,7 @@
 """Object meshes at their true poses, and the ray-casting / collision structures built from them once.
 
-The scene frame is the table frame (DESIGN.md §3): the table top is the plane z = 0, and the
-table itself is GraspNet's evaluation slab x, y ∈ [-0.5, 0.5] m, z ∈ [-0.05, 0] m (specs.md §3.1).
+The scene frame is the table frame (docs/architecture.md): the table top is the plane z = 0, and the
+table itself is GraspNet's evaluation slab x, y ∈ [-0.5, 0.5] m, z ∈ [-0.05, 0] m (docs/dataset.md).
 """
 
 from __future__ import annotations

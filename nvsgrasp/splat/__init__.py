@@ -5,6 +5,7 @@ Public entry points (numpy in, numpy out):
 * :func:`fit_splat` -> :class:`FitResult` (SplaTAM-style mapping with known poses)
 * :func:`render_splat` -> :class:`RenderResult` (colour, depth, validity at any poses)
 * :func:`image_metrics` (PSNR, MS-SSIM, LPIPS (None), depth L1; SplaTAM's definitions)
+* :func:`score_renders` -> :class:`RenderScores` (a scene's renders against the dataset: metrics, seen masks)
 * :func:`rasterize` (differentiable torch rasterizer, one view)
 
 See docs/splat.md.
@@ -15,15 +16,18 @@ from nvsgrasp.splat.metrics import image_metrics, seen_mask
 from nvsgrasp.splat.model import PARAM_KEYS, init_gaussians
 from nvsgrasp.splat.rasterize import rasterize
 from nvsgrasp.splat.render import RenderResult, render_splat
+from nvsgrasp.splat.scoring import RenderScores, score_renders
 
 __all__ = [
     "PARAM_KEYS",
     "FitResult",
     "RenderResult",
+    "RenderScores",
     "fit_splat",
     "image_metrics",
     "init_gaussians",
     "rasterize",
     "render_splat",
+    "score_renders",
     "seen_mask",
 ]

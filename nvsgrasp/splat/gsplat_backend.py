@@ -3,8 +3,8 @@
 This module imports gsplat lazily, inside :func:`rasterize_gsplat`, so importing nvsgrasp never
 needs it; :func:`gsplat_available` says whether it can be used (CUDA + gsplat importable).
 
-Differences from the pure-PyTorch rasterizer (specs.md §7.2–7.3; the parity test's tolerances
-account for them): gsplat clamps α at 0.999 (ours 0.99), caps the support at 3.33σ per axis and
+Differences from the pure-PyTorch rasterizer (docs/splat.md, Rasterizer constants; the parity test's
+tolerances account for them): gsplat clamps α at 0.999 (ours 0.99), caps the support at 3.33σ per axis and
 bins on 16×16 tiles. Pixel centres: gsplat samples pixel j at x = j + 0.5, we (and GraspNet's
 back-projection) at x = j, so the principal point is shifted by +0.5 px before calling gsplat.
 Depth uses ``render_mode="RGB+D"`` (Σ wᵢ zᵢ, un-normalised, like SplaTAM's depth channel); the

@@ -1,4 +1,4 @@
-"""Image metrics of a render against ground truth, with SplaTAM's definitions (specs.md §6.8).
+"""Image metrics of a render against ground truth, with SplaTAM's definitions (docs/splat.md, Metrics).
 
 * Mask: valid = GT depth > 0. The rendered and GT colour images and the rendered depth are
   multiplied by it (masked pixels count as zero error but stay in the denominators).

@@ -1,4 +1,4 @@
-"""Gaussian model: parameter layout and SplaTAM's initialisation from RGB-D views (specs.md §6.2).
+"""Gaussian model: parameter layout and SplaTAM's initialisation from RGB-D views (docs/splat.md, Fit).
 
 Parameters are a plain dict of arrays (numpy on the outside, torch inside the fit), so they save with
 ``np.savez`` and open without nvsgrasp:

@@ -1,6 +1,6 @@
 """Pure-PyTorch differentiable Gaussian rasterizer, fast on a CPU (tiled, hand-written compositing backward).
 
-The pipeline per view (specs.md §7):
+The pipeline per view (conventions and constants with their sources: docs/splat.md, Rasterizer):
 
 1. :func:`project_gaussians` (autograd): scene -> camera transform, EWA 2D covariance
    Σ₂ = J Σ_c Jᵀ + 0.3·I (Zwicker et al. 2002; x/z, y/z clamped to the frustum + 30 % as in gsplat),
@@ -26,9 +26,10 @@ alpha Σ wᵢ = 1 − T_final (the silhouette).
 Pixel convention: pixel (row i, column j) is sampled at image coordinates (x = j, y = i), the same
 convention as :func:`nvsgrasp.geometry.backproject` (GraspNet: u = fx·X/Z + cx with integer u).
 
-Performance notes (rasterizer-probe.md): exponents are clamped at −30 before ``exp`` (float32
-underflow takes a ~80× slower path), chunks stay below ~4 M elements (large temporaries page-fault
-on every use; chunks of 512 k elements stay in cache), the cumulative products run along a dimension of 64 contiguous pixels.
+Performance notes (the reasons and the measurements: docs/splat.md, Rasterizer): exponents are
+floored at −30 before ``exp`` (float32 underflow takes a much slower path), chunks stay small (large
+temporaries page-fault on every use; chunks of 512 k elements stay in cache), and the cumulative
+products run along a dimension of 64 contiguous pixels.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from dataclasses import dataclass
 
 import torch
 
-#: Inria / SplaTAM constants (specs.md §7.2–7.3).
+#: Inria / SplaTAM constants (docs/splat.md, Rasterizer constants).
 ALPHA_MAX = 0.99
 """Upper clamp on α (Inria; gsplat uses 0.999)."""
 ALPHA_MIN = 1.0 / 255.0
@@ -100,7 +101,7 @@ def project_gaussians(
     height: int,
     near: float = 0.01,
 ) -> Projected:
-    """EWA-project Gaussians into one camera and cull the invisible ones (specs.md §7.2).
+    """EWA-project Gaussians into one camera and cull the invisible ones (docs/splat.md, Rasterizer).
 
     Args:
         means: (N, 3) centres, scene frame, m.

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from nvsgrasp.config import SplatConfig
+from nvsgrasp.device import resolve_device as _resolve_device
 from nvsgrasp.geometry import as_pose, invert
 from nvsgrasp.splat.model import PARAM_KEYS, validate_params
 from nvsgrasp.splat.rasterize import rasterize
@@ -37,16 +38,12 @@ class RenderResult:
 
 
 def resolve_device(cfg: SplatConfig) -> torch.device:
-    """``cfg.device`` with ``auto`` = CUDA when available, else CPU.
+    """``cfg.device`` as a torch device (:func:`nvsgrasp.device.resolve_device`: ``auto`` = CUDA when available).
 
     Raises:
         ValueError: ``device = cuda`` without CUDA.
     """
-    if cfg.device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("splat.device = 'cuda' but torch sees no CUDA device")
-    if cfg.device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(cfg.device)
+    return torch.device(_resolve_device(cfg.device, "splat.device"))
 
 
 def resolve_backend(cfg: SplatConfig, device: torch.device) -> str:

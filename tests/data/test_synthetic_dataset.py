@@ -1,4 +1,4 @@
-"""The synthetic twin on disk: geometric consistency, a reader written from specs.md §1, placements,
+"""The synthetic twin on disk: geometric consistency, a reader written from docs/dataset.md, placements,
 reproducibility, idempotency and resumption.
 
 The consistency checks recompute everything from the files (XML poses, camK, mesh files) with an
@@ -29,7 +29,7 @@ W, H, V = 128, 72, 12  # big enough for per-object IoU at the silhouettes, few v
 NUM_SCENES = 2
 
 
-# ---------------------------------------------------------------------------- a reader from specs.md §1 only
+# ------------------------------------------------------------------------- a reader from docs/dataset.md only
 def _quat_wxyz(q: np.ndarray) -> np.ndarray:
     w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
     return np.array([
@@ -40,7 +40,8 @@ def _quat_wxyz(q: np.ndarray) -> np.ndarray:
 
 
 def spec_read_xml(path: Path) -> list[tuple[int, str, np.ndarray]]:
-    """specs.md §1.5: <scene><obj> children by position: obj_id, obj_name, obj_path, pos_in_world, ori_in_world."""
+    """docs/dataset.md: <scene><obj> children by position: obj_id, obj_name, obj_path, pos_in_world,
+    ori_in_world."""
     out = []
     for obj in ET.parse(path).getroot().findall("obj"):
         kids = list(obj)
@@ -53,7 +54,7 @@ def spec_read_xml(path: Path) -> list[tuple[int, str, np.ndarray]]:
 
 
 def spec_read_scene(root: Path, sid: int) -> dict:
-    """Everything of one scene, read with numpy / PIL / scipy only, as specs.md §1 describes the files."""
+    """Everything of one scene, read with numpy / PIL / scipy only, as docs/dataset.md describes the files."""
     scene = root / "scenes" / f"scene_{sid:04d}"
     cam = scene / "realsense"
     K = np.load(cam / "camK.npy")

@@ -25,7 +25,7 @@ def test_state_dict_has_exactly_the_documented_keys_and_shapes():
     want = expected_state_dict_shapes()
     assert set(sd) == set(want), (sorted(set(sd) - set(want))[:5], sorted(set(want) - set(sd))[:5])
     assert {k: tuple(v.shape) for k, v in sd.items()} == want
-    # Spot checks against specs.md §4.3/§4.5 by name.
+    # Spot checks against graspnet-baseline's layer sizes (docs/detect.md, graspnet_baseline) by name.
     assert want["view_estimator.backbone.sa1.mlp_module.layer0.conv.weight"] == (64, 3, 1, 1)
     assert want["view_estimator.backbone.sa2.mlp_module.layer0.conv.weight"] == (128, 131, 1, 1)
     assert want["view_estimator.backbone.fp2.mlp.layer1.bn.bn.running_var"] == (256,)

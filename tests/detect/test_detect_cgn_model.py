@@ -8,13 +8,13 @@ import pytest
 import torch
 
 from nvsgrasp.detect import weights
+from nvsgrasp.detect._parity import match_fraction, table_height
 from nvsgrasp.detect.contact_graspnet import (
     GRIPPER_DEPTH_M,
     ContactGraspNetModel,
     FastContactGraspNet,
     assemble_panda_poses,
 )
-from nvsgrasp.detect.parity import match_fraction, table_height
 
 
 def test_checkpoint_loads_strictly_every_key_and_shape(cgn):
@@ -164,8 +164,9 @@ def test_wrong_variants_of_the_fast_path_match_the_reference(cgn, samples):
 
 
 def test_out_of_distribution_input_warns(cgn, samples):
-    # The health check (reference §7): a z-up cloud lying on its side (x and z swapped, so
-    # "up" is wrong) saturates the scores; the detector says so instead of staying silent.
+    # The health check (docs/detect.md, Conventions at the boundary): a z-up cloud lying on its side
+    # (x and z swapped, so "up" is wrong) saturates the scores; the detector says so instead of staying
+    # silent.
     from nvsgrasp.config import DetectConfig
     from nvsgrasp.detect.contact_graspnet import ContactGraspNetDetector
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
+from nvsgrasp.detect._parity import random_rotations
 from nvsgrasp.detect.contact_graspnet import GRIPPER_DEPTH_M, panda_to_graspnet, reestimate_width_centre
-from nvsgrasp.detect.parity import random_rotations
 from nvsgrasp.geometry import is_rotation
 from nvsgrasp.grasps import GraspSet
 
@@ -19,7 +19,7 @@ def _panda_top_grasp():
     a = np.array([0.0, 0.0, -1.0])
     w = 0.04
     R = np.stack([b, np.cross(a, b), a], axis=1)
-    t = c - GRIPPER_DEPTH_M * a + (w / 2) * b  # reference §3: contact at (-w/2, 0, 0.1034)
+    t = c - GRIPPER_DEPTH_M * a + (w / 2) * b  # docs/detect.md: contact at (-w/2, 0, 0.1034)
     return R, t, w, c, c + w * b
 
 

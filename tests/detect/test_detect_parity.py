@@ -1,6 +1,6 @@
 """Parity with the documented behaviour of the checkpoint on the package's bundled samples.
 
-Metric (nvsgrasp.detect.parity): a predicted grasp (score > 0.5) is close to the ground truth if
+Metric (nvsgrasp.detect._parity): a predicted grasp (score > 0.5) is close to the ground truth if
 the symmetric mean distance of 5 open-gripper points to the nearest ground-truth grasp is < 2 cm.
 A random-rotation baseline (same hand positions) must fail that threshold.
 """
@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from nvsgrasp.config import DetectConfig
+from nvsgrasp.detect._parity import match_fraction, random_rotations, table_height
 from nvsgrasp.detect.contact_graspnet import ContactGraspNetDetector, assemble_panda_poses
-from nvsgrasp.detect.parity import match_fraction, random_rotations, table_height
 
 MATCH_THRESHOLD = 0.6
 

@@ -1,8 +1,8 @@
-"""End to end with the real thing (issue 6, 'Done means'): Prefect server on a free loopback port,
+"""End to end with the real thing (docs/flow.md, Tests): Prefect server on a free loopback port,
 a process work pool, `prefect deploy` from deployment.yaml, a worker, `prefect deployment run
 'nvs-grasp/local'` on a tiny synthetic dataset; then run.json, every artifact's manifest and
 payload, the report and the Prefect artifacts (through the REST API) are checked, and every
-process the test started is stopped by its PID (prefect.md §6).
+process the test started is stopped by its PID (why: docs/flow.md, Tests).
 """
 
 import json

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from evalkit import box, cylinder, frame, grasps
+from eval_helpers import box, cylinder, frame, grasps
 from scipy.spatial.transform import Rotation
 
 from nvsgrasp.config import EvaluateConfig
@@ -14,7 +14,7 @@ DOWN = (0, 0, -1)
 
 
 def in_api_regions(p_local: np.ndarray, w: float, d: float) -> np.ndarray:
-    """specs.md §3.3: left ∪ right ∪ bottom, strict inequalities, gripper coordinates."""
+    """graspnetAPI (docs/evaluate.md §3): left ∪ right ∪ bottom, strict inequalities, gripper coordinates."""
     x, y, z = p_local.T
     slab = (-0.01 < z) & (z < 0.01)
     left = slab & (-0.02 < x) & (x < d) & (-(w / 2 + 0.01) < y) & (y < -w / 2)

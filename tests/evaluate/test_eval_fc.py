@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from evalkit import box, cylinder, frame, grasps
+from eval_helpers import box, cylinder, frame, grasps
 
 from nvsgrasp.config import EvaluateConfig
 from nvsgrasp.evaluate import evaluate_grasps, force_closure

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from evalkit import box, grasps
+from eval_helpers import box, grasps
 from scipy.spatial.transform import Rotation
 
 from nvsgrasp.config import EvaluateConfig

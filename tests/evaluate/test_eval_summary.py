@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import trimesh
-from evalkit import box, frame, grasps
+from eval_helpers import box, frame, grasps
 
 from nvsgrasp.config import EvaluateConfig
 from nvsgrasp.evaluate import SUMMARY_COLUMNS, TABLE_COLUMNS, SceneMesh, evaluate_grasps, scene_meshes

@@ -1,4 +1,5 @@
-"""The nvs-grasp flow in-process on a smoke dataset: outputs, resume (a)-(d) of issue 6, isolation of a bad scene.
+"""The nvs-grasp flow in-process on a smoke dataset: outputs, resume (a)-(d) of docs/flow.md (Tests),
+isolation of a bad scene.
 
 Every test runs the real stages (smoke profile: the pretrained detector, 160x90 images, 20 splat
 iterations) against a Prefect test server; the module runs the uninterrupted base run once and
@@ -17,15 +18,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from flow_test_helpers import manifests
+from flow_helpers import manifests
 
 from nvsgrasp.config import build_config
 from storage import ArtifactStore, codecs
+from tasks.graph import artifact_names
 
 REPO = Path(__file__).resolve().parents[2]
 BRANCHES = ("raw", "nms", "cluster")
-STAGES = ("load", "views", "splat", "render", "detect", *(f"post-{b}" for b in BRANCHES),
-          *(f"eval-{b}" for b in BRANCHES))
+STAGES = tuple(artifact_names(BRANCHES))  # load, views, splat, render, detect, post-<b>..., eval-<b>...
 TABLES = ("counts", "contributions", "reconstruction", "reconstruction_per_scene")
 
 

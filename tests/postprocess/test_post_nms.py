@@ -9,10 +9,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from nvsgrasp.config import PostprocessConfig
-from nvsgrasp.grasps import GraspSet
+from nvsgrasp.grasps import SETS, GraspSet
 from nvsgrasp.postprocess import (
     BRANCHES,
-    SETS,
     close_pairs,
     greedy_leaders,
     leader_labels,
@@ -29,7 +28,7 @@ def rot_about(axis, deg, base=None):
 
 
 def reference_nms(array17: np.ndarray, t_thresh: float, r_thresh: float) -> np.ndarray:
-    """graspnet-baseline's grasp_nms as specs.md §4.1 describes it, O(N²), on the 17-column array.
+    """graspnms's nms_grasp as docs/evaluate.md §2.2 describes it, O(N²), on the 17-column array.
 
     Returns the kept rows' positions in the input, in descending score order.
     """

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from nvsgrasp.splat.dense import rasterize_dense
+from nvsgrasp.splat._dense import rasterize_dense
 from nvsgrasp.splat.rasterize import ALPHA_MAX, EPS2D, project_gaussians, rasterize
 
 torch.set_num_threads(2)

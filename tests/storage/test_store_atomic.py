@@ -6,7 +6,7 @@ import warnings
 
 import pytest
 
-from storage import ArtifactError, ArtifactStore, CorruptArtifactWarning
+from storage import ArtifactError, ArtifactStore, CorruptArtifactWarning, artifact_path
 from storage.store import MANIFEST
 
 KEY = "0123456789abcdef"
@@ -36,8 +36,9 @@ def test_missing_is_not_corrupt(tmp_path):
     store = ArtifactStore(tmp_path)
     assert store.check("views", "0000", KEY).state == "missing"
     with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        assert store.find("views", "0000", KEY) is None
+        warnings.simplefilter("error")  # no CorruptArtifactWarning: a missing artifact is only missing
+        with pytest.raises(ArtifactError, match="no such artifact"):
+            artifact_path(store, "views", "0000", KEY)
 
 
 def _corrupt_truncate(adir):
@@ -75,8 +76,8 @@ def test_damage_is_detected_warned_and_repaired(tmp_path, damage, words):
     damage(adir)
     status = store.check("views", "0000", KEY)
     assert status.state == "corrupt" and words in status.problem
-    with pytest.warns(CorruptArtifactWarning, match="recomputed"):
-        assert store.find("views", "0000", KEY) is None
+    with pytest.warns(CorruptArtifactWarning, match=words):
+        assert artifact_path(store, "views", "0000", KEY) == str(adir)
     # a new save replaces the damaged artifact
     ref = _save(store)
     assert store.check("views", "0000", KEY).state == "valid"
@@ -106,7 +107,6 @@ def test_crash_before_rename_leaves_no_artifact(tmp_path, monkeypatch):
         _save(store)
     monkeypatch.undo()
     assert store.check("views", "0000", KEY).state == "missing"
-    assert store.find("views", "0000", KEY) is None
 
 
 def test_manifest_mismatch_is_corrupt(tmp_path):

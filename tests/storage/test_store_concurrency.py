@@ -33,7 +33,7 @@ def test_two_processes_write_the_same_artifact(tmp_path):
         assert out.strip() == "ok"
     store = ArtifactStore(tmp_path)
     assert store.check("splat", "0001", KEY).state == "valid"
-    ref = store.find("splat", "0001", KEY)
+    ref = store.ref("splat", "0001", KEY)
     data = store.read_bytes(ref, "splat.npz")
     tag = data[:1]
     assert set(data) == {tag[0]} and store.read_bytes(ref, "b.parquet") == tag * 10

@@ -31,10 +31,11 @@ def test_memory_root_round_trip_and_corruption():
     assert store.read_bytes(ref, "views.parquet") == b"abc" * 50
     fs = fsspec.filesystem("memory")
     fs.pipe_file(f"{ref.uri}/views.parquet", b"abc")  # truncated behind the store's back
-    with pytest.warns(storage.CorruptArtifactWarning):
-        assert store.find("views", "0000", K1) is None
-    store.save("views", "0000", K1, {"views.parquet": b"abc" * 50})
-    assert store.find("views", "0000", K1) == ref
+    assert store.check("views", "0000", K1).state == "corrupt"
+    with pytest.warns(storage.CorruptArtifactWarning, match="truncated"):
+        assert storage.artifact_path(store, "views", "0000", K1) == ref.uri
+    assert store.save("views", "0000", K1, {"views.parquet": b"abc" * 50}) == ref
+    assert store.check("views", "0000", K1).state == "valid"
     rows = storage.list_artifacts(root)
     assert [(r["scene"], r["stage"], r["key"], r["status"]) for r in rows] == [("0000", "views", K1, "valid")]
     assert storage.artifact_path(root, "views", "0000", "latest", "views.parquet") == f"{ref.uri}/views.parquet"

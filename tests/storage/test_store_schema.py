@@ -52,7 +52,7 @@ def test_schema_invalid_manifest_is_corrupt_and_named(tmp_path, change, words):
     assert status.state == "corrupt", status
     assert str(mpath) in status.problem and words in status.problem
     with pytest.warns(CorruptArtifactWarning, match=re.escape(str(mpath))):
-        assert store.find("views", "0000", KEY) is None
+        storage.artifact_path(store, "views", "0000", KEY)
     with pytest.raises(ArtifactError, match=re.escape(str(mpath))):
         store.manifest(store.ref("views", "0000", KEY))
     with pytest.raises(ArtifactError, match=re.escape(str(mpath))):
@@ -95,14 +95,14 @@ def test_run_stage_recomputes_over_a_malformed_manifest(tmp_path):
         calls.append(1)
         return {"views.parquet": b"abc" * 10}, {"n": 1}
 
-    ref = run_stage(store, "views", "0000", {"a": 1}, {}, "f" * 16, compute)
+    ref = run_stage(store, "views", "0000", {"a": 1}, {}, compute, fingerprint="f" * 16)
     mpath = tmp_path / "scenes" / "0000" / "views" / ref.key / MANIFEST
     records = _Records()
     logging.getLogger("tasks").addHandler(records)  # run_stage's logger outside a flow
     try:
         for change in ({"files": {"views.parquet": 30}}, {"files": {"../../x": {"size": 1, "sha256": SHA}}}):
             _edit_manifest(mpath, change)
-            again = run_stage(store, "views", "0000", {"a": 1}, {}, "f" * 16, compute)
+            again = run_stage(store, "views", "0000", {"a": 1}, {}, compute, fingerprint="f" * 16)
             assert again == ref and store.check("views", "0000", ref.key).state == "valid"
             assert len(records.lines) == 1 and str(mpath) in records.lines[0]
             records.lines.clear()

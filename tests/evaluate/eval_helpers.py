@@ -1,4 +1,5 @@
-"""Helpers for the evaluation tests: grasp frames, primitive meshes at poses, one-set grasp sets."""
+"""Helpers shared by the evaluation tests (imported by name; tests/evaluate is on sys.path): grasp frames,
+primitive meshes at poses, one-set grasp sets."""
 
 from __future__ import annotations
 

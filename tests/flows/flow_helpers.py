@@ -1,4 +1,4 @@
-"""Helpers shared by the flow and end-to-end tests."""
+"""Helpers shared by the flow tests (imported by name; tests/flows is on sys.path)."""
 
 import json
 from pathlib import Path
