@@ -138,8 +138,59 @@ class SplatConfig(_Stage):
     """A rendered pixel is valid (has depth) where the silhouette Σwᵢ exceeds this (SplaTAM's 0.5)."""
 
 
+class ContactGraspNetConfig(_Stage):
+    """Settings of the ``contact_graspnet`` detector only (``detect.contact_graspnet.<field>``)."""
+
+    threshold: float = Field(0.5, ge=0.0, le=1.0)
+    """Keep points with sigmoid score >= this (cgn-pytorch's ``inference()`` default: 0.5)."""
+    reestimate_max_points: int = Field(250_000, ge=1000)
+    """Memory bound, points: contact_graspnet's width/centre re-estimation (its surface-component
+    pair search and per-grasp neighbour lists) runs on at most this many cloud points (seeded random
+    subsample, with a warning). Default 250,000: more than a whole 640x360 view (230,400 pixels) and
+    12x the pipeline's 20,000-point views, so those are measured on every point, as before."""
+    reestimate_max_pairs: int = Field(30_000_000, ge=10_000)
+    """Time bound, linked point pairs: the re-estimation's surface-component search (points within
+    1 cm linked) runs on few enough points that they form about this many pairs (estimated from
+    4096 random points' neighbours; seeded random subsample, with a warning). Pairs grow with the
+    square of the density: a whole 640x360 synthetic view has 23-25 M (kept whole by the default);
+    250,000 points of a 5 M-point plane-and-box cloud have ~100 M. What the default costs in time:
+    docs/detect.md, Memory bounds."""
+
+
+class AntipodalConfig(_Stage):
+    """Settings of the analytic ``antipodal`` detector only (``detect.antipodal.<field>``)."""
+
+    num_seeds: int = Field(400, ge=1)
+    """Surface points tried as first contact per view (seeded random choice)."""
+    cone_deg: float = Field(25.0, gt=0.0, lt=90.0)
+    """Both normals must lie within this angle of the contact line (friction cone), degrees.
+    25° sits between arctan 0.4 (21.8°) and arctan 0.6 (31.0°) of the evaluation's μ list."""
+    voxel_m: float = Field(0.004, gt=0.0)
+    """Voxel size of the downsampling before normal estimation, m."""
+    normal_radius_m: float = Field(0.012, gt=0.0)
+    """Neighbourhood radius of the open3d normal estimation (at most 30 neighbours), m."""
+    min_width_m: float = Field(0.005, ge=0.0)
+    """Contact pairs closer than this are rejected, m."""
+    min_normal_consistency: float = Field(0.95, ge=0.0, le=1.0)
+    """Contacts need mean |n·n_j| over their 10 nearest neighbours >= this (rejects
+    edges and corners, where estimated normals are blurred; our choice)."""
+    max_points: int = Field(200_000, ge=100)
+    """Memory bound, points: antipodal keeps at most this many of the voxel-downsampled points for
+    normals, neighbour consistency, connected pieces and the contact search (seeded random, with a
+    warning). Default 200,000: 3x the 62,500 voxels of a whole 1 m x 1 m table top at 4 mm."""
+
+
+class GraspNetBaselineConfig(_Stage):
+    """Settings of the ``graspnet_baseline`` detector only (``detect.graspnet_baseline.<field>``)."""
+
+    checkpoint: str | None = None
+    """Path of a user-supplied checkpoint (graspnet_baseline: checkpoint-rs.tar / checkpoint-kn.tar)."""
+
+
 class DetectConfig(_Stage):
-    """6-DoF grasp detection per rendered view."""
+    """6-DoF grasp detection per rendered view: the settings every detector shares, and one section
+    per detector. Only the active detector's section is part of the detect stage's artifact key
+    (:meth:`key_config`), so tuning one detector leaves another's cached results valid."""
 
     detector: str = "contact_graspnet"
     """Registered detector name: ``contact_graspnet`` (pretrained), ``antipodal`` (analytic), ``graspnet_baseline``."""
@@ -155,8 +206,6 @@ class DetectConfig(_Stage):
     """Workspace crop: keep scene points with z below this, m."""
     workspace_half_extent_m: float = Field(0.5, gt=0.0)
     """Workspace crop: keep |x|, |y| below this (GraspNet's table is 1 m x 1 m), m."""
-    checkpoint: str | None = None
-    """Path of a user-supplied checkpoint (graspnet_baseline: checkpoint-rs.tar / checkpoint-kn.tar)."""
     seed: int = 0
     """Seed for input sub-sampling."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
@@ -178,48 +227,29 @@ class DetectConfig(_Stage):
     """Opening re-estimated from the cloud = measured extent along the closing axis + 2 × this, m (our choice)."""
     max_width_m: float = Field(0.1, gt=0.0, le=0.2)
     """Grasps needing a wider opening are dropped, m (graspnetAPI's max width: 0.1)."""
-    contact_graspnet_threshold: float = Field(0.5, ge=0.0, le=1.0)
-    """contact_graspnet: keep points with sigmoid score >= this (cgn-pytorch's ``inference()`` default: 0.5)."""
-    antipodal_num_seeds: int = Field(400, ge=1)
-    """antipodal: surface points tried as first contact per view (seeded random choice)."""
-    antipodal_cone_deg: float = Field(25.0, gt=0.0, lt=90.0)
-    """antipodal: both normals must lie within this angle of the contact line (friction cone), degrees.
-    25° sits between arctan 0.4 (21.8°) and arctan 0.6 (31.0°) of the evaluation's μ list."""
-    antipodal_voxel_m: float = Field(0.004, gt=0.0)
-    """antipodal: voxel size of the downsampling before normal estimation, m."""
-    antipodal_normal_radius_m: float = Field(0.012, gt=0.0)
-    """antipodal: neighbourhood radius of the open3d normal estimation (at most 30 neighbours), m."""
-    antipodal_min_width_m: float = Field(0.005, ge=0.0)
-    """antipodal: contact pairs closer than this are rejected, m."""
-    antipodal_min_normal_consistency: float = Field(0.95, ge=0.0, le=1.0)
-    """antipodal: contacts need mean |n·n_j| over their 10 nearest neighbours >= this (rejects
-    edges and corners, where estimated normals are blurred; our choice)."""
     max_input_points: int = Field(1_000_000, ge=2048)
     """Memory bound, points: a user cloud (``nvsgrasp detect --cloud``, ``detect_cloud``) with more
     points is first subsampled to this many (seeded random, with a warning). Default 1,000,000: more
     than one full 1280x720 view (921,600 pixels), so no single camera view is ever thinned."""
-    reestimate_max_points: int = Field(250_000, ge=1000)
-    """Memory bound, points: contact_graspnet's width/centre re-estimation (its surface-component
-    pair search and per-grasp neighbour lists) runs on at most this many cloud points (seeded random
-    subsample, with a warning). Default 250,000: more than a whole 640x360 view (230,400 pixels) and
-    12x the pipeline's 20,000-point views, so those are measured on every point, as before."""
-    reestimate_max_pairs: int = Field(30_000_000, ge=10_000)
-    """Time bound, linked point pairs: the re-estimation's surface-component search (points within
-    1 cm linked) runs on few enough points that they form about this many pairs (estimated from
-    4096 random points' neighbours; seeded random subsample, with a warning). Pairs grow with the
-    square of the density: a whole 640x360 synthetic view has 23-25 M (kept whole by the default);
-    250,000 points of a 5 M-point plane-and-box cloud have ~100 M. What the default costs in time:
-    docs/detect.md, Memory bounds."""
-    antipodal_max_points: int = Field(200_000, ge=100)
-    """Memory bound, points: antipodal keeps at most this many of the voxel-downsampled points for
-    normals, neighbour consistency, connected pieces and the contact search (seeded random, with a
-    warning). Default 200,000: 3x the 62,500 voxels of a whole 1 m x 1 m table top at 4 mm."""
     neighbour_batch_pairs: int = Field(1_000_000, ge=10_000)
     """Memory bound, neighbour pairs held at once by the radius searches (surface components,
     re-estimation, antipodal contacts): they run in batches of about this many (point, neighbour)
     pairs, ~25 bytes each, so ~25-100 MB per batch with its temporaries. Results do not depend on it
     (tested). A whole 640x360 view links ~24 M pairs within 1 cm; the peak memory held at once and
     in batches, with the command that measures it: docs/detect.md, Memory bounds."""
+    contact_graspnet: ContactGraspNetConfig = ContactGraspNetConfig()
+    """Settings of the ``contact_graspnet`` detector."""
+    antipodal: AntipodalConfig = AntipodalConfig()
+    """Settings of the ``antipodal`` detector."""
+    graspnet_baseline: GraspNetBaselineConfig = GraspNetBaselineConfig()
+    """Settings of the ``graspnet_baseline`` detector."""
+
+    def key_config(self) -> dict[str, Any]:
+        """The settings that decide this detector's output, as plain data: the shared ones and the
+        active detector's section (the detect stage's artifact key hashes this)."""
+        sections = {"contact_graspnet", "antipodal", "graspnet_baseline"}
+        data = self.model_dump(mode="json", exclude=sections - {self.detector})
+        return data
 
 
 class PostprocessConfig(_Stage):

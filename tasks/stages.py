@@ -167,7 +167,7 @@ def detect_task(
         summary = {"n_grasps": len(grasps), "n_real": int(kinds.get("real", 0)), "n_novel": int(kinds.get("novel", 0))}
         return codecs.encode_grasps(grasps), summary
 
-    return run_stage(store, "detect", scene, config_to_dict(cfg),
+    return run_stage(store, "detect", scene, cfg.key_config(),  # the shared settings and the active detector's
                      {"load": load_ref, "views": views_ref, "render": render_ref}, compute)
 
 

@@ -76,3 +76,21 @@ def test_profiles_are_valid():
         build_config(name)
     smoke = build_config("smoke")
     assert smoke.dataset.synthetic_width < PipelineConfig().dataset.synthetic_width
+
+
+def test_each_detector_has_its_own_section_and_only_the_active_one_is_in_the_key():
+    base = build_config("paper")
+    tuned = build_config("paper", sets=["detect.antipodal.cone_deg=30", "detect.antipodal.num_seeds=50"])
+    assert tuned.detect.antipodal.cone_deg == 30 and tuned.detect.antipodal.num_seeds == 50
+    # contact_graspnet is active: tuning antipodal leaves its key config, so its cached detections, as they are
+    assert tuned.detect.key_config() == base.detect.key_config()
+    assert "antipodal" not in base.detect.key_config() and "contact_graspnet" in base.detect.key_config()
+    anti = build_config("paper", sets=["detect.detector=antipodal"])
+    anti_tuned = build_config("paper", sets=["detect.detector=antipodal", "detect.antipodal.cone_deg=30"])
+    assert anti.detect.key_config() != anti_tuned.detect.key_config()
+    assert build_config("paper", sets=["detect.detector=antipodal", "detect.contact_graspnet.threshold=0.3"]) \
+        .detect.key_config() == anti.detect.key_config()
+    with pytest.raises(ConfigError, match=r"detect\.antipodal\.cone: unknown field"):
+        build_config("paper", sets=["detect.antipodal.cone=3"])
+    with pytest.raises(ConfigError, match=r"detect\.antipodal_cone_deg: unknown field"):
+        build_config("paper", sets=["detect.antipodal_cone_deg=3"])  # the old flat name is refused, by name

@@ -2,26 +2,26 @@
 
 Algorithm (deterministic for a given seed):
 
-1. Voxel-downsample the cloud (``cfg.antipodal_voxel_m``) and estimate normals with open3d
+1. Voxel-downsample the cloud (``cfg.antipodal.voxel_m``) and estimate normals with open3d
    (hybrid radius / 30-neighbour search). Normals are treated as unoriented lines: a single
    view does not tell inside from outside reliably. Points whose normal disagrees with its 10
-   nearest neighbours' (mean |n·n_j| < ``cfg.antipodal_min_normal_consistency``: edges,
+   nearest neighbours' (mean |n·n_j| < ``cfg.antipodal.min_normal_consistency``: edges,
    corners, noise) are not used as contacts.
    The cloud is split into connected pieces (open3d DBSCAN, neighbours within 2.5 voxels): a
    pair must lie on one piece, so the outer faces of two neighbouring objects (whose normals
    also look antipodal) never make one grasp around both.
-2. Pick ``cfg.antipodal_num_seeds`` surface points at random (seeded) as first contacts p.
+2. Pick ``cfg.antipodal.num_seeds`` surface points at random (seeded) as first contacts p.
 3. For each p, candidate second contacts q within ``cfg.max_width_m − 2·width_margin_m``: the
    contact line d = (q − p)/|q − p| must lie inside the friction cone of both normals,
-   |n_p·d| ≥ cos θ and |n_q·d| ≥ cos θ with θ = ``cfg.antipodal_cone_deg``, and |q − p| ≥
-   ``cfg.antipodal_min_width_m``. Among those, keep the best-scoring q.
+   |n_p·d| ≥ cos θ and |n_q·d| ≥ cos θ with θ = ``cfg.antipodal.cone_deg``, and |q − p| ≥
+   ``cfg.antipodal.min_width_m``. Among those, keep the best-scoring q.
 4. Score = min(|n_p·d|, |n_q·d|) · (1 − ½·|q − p| / max width): better alignment first, then
    narrower grasps.
 5. Grasp (GraspNet convention): closing axis y = d, approach x = gravity (−z) projected onto the
    plane ⊥ d (a grasp from above; any ⊥ direction if d is vertical), centre = (p + q)/2, width =
    |q − p| + 2·``width_margin_m``, translation = centre − ``grasp_depth_m``·x.
 
-Memory: after the voxel downsampling at most ``cfg.antipodal_max_points`` points are kept (seeded
+Memory: after the voxel downsampling at most ``cfg.antipodal.max_points`` points are kept (seeded
 random subsample, with a :class:`~nvsgrasp.detect.base.CloudSubsampledWarning`), so the normals,
 the neighbour consistency, the connected pieces and the contact search are bounded by the settings
 (the voxel count would otherwise grow with the cloud's extent); the seeds' neighbour lists are
@@ -52,7 +52,7 @@ def estimate_normals(
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
     if voxel_m > 0:
         pc = pc.voxel_down_sample(voxel_m)
-    keep = bound_points(len(pc.points), max_points, seed, "antipodal normals", "antipodal_max_points")
+    keep = bound_points(len(pc.points), max_points, seed, "antipodal normals", "antipodal.max_points")
     if keep is not None:
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(pc.points)[keep]))
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=30))
@@ -96,8 +96,8 @@ class AntipodalDetector:
         pts = check_points(points)
         if len(pts) < 10:
             return GraspSet.empty()
-        P, Nrm = estimate_normals(pts, cfg.antipodal_voxel_m, cfg.antipodal_normal_radius_m,
-                                  max_points=cfg.antipodal_max_points, seed=cfg.seed)
+        P, Nrm = estimate_normals(pts, cfg.antipodal.voxel_m, cfg.antipodal.normal_radius_m,
+                                  max_points=cfg.antipodal.max_points, seed=cfg.seed)
         ok_n = np.linalg.norm(Nrm, axis=1) > 0.5
         P, Nrm = P[ok_n], Nrm[ok_n]
         if len(P) < 11:
@@ -107,16 +107,16 @@ class AntipodalDetector:
         # its neighbours' (mean |n·n_j| over the 10 nearest).
         _, knn = tree.query(P, k=11)
         consistency = np.abs(np.einsum("nkj,nj->nk", Nrm[knn[:, 1:]], Nrm)).mean(1)
-        flat = consistency >= cfg.antipodal_min_normal_consistency
+        flat = consistency >= cfg.antipodal.min_normal_consistency
         if flat.sum() < 2:
             return GraspSet.empty()
-        piece = _connected_pieces(P, 2.5 * max(cfg.antipodal_voxel_m, 1e-3))
+        piece = _connected_pieces(P, 2.5 * max(cfg.antipodal.voxel_m, 1e-3))
         P, Nrm, piece = P[flat], Nrm[flat], piece[flat]
         rng = np.random.default_rng(cfg.seed)
-        seeds = rng.choice(len(P), size=min(cfg.antipodal_num_seeds, len(P)), replace=False)
+        seeds = rng.choice(len(P), size=min(cfg.antipodal.num_seeds, len(P)), replace=False)
         seeds.sort()  # deterministic processing order
         max_span = cfg.max_width_m - 2 * cfg.width_margin_m
-        cos_t = np.cos(np.deg2rad(cfg.antipodal_cone_deg))
+        cos_t = np.cos(np.deg2rad(cfg.antipodal.cone_deg))
         tree = cKDTree(P)
         counts = tree.query_ball_point(P[seeds], max_span, return_length=True)
         nbrs = (  # seeds in batches of about neighbour_batch_pairs neighbours
@@ -129,7 +129,7 @@ class AntipodalDetector:
             nb = np.asarray(nb, dtype=np.int64)
             v = P[nb] - P[s]
             dist = np.linalg.norm(v, axis=1)
-            good = (dist >= max(cfg.antipodal_min_width_m, 1e-9)) & (piece[nb] == piece[s]) & (piece[s] >= 0)
+            good = (dist >= max(cfg.antipodal.min_width_m, 1e-9)) & (piece[nb] == piece[s]) & (piece[s] >= 0)
             if not np.any(good):
                 continue
             nb, v, dist = nb[good], v[good], dist[good]

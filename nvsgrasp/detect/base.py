@@ -18,7 +18,7 @@ Input preparation of a rendered RGB-D view (:func:`prepare_view_cloud`):
 
 Memory bounds: every step whose cost grows faster than its input (pair searches, neighbour lists)
 sees at most a configured number of points (``cfg.max_input_points`` for a user cloud,
-``cfg.reestimate_max_points`` and ``cfg.reestimate_max_pairs``, ``cfg.antipodal_max_points``) and
+``cfg.contact_graspnet.reestimate_max_points`` and ``cfg.contact_graspnet.reestimate_max_pairs``, ``cfg.antipodal.max_points``) and
 holds at most about ``cfg.neighbour_batch_pairs`` neighbour pairs at once. A step that subsamples its cloud says so
 with a :class:`CloudSubsampledWarning` ("cloud of N points subsampled to M for <step>
 (detect.<field>)"); below the bounds nothing changes.
@@ -31,6 +31,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from nvsgrasp.config import DetectConfig
 from nvsgrasp.detect.registry import get_detector
 from nvsgrasp.geometry import as_pose, backproject, crop_workspace, transform_points
 from nvsgrasp.grasps import VIEW_KINDS, GraspSet, concat
@@ -61,7 +62,7 @@ class Detector(Protocol):
     keep_table: bool
 
     def detect(
-        self, points: np.ndarray, colors: np.ndarray | None, cfg, T_scene_cam: np.ndarray | None = None
+        self, points: np.ndarray, colors: np.ndarray | None, cfg: DetectConfig, T_scene_cam: np.ndarray | None = None
     ) -> GraspSet:
         """Grasps for ``points`` (N, 3) float32 m, z-up frame, ``colors`` (N, 3) float32 in [0, 1] or None.
 

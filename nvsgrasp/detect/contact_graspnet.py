@@ -599,7 +599,7 @@ def surface_components(
     if n == 0:
         stats.update(points=0, pairs=0, batches=0, max_batch_pairs=0, max_point_pairs=0)
         return np.zeros(0, dtype=np.int64)
-    keep = bound_points(n, max_points, seed, "surface_components", "reestimate_max_points")
+    keep = bound_points(n, max_points, seed, "surface_components", "contact_graspnet.reestimate_max_points")
     S = P if keep is None else P[keep]
     tree = cKDTree(S)
     if max_pairs is not None and len(S) > 1:
@@ -608,7 +608,7 @@ def surface_components(
         if est > max_pairs:
             m = max(2, int(len(S) * np.sqrt(max_pairs / est)))
             step = f"surface_components, ~{est / 1e6:,.0f} M pairs within {100 * link_m:g} cm"
-            sub = bound_points(len(S), m, seed + 1, step, "reestimate_max_pairs")
+            sub = bound_points(len(S), m, seed + 1, step, "contact_graspnet.reestimate_max_pairs")
             keep = sub if keep is None else keep[sub]
             S = S[sub]
             tree = cKDTree(S)
@@ -679,7 +679,7 @@ def reestimate_width_centre(
     h = np.cross(a, b)
     stats = {} if stats is None else stats
     P = np.asarray(cloud)
-    keep = bound_points(len(P), max_points, seed, "contact_graspnet width re-estimation", "reestimate_max_points")
+    keep = bound_points(len(P), max_points, seed, "contact_graspnet width re-estimation", "contact_graspnet.reestimate_max_points")
     if keep is not None:
         P = P[keep]
         labels = None if labels is None else np.asarray(labels)[keep]
@@ -790,7 +790,7 @@ class ContactGraspNetDetector:
                 f"{ood_width:.0%} raw widths outside ±0.1 m); is the cloud z-up in metres?",
                 stacklevel=3,
             )
-        keep = score >= max(cfg.min_score, cfg.contact_graspnet_threshold)
+        keep = score >= max(cfg.min_score, cfg.contact_graspnet.threshold)
         keep &= _first_of_identical(raw)
         if not np.any(keep):
             return GraspSet.empty()
@@ -807,7 +807,7 @@ class ContactGraspNetDetector:
             above = cloud[cloud[:, 2] > cfg.table_height_m + cfg.workspace_min_height_m]
         width, centre, ok = reestimate_width_centre(
             contact, a, b, above, margin_m=cfg.width_margin_m, max_width_m=cfg.max_width_m,
-            max_points=cfg.reestimate_max_points, max_pairs=cfg.reestimate_max_pairs,
+            max_points=cfg.contact_graspnet.reestimate_max_points, max_pairs=cfg.contact_graspnet.reestimate_max_pairs,
             batch_pairs=cfg.neighbour_batch_pairs, seed=cfg.seed,
         )
         if cfg.drop_table_contacts and cfg.table_height_m is not None:

@@ -367,12 +367,12 @@ def load_checkpoint(path: str | Path | None) -> GraspNetBaseline:
     """
     if path is None:
         raise FileNotFoundError(
-            "graspnet_baseline: no checkpoint configured; set detect.checkpoint to checkpoint-rs.tar or "
+            "graspnet_baseline: no checkpoint configured; set detect.graspnet_baseline.checkpoint to checkpoint-rs.tar or "
             "checkpoint-kn.tar (graspnet-baseline's pretrained weights)"
         )
     p = Path(path).expanduser()
     if not p.is_file():
-        raise FileNotFoundError(f"graspnet_baseline: checkpoint file {p} not found (detect.checkpoint)")
+        raise FileNotFoundError(f"graspnet_baseline: checkpoint file {p} not found (detect.graspnet_baseline.checkpoint)")
     try:
         ckpt = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means a bad file
@@ -404,8 +404,8 @@ class GraspNetBaselineDetector:
         from nvsgrasp.device import resolve_device
         from nvsgrasp.geometry import invert, look_at, transform_points
 
-        if self._model is None or self._model[0] != str(cfg.checkpoint):
-            self._model = (str(cfg.checkpoint), load_checkpoint(cfg.checkpoint))
+        if self._model is None or self._model[0] != str(cfg.graspnet_baseline.checkpoint):
+            self._model = (str(cfg.graspnet_baseline.checkpoint), load_checkpoint(cfg.graspnet_baseline.checkpoint))
         model = self._model[1]
         pts = check_points(points)
         if len(pts) == 0:

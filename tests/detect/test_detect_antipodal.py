@@ -28,7 +28,7 @@ def test_grasps_close_across_the_box_between_opposite_faces():
     # Every closing axis is a face normal of the box (antipodal faces), the opening spans a box
     # dimension that fits the gripper (4 or 6 cm) plus the margins, and the centre is inside the box.
     ax = np.abs(gs.closing)
-    assert np.all(ax.max(1) > np.cos(np.deg2rad(cfg.antipodal_cone_deg)))
+    assert np.all(ax.max(1) > np.cos(np.deg2rad(cfg.antipodal.cone_deg)))
     span = gs.width - 2 * cfg.width_margin_m
     dim = np.array([0.04, 0.06, 0.10])[ax.argmax(1)]
     assert np.all(np.abs(span - dim) < 0.006)

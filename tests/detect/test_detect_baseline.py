@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from nvsgrasp.config import DetectConfig
+from nvsgrasp.config import DetectConfig, GraspNetBaselineConfig
 from nvsgrasp.detect import get_detector
 from nvsgrasp.detect.graspnet_baseline import (
     GraspNetBaseline,
@@ -84,11 +84,11 @@ def test_decode_picks_angle_then_depth_and_scales():
 def test_missing_checkpoint_is_a_one_line_error(tmp_path):
     det = get_detector("graspnet_baseline")
     pts = np.random.default_rng(0).random((3000, 3)).astype(np.float32)
-    with pytest.raises(FileNotFoundError, match="no checkpoint configured; set detect.checkpoint") as e1:
+    with pytest.raises(FileNotFoundError, match="no checkpoint configured; set detect.graspnet_baseline.checkpoint") as e1:
         det.detect(pts, None, DetectConfig(detector="graspnet_baseline"))
     missing = tmp_path / "checkpoint-rs.tar"
     with pytest.raises(FileNotFoundError, match=f"checkpoint file {missing} not found") as e2:
-        det.detect(pts, None, DetectConfig(detector="graspnet_baseline", checkpoint=str(missing)))
+        det.detect(pts, None, DetectConfig(detector="graspnet_baseline", graspnet_baseline=GraspNetBaselineConfig(checkpoint=str(missing))))
     assert "\n" not in str(e1.value) + str(e2.value)
 
 

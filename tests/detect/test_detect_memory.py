@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from nvsgrasp.config import DetectConfig
+from nvsgrasp.config import AntipodalConfig, ContactGraspNetConfig, DetectConfig
 from nvsgrasp.detect import CloudSubsampledWarning, detect_cloud, get_detector
 from nvsgrasp.detect.antipodal import estimate_normals
 from nvsgrasp.detect.contact_graspnet import reestimate_width_centre, surface_components
@@ -47,7 +47,7 @@ def test_surface_components_subsamples_above_the_bound():
     stats: dict = {}
     with pytest.warns(
         CloudSubsampledWarning,
-        match=r"^cloud of 200,000 points subsampled to 20,000 for surface_components \(detect\.reestimate_max_points\)$",
+        match=r"^cloud of 200,000 points subsampled to 20,000 for surface_components \(detect\.contact_graspnet\.reestimate_max_points\)$",
     ):
         labels = surface_components(cloud, 0.01, max_points=20_000, stats=stats)
     assert stats["points"] == 20_000  # the pair search saw only the subsample
@@ -92,7 +92,7 @@ def test_surface_components_keeps_its_pairs_near_the_pair_bound():
     with pytest.warns(
         CloudSubsampledWarning,
         match=r"^cloud of 12,000 points subsampled to [\d,]+ for surface_components, ~2 M pairs within 1 cm "
-        r"\(detect\.reestimate_max_pairs\)$",
+        r"\(detect\.contact_graspnet\.reestimate_max_pairs\)$",
     ):
         labels = surface_components(dense, 0.01, max_pairs=200_000, stats=stats)
     assert stats["points"] < 12_000 and stats["pairs"] <= 1.2 * 200_000
@@ -135,21 +135,21 @@ def test_antipodal_caps_the_voxelised_cloud():
     cloud = _box_on_plane(40_000, 20_000)  # ~6 000 voxels of 4 mm
     pts, _ = estimate_normals(cloud, 0.004, 0.012)
     assert len(pts) > 3_000
-    with pytest.warns(CloudSubsampledWarning, match=r"subsampled to 1,500 for antipodal normals \(detect\.antipodal_max_points\)$"):
+    with pytest.warns(CloudSubsampledWarning, match=r"subsampled to 1,500 for antipodal normals \(detect\.antipodal\.max_points\)$"):
         few, few_n = estimate_normals(cloud, 0.004, 0.012, max_points=1_500)
     assert len(few) == len(few_n) == 1_500
-    cfg = DetectConfig(detector="antipodal", antipodal_max_points=1_500)
-    with pytest.warns(CloudSubsampledWarning, match=r"\(detect\.antipodal_max_points\)$"):
+    cfg = DetectConfig(detector="antipodal", antipodal=AntipodalConfig(max_points=1_500))
+    with pytest.warns(CloudSubsampledWarning, match=r"\(detect\.antipodal\.max_points\)$"):
         get_detector("antipodal").detect(cloud, None, cfg)
 
 
 @pytest.mark.filterwarnings("ignore:contact_graspnet. input looks out of distribution")
 def test_contact_graspnet_caps_the_reestimation_cloud(cgn):
     cloud = _box_on_plane(60_000, 30_000)
-    cfg = DetectConfig(device="cpu", reestimate_max_points=20_000)
+    cfg = DetectConfig(device="cpu", contact_graspnet=ContactGraspNetConfig(reestimate_max_points=20_000))
     with pytest.warns(
         CloudSubsampledWarning,
         match=r"^cloud of 90,000 points subsampled to 20,000 for contact_graspnet width re-estimation "
-        r"\(detect\.reestimate_max_points\)$",
+        r"\(detect\.contact_graspnet\.reestimate_max_points\)$",
     ):
         detect_cloud(cloud, cfg)
