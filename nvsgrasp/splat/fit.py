@@ -1,19 +1,20 @@
-"""SplaTAM-style mapping with known poses, no tracking (Keetha et al., CVPR 2024; specs.md §6.2–6.6).
+"""SplaTAM-style mapping with known poses, no tracking (Keetha et al., CVPR 2024; docs/splat.md, Fit).
 
 .. note::
     Frame by frame, as SplaTAM's mapping loop with every frame a keyframe (``mapping = "joint"``:
     all views are densified in first, then every iteration draws from all views):
 
     1. View 0: one Gaussian per valid pixel of the ``init_stride`` grid (:func:`init_gaussians`).
-    2. Each later view t: render it with the current model and add Gaussians at the grid pixels with
-       GT depth where the silhouette < 0.5 or the model lies behind the GT surface by more than
-       50 × the median depth error (§6.3).
-    3. After each view is added, a fresh Adam (eps 1e-15, SplaTAM's per-parameter learning rates ×
-       ``lr_scale``) runs that view's share of the iterations; each iteration renders one view drawn
-       uniformly from views 0..t. Loss = 0.5·(0.8·L1 + 0.2·(1 − SSIM)) on colour (all pixels) +
-       1.0·L1 on accumulated depth Σwz over pixels with GT depth (§6.5).
-    4. Pruning after the backward at iterations 0, 20, ... ≤ ``prune_until`` of each view's loop:
-       opacity < 0.005 or largest σ > 0.1 × scene radius, scene radius = max depth of view 0 / 3 (§6.6).
+    2. Each later view t: :meth:`SplaTAMStrategy.add_view` renders it with the current model and adds
+       Gaussians at the grid pixels with GT depth where the silhouette < 0.5 or the model lies
+       behind the GT surface by more than 50 × the median depth error, then resets Adam.
+    3. That view's share of the iterations: each renders one view drawn uniformly from views 0..t,
+       takes :func:`mapping_loss` (0.5·(0.8·L1 + 0.2·(1 − SSIM)) on colour (all pixels) + 1.0·L1 on
+       accumulated depth Σwz over pixels with GT depth), backward,
+       :meth:`SplaTAMStrategy.step_post_backward` (pruning at iterations 0, 20, ... ≤ ``prune_until``
+       of the view's loop: opacity < 0.005 or largest σ > 0.1 × scene radius, scene radius = max
+       depth of view 0 / 3), then a ``torch.optim.Adam`` step (:func:`make_optimizer`: one group
+       per parameter, SplaTAM's learning rates × ``lr_scale``, eps 1e-15).
 
 Deterministic under ``cfg.seed`` on the CPU (frame draws come from a seeded generator; the
 rasterizer uses no atomics on the CPU).
@@ -21,10 +22,10 @@ rasterizer uses no atomics on the CPU).
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import torch
@@ -34,11 +35,12 @@ from nvsgrasp.config import SplatConfig
 from nvsgrasp.geometry import as_pose, invert
 from nvsgrasp.splat.model import PARAM_KEYS, init_gaussians
 from nvsgrasp.splat.render import render_view, resolve_backend, resolve_device
+from nvsgrasp.splat.strategy import SplaTAMStrategy
 
 #: Adam moments (torch defaults, as SplaTAM).
-_BETAS = (0.9, 0.999)
+ADAM_BETAS = (0.9, 0.999)
 #: Adam epsilon (SplaTAM mapping).
-_ADAM_EPS = 1e-15
+ADAM_EPS = 1e-15
 
 
 @dataclass(frozen=True)
@@ -96,12 +98,111 @@ def _iteration_shares(cfg: SplatConfig, M: int) -> list[int]:
     return shares
 
 
-def _densify_mask(alpha: np.ndarray, depth_acc: np.ndarray, gt: np.ndarray, cfg: SplatConfig) -> np.ndarray:
-    """SplaTAM's add_new_gaussians mask (specs.md §6.3), (H, W) bool."""
-    has = gt > 0
-    err = np.abs(gt - depth_acc) * has
-    behind = (depth_acc > gt) & (err > cfg.densify_depth_error_factor * np.median(err))
-    return ((alpha < cfg.densify_silhouette) | behind) & has
+def learning_rates(cfg: SplatConfig) -> dict[str, float]:
+    """Adam learning rate per parameter: SplaTAM's mapping rates × ``lr_scale`` (opacity logits unscaled)."""
+    return {
+        "means": cfg.lr_means * cfg.lr_scale,
+        "log_scales": cfg.lr_log_scales * cfg.lr_scale,
+        "quats": cfg.lr_quats * cfg.lr_scale,
+        "opacity_logits": cfg.lr_opacity_logits,
+        "colors": cfg.lr_colors * cfg.lr_scale,
+    }
+
+
+def make_optimizer(params: dict[str, torch.Tensor], cfg: SplatConfig) -> torch.optim.Adam:
+    """SplaTAM's mapping Adam: one parameter group per parameter, named by its key (``group["name"]``)."""
+    lrs = learning_rates(cfg)
+    groups = [{"params": [p], "lr": lrs[k], "name": k} for k, p in params.items()]
+    return torch.optim.Adam(groups, betas=ADAM_BETAS, eps=ADAM_EPS)
+
+
+def mapping_loss(
+    rgb: torch.Tensor, depth_acc: torch.Tensor, gt_rgb: torch.Tensor, gt_depth: torch.Tensor, cfg: SplatConfig
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """SplaTAM's mapping loss of one rendered view; returns (total, colour term, depth term).
+
+    Colour over all pixels: (1 − ``ssim_fraction``)·L1 + ``ssim_fraction``·(1 − SSIM); depth: mean
+    |Σwz − GT| over the pixels with GT depth > 0 (0 when there are none); total =
+    ``weight_color``·colour + ``weight_depth``·depth.
+
+    Args:
+        rgb, gt_rgb: (H, W, 3) colour in [0, 1].
+        depth_acc: (H, W) accumulated depth Σwz, m.
+        gt_depth: (H, W) GT depth, m; 0 = none.
+        cfg: the ``weight_*`` and ``ssim_fraction`` settings.
+    """
+    l1 = (rgb - gt_rgb).abs().mean()
+    if cfg.ssim_fraction > 0:
+        s = ssim(rgb.permute(2, 0, 1)[None], gt_rgb.permute(2, 0, 1)[None], data_range=1.0)
+        loss_c = (1 - cfg.ssim_fraction) * l1 + cfg.ssim_fraction * (1.0 - s)
+    else:
+        loss_c = l1
+    valid = gt_depth > 0
+    loss_d = (depth_acc[valid] - gt_depth[valid]).abs().mean() if bool(valid.any()) else depth_acc.sum() * 0
+    return cfg.weight_color * loss_c + cfg.weight_depth * loss_d, loss_c, loss_d
+
+
+class _Views:
+    """The M input views on the fit's device: rendering at their cameras and new Gaussians from them."""
+
+    def __init__(self, rgbs, depths, poses, K, cfg: SplatConfig, device: torch.device, backend: str) -> None:
+        self.rgbs, self.depths, self.poses, self.K, self.cfg = rgbs, depths, poses, K, cfg
+        self.device, self.backend = device, backend
+        self.height, self.width = rgbs.shape[1:3]
+        self.gt_rgb = [torch.as_tensor(r, device=device).float().div_(255.0) for r in rgbs]
+        self.gt_depth = [torch.as_tensor(d, device=device) for d in depths]
+        self.T_cam_scene = [torch.as_tensor(invert(P), device=device) for P in poses]
+        self.Kt = torch.as_tensor(K)
+
+    def render(self, params: dict[str, torch.Tensor], view: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(rgb, Σwz, alpha) of ``params`` at input view ``view``."""
+        return render_view(params, self.T_cam_scene[view], self.Kt, self.width, self.height, self.cfg, self.backend)
+
+    def gaussians(self, view: int, mask: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+        """One Gaussian per valid ``init_stride`` grid pixel of ``view`` (where ``mask``), on the device."""
+        c = self.cfg
+        p = init_gaussians(self.rgbs[view], self.depths[view], self.poses[view], self.K, c.init_stride, mask,
+                           c.isotropic, c.init_scale_stride)
+        return {k: torch.as_tensor(p[k], device=self.device) for k in PARAM_KEYS}
+
+
+class _History:
+    """``FitResult.history`` being filled, and the callback, whose time is kept out of ``elapsed_s``."""
+
+    def __init__(self, n_iter: int, M: int, t_start: float, callback, callback_every: int) -> None:
+        self.arrays = {k: np.zeros(n_iter, dt) for k, dt in [
+            ("loss", np.float64), ("loss_color", np.float64), ("loss_depth", np.float64),
+            ("num_gaussians", np.int64), ("view", np.int64), ("iter_time_s", np.float64), ("elapsed_s", np.float64),
+        ]}
+        self.view_start = np.zeros(M, np.int64)
+        self.num_added = np.zeros(M, np.int64)
+        self.n_iter, self.t_start, self.callback, self.callback_every = n_iter, t_start, callback, callback_every
+        self.it = 0  # iterations done
+        self.cb_time = 0.0
+
+    def call_back(self, params: dict[str, torch.Tensor]) -> None:
+        if self.callback is None:
+            return
+        t0 = time.perf_counter()
+        self.callback(self.it, {k: v.detach().cpu().numpy().copy() for k, v in params.items()})
+        self.cb_time += time.perf_counter() - t0
+
+    def record(self, params, view: int, losses: tuple[torch.Tensor, ...], iter_time: float) -> None:
+        h, it = self.arrays, self.it
+        for key, value in zip(("loss", "loss_color", "loss_depth"), losses):
+            h[key][it] = float(value.detach())
+        h["num_gaussians"][it] = params["means"].shape[0]
+        h["view"][it] = view
+        h["iter_time_s"][it] = iter_time
+        self.it += 1
+        h["elapsed_s"][it] = time.perf_counter() - self.t_start - self.cb_time
+        if self.callback_every > 0 and self.it % self.callback_every == 0 and self.it < self.n_iter:
+            self.call_back(params)
+
+    def finish(self, params, init_time: float) -> dict[str, np.ndarray]:
+        self.call_back(params)
+        return {**self.arrays, "view_start_iteration": self.view_start, "num_added": self.num_added,
+                "init_time_s": np.array([init_time])}
 
 
 def fit_splat(
@@ -138,124 +239,35 @@ def fit_splat(
         (3, (100,))
     """
     rgbs, depths, poses, K = _check_inputs(rgbs, depths, poses, K)
-    M, H, W = rgbs.shape[:3]
+    M = len(rgbs)
     device = resolve_device(cfg)
-    backend = resolve_backend(cfg, device)
     rng = np.random.default_rng(cfg.seed)
     t_start = time.perf_counter()
-
-    gt_rgb = [torch.as_tensor(r, device=device).float().div_(255.0) for r in rgbs]
-    gt_depth = [torch.as_tensor(d, device=device) for d in depths]
-    gt_valid = [d > 0 for d in gt_depth]
-    T_cam_scene = [torch.as_tensor(invert(P), device=device) for P in poses]
-    Kt = torch.as_tensor(K)
-    scene_radius = float(depths[0].max()) / cfg.scene_radius_depth_ratio
-    max_log_scale = math.log(cfg.prune_big_fraction * scene_radius)
-    min_logit = math.log(cfg.prune_opacity / (1.0 - cfg.prune_opacity)) if cfg.prune_opacity > 0 else -math.inf
-
-    def init(view: int, mask: np.ndarray | None) -> dict[str, torch.Tensor]:
-        p = init_gaussians(
-            rgbs[view], depths[view], poses[view], K, cfg.init_stride, mask, cfg.isotropic, cfg.init_scale_stride
-        )
-        return {k: torch.as_tensor(v, device=device) for k, v in p.items()}
-
-    params = init(0, None)
-    lrs = {
-        "means": cfg.lr_means * cfg.lr_scale,
-        "colors": cfg.lr_colors * cfg.lr_scale,
-        "quats": cfg.lr_quats * cfg.lr_scale,
-        "opacity_logits": cfg.lr_opacity_logits,
-        "log_scales": cfg.lr_log_scales * cfg.lr_scale,
-    }
+    views = _Views(rgbs, depths, poses, K, cfg, device, resolve_backend(cfg, device))
+    strategy = SplaTAMStrategy(cfg, depths[0])
+    params = {k: torch.nn.Parameter(v) for k, v in views.gaussians(0).items()}
+    optimizer = make_optimizer(params, cfg)
     shares = _iteration_shares(cfg, M)
-    n_iter = sum(shares)
-    hist = {k: np.zeros(n_iter, dt) for k, dt in [
-        ("loss", np.float64), ("loss_color", np.float64), ("loss_depth", np.float64),
-        ("num_gaussians", np.int64), ("view", np.int64), ("iter_time_s", np.float64), ("elapsed_s", np.float64),
-    ]}
-    view_start = np.zeros(M, np.int64)
-    num_added = np.zeros(M, np.int64)
-    num_added[0] = params["means"].shape[0]
-    cb_time = 0.0
-
-    def run_callback(done: int) -> None:
-        nonlocal cb_time
-        if callback is None:
-            return
-        t0 = time.perf_counter()
-        callback(done, {k: v.detach().cpu().numpy().copy() for k, v in params.items()})
-        cb_time += time.perf_counter() - t0
-
+    hist = _History(sum(shares), M, t_start, callback, callback_every)
+    hist.num_added[0] = params["means"].shape[0]
     init_time = time.perf_counter() - t_start
-    run_callback(0)
-    it = 0
+    hist.call_back(params)
     for t in range(M):
         if t > 0:
-            if cfg.densify:
-                with torch.no_grad():
-                    _, d_acc, a = render_view(params, T_cam_scene[t], Kt, W, H, cfg, backend)
-                new = init(t, _densify_mask(a.cpu().numpy(), d_acc.cpu().numpy(), depths[t], cfg))
-            else:
-                new = init(t, None)  # no silhouette test: the view's whole grid
-            num_added[t] = new["means"].shape[0]
-            params = {k: torch.cat([params[k].detach(), new[k]]) for k in PARAM_KEYS}
-        view_start[t] = it
-        params = {k: p.detach().requires_grad_(True) for k, p in params.items()}
-        state = {k: (torch.zeros_like(p), torch.zeros_like(p)) for k, p in params.items()}
-        step = 0
+            hist.num_added[t] = strategy.add_view(
+                params, optimizer, partial(views.render, view=t), partial(views.gaussians, t), depths[t]
+            )
+        hist.view_start[t] = hist.it
         for i in range(shares[t]):
             t0 = time.perf_counter()
             v = int(rng.integers(0, t + 1))
-            rgb, d_acc, _ = render_view(params, T_cam_scene[v], Kt, W, H, cfg, backend)
-            l1 = (rgb - gt_rgb[v]).abs().mean()
-            if cfg.ssim_fraction > 0:
-                s = ssim(rgb.permute(2, 0, 1)[None], gt_rgb[v].permute(2, 0, 1)[None], data_range=1.0)
-                loss_c = (1 - cfg.ssim_fraction) * l1 + cfg.ssim_fraction * (1.0 - s)
-            else:
-                loss_c = l1
-            gv = gt_valid[v]
-            loss_d = (d_acc[gv] - gt_depth[v][gv]).abs().mean() if bool(gv.any()) else d_acc.sum() * 0
-            loss = cfg.weight_color * loss_c + cfg.weight_depth * loss_d
-            for p in params.values():
-                p.grad = None
-            loss.backward()
-            with torch.no_grad():
-                if i % cfg.prune_every == 0 and i <= cfg.prune_until:
-                    keep = (params["opacity_logits"] >= min_logit) & (
-                        params["log_scales"].max(dim=1).values <= max_log_scale
-                    )
-                    if not bool(keep.all()):
-                        grads = {k: None if p.grad is None else p.grad[keep] for k, p in params.items()}
-                        params = {k: p.detach()[keep].requires_grad_(True) for k, p in params.items()}
-                        for k, p in params.items():
-                            p.grad = grads[k]
-                        state = {k: (m[keep], s2[keep]) for k, (m, s2) in state.items()}
-                step += 1
-                bc1 = 1 - _BETAS[0] ** step
-                bc2 = 1 - _BETAS[1] ** step
-                for k, p in params.items():
-                    g = p.grad
-                    if g is None:  # quaternions of isotropic Gaussians do not enter the render
-                        continue
-                    m, s2 = state[k]
-                    m.mul_(_BETAS[0]).add_(g, alpha=1 - _BETAS[0])
-                    s2.mul_(_BETAS[1]).addcmul_(g, g, value=1 - _BETAS[1])
-                    denom = (s2.sqrt() / math.sqrt(bc2)).add_(_ADAM_EPS)
-                    p.addcdiv_(m, denom, value=-lrs[k] / bc1)
-            dt = time.perf_counter() - t0
-            hist["loss"][it] = float(loss.detach())
-            hist["loss_color"][it] = float(loss_c.detach())
-            hist["loss_depth"][it] = float(loss_d.detach())
-            hist["num_gaussians"][it] = params["means"].shape[0]
-            hist["view"][it] = v
-            hist["iter_time_s"][it] = dt
-            it += 1
-            hist["elapsed_s"][it - 1] = time.perf_counter() - t_start - cb_time
-            if callback is not None and callback_every > 0 and it % callback_every == 0 and it < n_iter:
-                run_callback(it)
-    run_callback(n_iter)
-    hist["view_start_iteration"] = view_start
-    hist["num_added"] = num_added
-    hist["init_time_s"] = np.array([init_time])
+            rgb, depth_acc, _ = views.render(params, v)
+            losses = mapping_loss(rgb, depth_acc, views.gt_rgb[v], views.gt_depth[v], cfg)
+            optimizer.zero_grad(set_to_none=True)
+            losses[0].backward()
+            strategy.step_post_backward(params, optimizer, i)
+            optimizer.step()
+            hist.record(params, v, losses, time.perf_counter() - t0)
+    history = hist.finish(params, init_time)
     out = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in params.items()}
-    return FitResult(params=out, history=hist)
+    return FitResult(params=out, history=history)

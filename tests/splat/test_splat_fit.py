@@ -1,4 +1,4 @@
-"""Fit on a tiny synthetic GraspNet-layout scene, render API, determinism, input validation."""
+"""Fit on a tiny synthetic GraspNet-layout scene, render API, determinism, input validation, strategy helpers."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ from nvsgrasp.config import PROFILES, SplatConfig, build_config
 from nvsgrasp.data.graspnet import load_scene
 from nvsgrasp.data.synthetic import generate_dataset
 from nvsgrasp.splat import fit_splat, image_metrics, init_gaussians, render_splat
-from nvsgrasp.splat.fit import _densify_mask, _iteration_shares
+from nvsgrasp.splat.fit import _iteration_shares
+from nvsgrasp.splat.strategy import SplaTAMStrategy, append_gaussians, densify_mask, remove_gaussians
 
 torch.set_num_threads(2)
 
@@ -113,7 +114,7 @@ def test_densify_mask_known_answer():
     depth_acc[0, 2] = 3.0  # model far behind the GT surface (error 2 > 50 × median 0) -> densify
     depth_acc[0, 3] = 0.2  # model in front of the GT: not a densification cue
     expect = [True, False, True] + [False] * (n - 3)
-    assert _densify_mask(alpha, depth_acc, gt, SplatConfig()).tolist() == [expect]
+    assert densify_mask(alpha, depth_acc, gt, SplatConfig()).tolist() == [expect]
 
 
 def test_bad_inputs_name_the_argument(scene):
@@ -155,3 +156,92 @@ def test_joint_mapping_adds_every_view_before_optimising(scene):
 def test_profiles_validate():
     for name in PROFILES:
         build_config(name)
+
+
+def _adam(params):
+    return torch.optim.Adam([{"params": [p], "lr": 0.1, "name": k} for k, p in params.items()], eps=1e-15)
+
+
+def _grads(n):
+    """Known, row-distinct gradients for params a (n, 2) and b (n,); c gets none (as isotropic quats)."""
+    g = torch.arange(1.0, 2 * n + 1).reshape(n, 2)
+    return {"a": g, "b": -g[:, 0] / 3}
+
+
+def test_remove_gaussians_slices_params_grads_and_adam_state_together():
+    keep = torch.tensor([True, False, True, True, False])
+    full = {"a": torch.nn.Parameter(torch.arange(10.0).reshape(5, 2)), "b": torch.nn.Parameter(torch.ones(5)),
+            "c": torch.nn.Parameter(torch.zeros(5, 4))}
+    kept = {k: torch.nn.Parameter(p.detach()[keep].clone()) for k, p in full.items()}
+    opt_full, opt_kept = _adam(full), _adam(kept)
+    for step in range(3):
+        for params, opt in ((full, opt_full), (kept, opt_kept)):
+            for k, g in _grads(5).items():
+                params[k].grad = g.clone() if len(params[k]) == 5 else g[keep].clone()
+            if step == 1 and params is full:  # prune between backward and step, as the fit does
+                old = dict(params)
+                remove_gaussians(params, opt, keep)
+                assert all(isinstance(p, torch.nn.Parameter) and p.requires_grad for p in params.values())
+                assert [g["params"][0] for g in opt.param_groups] == [params[k] for k in ("a", "b", "c")]
+                assert not any(p in opt.state for p in old.values())
+                torch.testing.assert_close(params["a"].grad, _grads(5)["a"][keep], rtol=0, atol=0)
+                assert params["c"].grad is None and params["c"] not in opt.state  # no gradient: no state
+                assert int(opt.state[params["a"]]["step"]) == 1
+            opt.step()
+    # Adam is element-wise: the pruned optimiser continues exactly as one that only ever had the kept rows.
+    for k, p in full.items():
+        torch.testing.assert_close(p, kept[k], rtol=0, atol=0)
+        if k != "c":
+            for s in ("exp_avg", "exp_avg_sq"):
+                torch.testing.assert_close(opt_full.state[p][s], opt_kept.state[kept[k]][s], rtol=0, atol=0)
+    assert full["a"].shape == (3, 2) and full["b"].shape == (3,)
+
+
+def test_append_gaussians_adds_rows_with_zero_adam_state():
+    params = {"a": torch.nn.Parameter(torch.arange(6.0).reshape(3, 2)), "b": torch.nn.Parameter(torch.ones(3)),
+              "c": torch.nn.Parameter(torch.zeros(3, 4))}
+    opt = _adam(params)
+    for k, g in _grads(3).items():
+        params[k].grad = g
+    opt.step()
+    before = {k: (p.detach().clone(), {s: v.clone() for s, v in opt.state[p].items()}) for k, p in params.items()}
+    append_gaussians(params, opt, {"a": torch.tensor([[10.0, 11.0]]), "b": torch.tensor([9.0]), "c": torch.ones(1, 4)})
+    torch.testing.assert_close(params["a"][:3], before["a"][0], rtol=0, atol=0)
+    assert params["a"][3].tolist() == [10.0, 11.0] and params["b"][3].item() == 9.0 and params["c"].shape == (4, 4)
+    assert [g["params"][0] for g in opt.param_groups] == [params[k] for k in ("a", "b", "c")]
+    assert all(p.grad is None for p in params.values())
+    for k in ("a", "b"):
+        st = opt.state[params[k]]
+        assert int(st["step"]) == 1
+        for s in ("exp_avg", "exp_avg_sq"):
+            assert st[s].shape == params[k].shape
+            torch.testing.assert_close(st[s][:3], before[k][1][s], rtol=0, atol=0)
+            assert not st[s][3:].any()  # new rows: zero moments
+    # Known answer of the next step for a new row: m = 0.1·g, v = 0.001·g², bias-corrected at step 2,
+    # update = −lr · (m / 0.19) / (√(v / 0.001999) + eps).
+    g = torch.tensor([[2.0, -4.0]])
+    params["a"].grad = torch.cat([torch.zeros(3, 2), g])
+    opt.step()
+    m, v = 0.1 * g / (1 - 0.9**2), 0.001 * g * g / (1 - 0.999**2)
+    torch.testing.assert_close(params["a"][3:], torch.tensor([[10.0, 11.0]]) - 0.1 * m / v.sqrt(), rtol=0, atol=1e-6)
+
+
+def test_strategy_prunes_on_schedule_and_add_view_resets_adam():
+    cfg = SplatConfig(prune_opacity=0.4, prune_every=5, prune_until=10, prune_big_fraction=10.0)
+    strategy = SplaTAMStrategy(cfg, np.full((2, 2), 3.0))
+    logits = torch.tensor([0.0, -1.0, 1.0, -2.0])  # opacities 0.5, 0.27, 0.73, 0.12
+    params = {"means": torch.nn.Parameter(torch.zeros(4, 3)), "log_scales": torch.nn.Parameter(torch.full((4, 1), -3.0)),
+              "opacity_logits": torch.nn.Parameter(logits.clone())}
+    opt = _adam(params)
+    assert [strategy.step_post_backward(params, opt, i) for i in (1, 7, 11, 15)] == [0, 0, 0, 0]
+    assert strategy.step_post_backward(params, opt, 10) == 2
+    assert params["opacity_logits"].tolist() == [0.0, 1.0]
+    params["means"].grad = torch.ones(2, 3)
+    opt.step()
+    new = {"means": torch.ones(3, 3), "log_scales": torch.zeros(3, 1), "opacity_logits": torch.zeros(3)}
+    masks = []
+    empty = (torch.zeros(2, 2, 3), torch.zeros(2, 2), torch.zeros(2, 2))  # silhouette 0: densify wherever GT depth
+    n = strategy.add_view(params, opt, lambda p: empty, lambda mask: masks.append(mask) or new, np.array([[1.0, 0], [2, 3]]))
+    assert masks[0].tolist() == [[True, False], [True, True]]
+    assert n == 3 and params["means"].shape == (5, 3) and params["means"][2:].tolist() == [[1.0] * 3] * 3
+    assert len(opt.state) == 0  # a fresh Adam for the new view (SplaTAM)
