@@ -1,7 +1,9 @@
 """One Prefect task per stage: load, views, splat, render, detect, post (per branch), eval (per branch).
 
-Every task takes the artifact root, the scene's :class:`SceneInput`, the refs of its upstream
-artifacts and its own stage config, and returns an :class:`~storage.ArtifactRef`. The body is
+Every task takes the artifact root, the refs of its upstream artifacts (as declared in
+:mod:`tasks.graph`) and its own stage config, and returns an :class:`~storage.ArtifactRef`; only
+``load`` takes the scene's :class:`SceneInput`, the others read the scene's facts from load's
+artifact (:func:`storage.codecs.read_loaded_scene`). The body is
 :func:`tasks.common.run_stage` around one nvsgrasp call; no algorithm lives here. Arrays travel
 through the artifact store, never through Prefect.
 """
