@@ -105,7 +105,7 @@ def _rss_mb() -> float:
 def child_splat(root: Path, iterations: int, render_views: int, backward_mib: float | None = None) -> None:
     """The measured child: load the real views, fit (paper profile, ``iterations``), render novel views.
 
-    ``backward_mib``: ``splat.backward_memory_mib`` (None: the profile's).
+    ``backward_mib``: ``splat.fit.backward_memory_mib`` (None: the profile's).
     """
     import torch
 
@@ -115,19 +115,20 @@ def child_splat(root: Path, iterations: int, render_views: int, backward_mib: fl
     from nvsgrasp.views import novel_dataset_view_ids, real_view_ids
 
     torch.set_num_threads(2)
-    cfg_all = build_config("paper")
-    cfg = cfg_all.splat.model_copy(update={"iterations": iterations, "device": "cpu"})
+    sets = [f"splat.fit.iterations={iterations}", "splat.device=cpu"]
     if backward_mib is not None:
-        cfg = cfg.model_copy(update={"backward_memory_mib": backward_mib})
+        sets.append(f"splat.fit.backward_memory_mib={backward_mib}")
+    cfg_all = build_config("paper", sets=sets)
+    cfg = cfg_all.splat
     sc = load_scene(root, 0)
     rid = real_view_ids(sc.num_views, cfg_all.views)
     nid = novel_dataset_view_ids(sc.poses, rid, cfg_all.views)[:render_views]
     rgbs = np.stack([sc.rgb(i) for i in rid])
     deps = np.stack([sc.depth(i) for i in rid])
     print(f"scene {sc.width}x{sc.height}, real views {rid.tolist()}, novel views rendered {nid.tolist()}")
-    print(f"splat config (paper profile, iterations={iterations}, backward_memory_mib={cfg.backward_memory_mib:g}): "
-          f"mapping={cfg.mapping}, "
-          f"init_stride={cfg.init_stride}, densify={cfg.densify}, backend={cfg.backend}")
+    print(f"splat config (paper profile, iterations={iterations}, backward_memory_mib={cfg.fit.backward_memory_mib:g}): "
+          f"mapping={cfg.fit.mapping}, "
+          f"init_stride={cfg.fit.init_stride}, densify={cfg.fit.densify}, backend={cfg.backend}")
     print(f"peak RSS after loading the views: {_rss_mb():,.0f} MiB", flush=True)
     t0 = time.perf_counter()
     fit = fit_splat(rgbs, deps, sc.poses[rid], sc.K, cfg)
@@ -145,7 +146,7 @@ def child_splat(root: Path, iterations: int, render_views: int, backward_mib: fl
 def child_raster(root: Path, step: int, backward_mib: float | None) -> None:
     """The measured child: one forward + backward at view 128, every ``step``-th pixel.
 
-    ``backward_mib``: the rasterizer's backward memory budget (``splat.backward_memory_mib``); None = keep all.
+    ``backward_mib``: the rasterizer's backward memory budget (``splat.fit.backward_memory_mib``); None = keep all.
     """
     import torch
 
@@ -158,18 +159,19 @@ def child_raster(root: Path, step: int, backward_mib: float | None) -> None:
     from nvsgrasp.splat.render import saved_elements
 
     torch.set_num_threads(2)
-    cfg = build_config("paper").splat
+    sets = [] if backward_mib is None else [f"splat.fit.backward_memory_mib={backward_mib}"]
+    cfg = build_config("paper", sets=sets).splat
     sc = load_scene(root, 0)
     v = 128
     rgb, depth = sc.rgb(v)[::step, ::step], sc.depth(v)[::step, ::step]
     K = sc.K.copy()
     K[:2] /= step  # pixel (i, j) of the small image is pixel (step·i, step·j) of the full one
     H, W = depth.shape
-    p = init_gaussians(rgb, depth, sc.poses[v], K, 1, None, cfg.isotropic, cfg.init_scale_stride)
+    p = init_gaussians(rgb, depth, sc.poses[v], K, 1, None, cfg.fit.isotropic, cfg.fit.init_scale_stride)
     t = {k: torch.as_tensor(p[k]).requires_grad_(True) for k in PARAM_KEYS}
     base = _rss_mb()
     t0 = time.perf_counter()
-    budget = None if backward_mib is None else saved_elements(cfg.model_copy(update={"backward_memory_mib": backward_mib}))
+    budget = None if backward_mib is None else saved_elements(cfg)
     out = rasterize(*[t[k] for k in PARAM_KEYS], torch.as_tensor(invert(sc.poses[v])), torch.as_tensor(K), W, H,
                     near=cfg.near_m, tile=cfg.tile_size, max_saved_elements=budget)
     gt = torch.as_tensor(rgb).float() / 255
@@ -208,7 +210,7 @@ def section_raster(root: Path, budgets: list[str]) -> None:
 
 def section_splat(root: Path, iterations: int, render_views: int, budgets: list[str]) -> None:
     print(f"\n## splat at 1280x720: fit {iterations} iterations (paper profile otherwise) + render {render_views} views")
-    for mib in budgets:  # 'profile': the paper profile's splat.backward_memory_mib
+    for mib in budgets:  # 'profile': the paper profile's splat.fit.backward_memory_mib
         print(f"  load avg before {_load()}")
         cmd = [sys.executable, "-m", "bench.bench_memory", "--child-splat", str(root),
                "--iterations", str(iterations), "--render-views", str(render_views), "--backward-mib", mib]

@@ -31,7 +31,8 @@ from prefect.states import Completed
 from flows import progress
 from flows.prefect_server import prefect_api
 from flows.runners import make_task_runner
-from nvsgrasp.config import PipelineConfig, build_config, config_to_dict
+from nvsgrasp.config import PipelineConfig, build_config, config_to_dict, merge_overrides
+from nvsgrasp.readings import Reading, alternative_readings, base_reading
 from storage import ArtifactRef, ArtifactStore, make_run_key, scene_dir_name, write_run
 from storage.runs import list_runs, read_run
 from tasks import graph
@@ -72,74 +73,101 @@ def _select_scenes(dataset_root: str, scenes: list[int] | None, num_scenes: int 
 
 
 class _Scheduler:
-    """Submits each scene's next stage when the previous one finishes; bounded scenes in flight."""
+    """Submits each work item's next stage when the previous one finishes; bounded items in flight.
 
-    def __init__(self, runner: Any, artifacts: str, cfg: PipelineConfig, inputs: dict[str, SceneInput],
-                 branches: list[str]) -> None:
-        self.runner, self.artifacts, self.cfg, self.inputs, self.branches = runner, artifacts, cfg, inputs, branches
+    An item is a scene under one reading (nvsgrasp.readings): its base run (the item is the scene's
+    own name) or an alternative reading (``"<scene> · <reading>"``, started once the base finished;
+    the store shares what the readings have in common, so only what differs is computed).
+    """
+
+    def __init__(self, runner: Any, artifacts: str, inputs: dict[str, SceneInput], branches: list[str]) -> None:
+        self.runner, self.artifacts, self.inputs, self.branches = runner, artifacts, inputs, branches
         self.events: queue.Queue = queue.Queue()
-        self.refs: dict[str, dict[str, ArtifactRef]] = {s: {} for s in inputs}
-        self.submitted: dict[str, set[str]] = {s: set() for s in inputs}
-        self.inflight: dict[str, int] = {s: 0 for s in inputs}
+        self.items: dict[str, tuple[str, PipelineConfig]] = {}  # item -> (scene, config)
+        self.refs: dict[str, dict[str, ArtifactRef]] = {}
+        self.submitted: dict[str, set[str]] = {}
+        self.inflight: dict[str, int] = {}
         self.failed: dict[str, str] = {}
         self.completed: list[str] = []
         self.n_nodes = len(graph.nodes(branches))
 
-    def _submit_ready(self, scene: str) -> None:
-        """Submit every stage of ``scene`` whose upstream artifacts are all there (tasks.graph)."""
-        r = self.refs[scene]
-        for node in graph.ready(set(r), self.submitted[scene], self.branches):
-            params = graph.task_parameters(node, r, self.cfg, self.inputs[scene], self.cfg.run.torch_threads)
+    def add(self, item: str, scene: str, cfg: PipelineConfig) -> None:
+        self.items[item] = (scene, cfg)
+        self.refs[item], self.submitted[item], self.inflight[item] = {}, set(), 0
+
+    def _submit_ready(self, item: str) -> None:
+        """Submit every stage of ``item`` whose upstream artifacts are all there (tasks.graph)."""
+        scene, cfg = self.items[item]
+        r = self.refs[item]
+        for node in graph.ready(set(r), self.submitted[item], self.branches):
+            params = graph.task_parameters(node, r, cfg, self.inputs[scene], cfg.run.torch_threads)
             fut = self.runner.submit(node.stage.task,
                                      parameters={"artifacts": self.artifacts, "scene": scene, **params})
-            self.submitted[scene].add(node.name)
-            self.inflight[scene] += 1
-            progress.current().stage_started(scene, node.name)
-            fut.add_done_callback(lambda f, stage=node.name: self.events.put((scene, stage, f)))
+            self.submitted[item].add(node.name)
+            self.inflight[item] += 1
+            progress.current().stage_started(item, node.name)
+            fut.add_done_callback(lambda f, stage=node.name: self.events.put((item, stage, f)))
 
-    def start(self, scene: str) -> None:
-        self._submit_ready(scene)
+    def start(self, item: str) -> None:
+        self._submit_ready(item)
 
-    def _advance(self, scene: str, stage: str, ref: ArtifactRef) -> None:
-        self.refs[scene][stage] = ref
-        if len(self.refs[scene]) == self.n_nodes:
-            self.completed.append(scene)
+    def _advance(self, item: str, stage: str, ref: ArtifactRef) -> None:
+        self.refs[item][stage] = ref
+        if len(self.refs[item]) == self.n_nodes:
+            self.completed.append(item)
         else:
-            self._submit_ready(scene)
+            self._submit_ready(item)
 
-    def finished(self, scene: str) -> bool:
-        return self.inflight[scene] == 0 and (scene in self.failed or scene in self.completed)
+    def finished(self, item: str) -> bool:
+        return self.inflight[item] == 0 and (item in self.failed or item in self.completed)
 
     def next_event(self) -> str:
-        """Wait for one task to finish, record it, submit what follows; returns its scene."""
-        scene, stage, fut = self.events.get()
-        self.inflight[scene] -= 1
-        progress.current().stage_finished(scene, stage)
+        """Wait for one task to finish, record it, submit what follows; returns its item."""
+        item, stage, fut = self.events.get()
+        self.inflight[item] -= 1
+        progress.current().stage_finished(item, stage)
         value = fut.result(raise_on_failure=False)
         if isinstance(value, BaseException) or not isinstance(value, ArtifactRef):
-            if scene not in self.failed:
+            if item not in self.failed:
                 err = value if isinstance(value, BaseException) else RuntimeError(f"unexpected result {value!r}")
-                self.failed[scene] = f"{stage}: {type(err).__name__}: {err}"
-                logger().error("scene %s failed at %s: %s", scene, stage, err)
-        elif scene not in self.failed:
-            self._advance(scene, stage, value)
-        return scene
+                self.failed[item] = f"{stage}: {type(err).__name__}: {err}"
+                logger().error("%s failed at %s: %s", item, stage, err)
+        elif item not in self.failed:
+            self._advance(item, stage, value)
+        return item
+
+
+def _reading_item(scene: str, reading: Reading) -> str:
+    return f"{scene} · {reading.name}"
+
+
+def _scene_entry(sched: _Scheduler, item: str) -> dict:
+    failed = item in sched.failed
+    return {"status": "failed" if failed else "completed", "error": sched.failed.get(item),
+            "artifacts": {st: {"key": sched.refs[item][st].key, "path": sched.refs[item][st].uri}
+                          for st in graph.artifact_names(sched.branches) if st in sched.refs[item]}}
 
 
 def _run_doc(run_key: str, dataset_root: str, profile: str, cfg: PipelineConfig, sched: _Scheduler,
-             report_path: str | None) -> dict:
-    scenes = {}
-    for s in sorted(sched.inputs):
-        failed = s in sched.failed
-        scenes[s] = {
-            "status": "failed" if failed else "completed",
-            "error": sched.failed.get(s),
-            "artifacts": {st: {"key": sched.refs[s][st].key, "path": sched.refs[s][st].uri}
-                          for st in graph.artifact_names(sched.branches) if st in sched.refs[s]},
-        }
+             readings: list[Reading], report_path: str | None) -> dict:
+    scenes = {s: _scene_entry(sched, s) for s in sorted(sched.inputs)}
+    alt = [{"fc_mode": r.fc_mode, "widths": r.widths, "overrides": dict(r.overrides),
+            "scenes": {s: _scene_entry(sched, _reading_item(s, r)) for s in sorted(sched.inputs)
+                       if _reading_item(s, r) in sched.items}} for r in readings]
     return {"run_key": run_key, "created": datetime.now(UTC).isoformat(timespec="seconds"),
             "dataset": dataset_root, "profile": profile, "config": config_to_dict(cfg), "scenes": scenes,
-            "report": report_path}
+            "readings": alt, "report": report_path}
+
+
+def _reading_refs(sched: _Scheduler, base: Reading, readings: list[Reading],
+                  completed: dict[str, dict[str, ArtifactRef]]) -> list[dict[str, Any]]:
+    """Every reading's finished scenes for the report (tasks.reduce.write_report), the base reading first."""
+    out: list[dict[str, Any]] = [{"fc_mode": base.fc_mode, "widths": base.widths, "scenes": completed}]
+    for r in readings:
+        out.append({"fc_mode": r.fc_mode, "widths": r.widths,
+                    "scenes": {s: sched.refs[_reading_item(s, r)] for s in completed
+                               if _reading_item(s, r) in sched.completed}})
+    return out
 
 
 @flow(name="nvs-grasp", log_prints=True)
@@ -181,32 +209,46 @@ def nvs_grasp(
     log.info("run %s: %d scene(s) of %s, profile %s, artifacts %s", run_key, len(ids), dataset_root, profile,
              artifacts)
 
+    base = base_reading(cfg)
+    readings = alternative_readings(cfg) if cfg.run.readings else []
+    reading_cfgs = [(r, build_config(profile, merge_overrides(config or {}, r.overrides), source=f"reading {r.name}"))
+                    for r in readings]
+    n_items = len(ids) * (1 + len(readings))
     ui_progress = create_progress_artifact(progress=0.0, key="nvs-grasp-progress",
                                            description=f"scenes finished of {len(ids)} (run {run_key})")
     observer = progress.current()
-    observer.run_started(run_key, list(inputs))
-    waiting = list(inputs)
-    active: set[str] = set()
+    observer.run_started(run_key, [*inputs, *(_reading_item(s, r) for r in readings for s in inputs)])
     with make_task_runner(cfg.run) as runner:
-        sched = _Scheduler(runner, artifacts, cfg, inputs, branches)
+        sched = _Scheduler(runner, artifacts, inputs, branches)
+        for scene in inputs:
+            sched.add(scene, scene, cfg)
+        waiting = list(inputs)
+        active: set[str] = set()
         while waiting or active:
             while waiting and len(active) < cfg.run.max_scenes_in_flight:
-                scene = waiting.pop(0)
-                active.add(scene)
-                sched.start(scene)
-            scene = sched.next_event()
-            if scene in active and sched.finished(scene):
-                active.discard(scene)
+                item = waiting.pop(0)
+                active.add(item)
+                sched.start(item)
+            item = sched.next_event()
+            if item in active and sched.finished(item):
+                active.discard(item)
                 done = len(sched.completed) + len(sched.failed)
-                update_progress_artifact(ui_progress, progress=100.0 * done / len(ids))
-                observer.scene_finished(scene, sched.failed.get(scene))
-                log.info("scene %s %s (%d/%d)", scene, "failed" if scene in sched.failed else "finished", done,
-                         len(ids))
+                update_progress_artifact(ui_progress, progress=100.0 * done / n_items)
+                observer.scene_finished(item, sched.failed.get(item))
+                log.info("%s %s (%d/%d)", item, "failed" if item in sched.failed else "finished", done, n_items)
+                if item in inputs and item not in sched.failed:  # a scene's base run: its other readings next
+                    for r, rcfg in reading_cfgs:
+                        sched.add(_reading_item(item, r), item, rcfg)
+                        waiting.insert(0, _reading_item(item, r))
+                elif item in inputs:  # a failed scene has no readings: count them as done
+                    update_progress_artifact(ui_progress, progress=100.0 * (done + len(readings)) / n_items)
 
-    completed = {s: sched.refs[s] for s in sorted(sched.completed)}
+    scene_failed = {s: e for s, e in sched.failed.items() if s in inputs}
+    completed = {s: sched.refs[s] for s in sorted(sched.completed) if s in inputs}
     meta = {"run": run_key, "dataset": dataset_root, "profile": profile}
-    out = reduce_task(artifacts, run_key, completed, dict(sched.failed), inputs, branches, meta)
-    doc = _run_doc(run_key, dataset_root, profile, cfg, sched, out["report_md"])
+    out = reduce_task(artifacts, run_key, completed, scene_failed, branches, meta,
+                      _reading_refs(sched, base, readings, completed))
+    doc = _run_doc(run_key, dataset_root, profile, cfg, sched, readings, out["report_md"])
     run_json = write_run(store, doc)
     _scene_table(doc, out["tables"]["counts"])
     observer.run_finished()
@@ -215,9 +257,13 @@ def nvs_grasp(
     log.info("report:   %s", out["report_md"])
     if not sched.failed:
         return result
-    names = ", ".join(f"{s} ({e.splitlines()[0][:200]})" for s, e in sorted(sched.failed.items()))
-    msg = f"{len(sched.failed)} of {len(ids)} scene(s) failed: {names}"
-    if sched.completed:
+    msg = "; ".join(
+        f"{len(fails)} of {n} {what} failed: " + ", ".join(f"{s} ({e.splitlines()[0][:200]})" for s, e in fails)
+        for what, n, fails in (
+            ("scene(s)", len(ids), sorted(scene_failed.items())),
+            ("reading run(s)", n_items - len(ids), sorted((s, e) for s, e in sched.failed.items() if s not in inputs)),
+        ) if fails)
+    if completed:
         return Completed(data=result, name="Partially failed", message=msg)
     # A Failed state must carry an exception (Prefect cannot resolve other data into one).
     raise ScenesFailed(msg, result)
@@ -312,17 +358,19 @@ def rebuild_report(artifacts: str = "./artifacts", run_key: str | None = None) -
         doc = runs[-1]
     else:
         doc = read_run(store, run_key)
-    camera = doc["config"].get("dataset", {}).get("camera", "realsense")
-    completed, failed, inputs = {}, {}, {}
-    for sid, entry in doc["scenes"].items():
-        inputs[sid] = SceneInput(doc["dataset"], int(sid), camera) if sid.isdigit() else None
-        if entry["status"] == "completed":
-            completed[sid] = {st: ArtifactRef(st, sid, a["key"], a["path"]) for st, a in entry["artifacts"].items()}
-        else:
-            failed[sid] = entry["error"]
+    def finished(scenes: dict) -> dict[str, dict[str, ArtifactRef]]:
+        return {sid: {st: ArtifactRef(st, sid, a["key"], a["path"]) for st, a in e["artifacts"].items()}
+                for sid, e in scenes.items() if e["status"] == "completed"}
+
+    completed = finished(doc["scenes"])
+    failed = {sid: e["error"] for sid, e in doc["scenes"].items() if e["status"] != "completed"}
+    base = base_reading(doc["config"])
+    readings = [{"fc_mode": base.fc_mode, "widths": base.widths, "scenes": completed}]
+    readings += [{"fc_mode": r["fc_mode"], "widths": r["widths"],
+                  "scenes": {s: refs for s, refs in finished(r["scenes"]).items() if s in completed}}
+                 for r in doc.get("readings", [])]
     meta = {"run": doc["run_key"], "dataset": doc["dataset"], "profile": doc["profile"]}
-    out = _write(store.root, doc["run_key"], completed, failed, {k: v for k, v in inputs.items() if v}, _branches(),
-                 meta, force=True)
+    out = _write(store.root, doc["run_key"], completed, failed, _branches(), meta, readings, force=True)
     return out["report_md"]
 
 

@@ -69,6 +69,7 @@ class RunState:
         self.t0 = time.monotonic()
         self.run_key = ""
         self.total = 0
+        self.unit = "scenes"  # "scene runs" when scenes also run under other readings
         self.done: list[str] = []
         self.failed: dict[str, str] = {}
         self.active: dict[str, dict[str, float]] = {}  # scene -> in-flight stage -> start time
@@ -93,7 +94,7 @@ class RunState:
         left = "" if n == self.total else (
             f" · ~{_hms(eta)} left" if eta is not None else " · time left: known after the first scene")
         failed = f", {len(self.failed)} failed" if self.failed else ""
-        return f"scenes {n}/{self.total} finished{failed} · elapsed {_hms(self.elapsed())}{left}"
+        return f"{self.unit} {n}/{self.total} finished{failed} · elapsed {_hms(self.elapsed())}{left}"
 
 
 class TerminalProgress(RunObserver):
@@ -110,12 +111,15 @@ class TerminalProgress(RunObserver):
     # -- observer
     def run_started(self, run_key: str, scenes: list[str]) -> None:
         st = self.state
+        n_read = sum(" · " in s for s in scenes)  # "<scene> · <reading>": a scene under another reading
         with st.lock:
             st.t0, st.run_key, st.total = time.monotonic(), run_key, len(scenes)
+            st.unit = "scene runs" if n_read else "scenes"
         if self.live_mode:
             self._start_live()
         else:
-            self._line(f"run {run_key}: {len(scenes)} scene(s)")
+            more = f", and {n_read} run(s) of them under other readings" if n_read else ""
+            self._line(f"run {run_key}: {len(scenes) - n_read} scene(s){more}")
 
     def stage_started(self, scene: str, stage: str) -> None:
         st = self.state

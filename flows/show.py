@@ -87,16 +87,13 @@ def cmd_show(args: argparse.Namespace) -> int:
     if f"post-{args.branch}" not in arts or f"eval-{args.branch}" not in arts:
         have = ", ".join(sorted(st[len("post-"):] for st in arts if st.startswith("post-")))
         raise CLIError(f"--branch {args.branch}: not in run {doc['run_key']} (branches: {have})")
-    refs = {st: store.ref(st, scene, arts[st]["key"]) for st in ("load", "views", f"post-{args.branch}",
+    refs = {st: store.ref(st, scene, arts[st]["key"]) for st in ("load", "views", "render", f"post-{args.branch}",
                                                                  f"eval-{args.branch}")}
-    from nvsgrasp.data.graspnet import load_scene
     from nvsgrasp.gripper import CATEGORY_LABELS
     from tasks.reduce import scene_glb
 
-    camera = doc["config"].get("dataset", {}).get("camera", "realsense")
-    sc = load_scene(doc["dataset"], int(scene) if scene.isdigit() else scene, camera)
     try:
-        glb, what = scene_glb(store, scene, refs, sc, args.branch, args.grasp_set, args.max_points)
+        glb, what = scene_glb(store, scene, refs, args.branch, args.grasp_set, args.max_points)
     except ArtifactError as exc:
         raise CLIError(f"--scene {args.scene}: {exc}") from None
     try:

@@ -63,11 +63,10 @@ class ViewsConfig(_Stage):
     """Seed for any random choice in view selection."""
 
 
-class SplatConfig(_Stage):
-    """Gaussian-splat fit (SplaTAM-style mapping with known poses, docs/splat.md, Fit) and rendering."""
+class SplatFitConfig(_Stage):
+    """The fit (``splat.fit.<field>``): SplaTAM-style mapping with known poses (docs/splat.md, Fit).
+    Part of the splat stage's artifact key, not of the render stage's own."""
 
-    backend: Literal["auto", "torch", "gsplat"] = "auto"
-    """Rasterizer: ``torch`` (pure PyTorch, CPU/GPU), ``gsplat`` (CUDA only), ``auto`` = gsplat if CUDA is there."""
     iterations: int = Field(300, ge=0)
     """Total optimisation iterations over all real views."""
     init_stride: int = Field(1, ge=1, le=16)
@@ -78,8 +77,6 @@ class SplatConfig(_Stage):
     """Multiplier on SplaTAM's per-parameter learning rates."""
     seed: int = 0
     """Seed for initialisation sub-sampling and frame sampling."""
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    """Torch device for fitting and rendering."""
     mapping: Literal["sequential", "joint"] = "sequential"
     """``sequential``: SplaTAM's frame-by-frame mapping (each view densified in, then its share of the
     iterations over the views so far); ``joint``: densify every view in first (same masks, against
@@ -124,18 +121,75 @@ class SplatConfig(_Stage):
     """Prune at every ``prune_every``-th iteration of each view's mapping loop ... (SplaTAM: 20)."""
     prune_until: int = Field(20, ge=0)
     """... up to and including this iteration of the loop (SplaTAM ``stop_after`` 20)."""
-    near_m: float = Field(0.01, gt=0)
-    """Near plane: Gaussians closer to the camera are not rendered, m (gsplat: 0.01; Inria: 0.2)."""
-    tile_size: Literal[4, 8, 16] = 8
-    """Tile edge of the pure-PyTorch rasterizer, px (8: measured optimum for σ₂D ≈ 2 px)."""
     backward_memory_mib: float = Field(1024.0, ge=0.0)
     """Memory bound of one view's fit step, MiB: the torch rasterizer keeps the compositing weights
     its backward needs (8 bytes per composited pixel-Gaussian element) up to this much and composites
     the rest again in the backward (identical gradients, more time). 1024 MiB holds a whole 640x360
     view's ~61 M elements, so fits up to that size are unchanged; a 1280x720 view composites
     ~245 M (docs/splat.md, "Peak memory"). 0: recompute everything."""
+
+
+class SplatRenderConfig(_Stage):
+    """Rendering the fitted splat at the selected views and scoring the renders (``splat.render.<field>``).
+    Part of the render stage's artifact key only: changing it re-renders without refitting."""
+
     valid_alpha: float = Field(0.5, gt=0, lt=1)
     """A rendered pixel is valid (has depth) where the silhouette Σwᵢ exceeds this (SplaTAM's 0.5)."""
+    nvs_max_hole_fraction: float = Field(0.001, ge=0, le=1)
+    """SplaTAM's novel-view rule (``eval_nvs`` in its utils/eval_helpers.py): a novel view is scored
+    only if at most this share of its H·W pixels are holes, pixels with GT depth whose silhouette is
+    not above the validity threshold (``percent_holes > 0.1`` skips a frame: 0.1 % = 0.001). The
+    render stage marks each novel view (``nvs_eval``); the report gives the figures both ways."""
+    lpips_backbone: str | None = None
+    """File of torchvision's ImageNet AlexNet checkpoint (``alexnet-owt-7be5be79.pth``, the LPIPS
+    backbone; no package index ships it). ``None``: only the torch hub cache
+    (``torch.hub.get_dir()/checkpoints/``) is looked in; when set, this path first. Absent: LPIPS is
+    NaN and the report names the paths looked at (tasks/lpips_weights.py)."""
+
+
+#: Names of the fit and render fields, for the message that points a flat ``splat.<field>`` at its section.
+_SPLAT_SECTIONS = {name: section for section, model in (("fit", SplatFitConfig), ("render", SplatRenderConfig))
+                   for name in model.model_fields}
+
+
+class SplatConfig(_Stage):
+    """Gaussian splat: the rasterizer both the fit and the renders use, then one section each.
+
+    ``splat.<field>`` sets the rasterizer (backend, device, near plane, tile size), ``splat.fit.<field>``
+    the fit, ``splat.render.<field>`` the renders. The splat stage's key hashes the rasterizer and
+    the fit (:meth:`fit_key`), the render stage's the rasterizer and the render section
+    (:meth:`render_key`); the render key also chains through the splat's.
+    """
+
+    backend: Literal["auto", "torch", "gsplat"] = "auto"
+    """Rasterizer: ``torch`` (pure PyTorch, CPU/GPU), ``gsplat`` (CUDA only), ``auto`` = gsplat if CUDA is there."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Torch device for fitting and rendering."""
+    near_m: float = Field(0.01, gt=0)
+    """Near plane: Gaussians closer to the camera are not rendered, m (gsplat: 0.01; Inria: 0.2)."""
+    tile_size: Literal[4, 8, 16] = 8
+    """Tile edge of the pure-PyTorch rasterizer, px (8: measured optimum for σ₂D ≈ 2 px)."""
+    fit: SplatFitConfig = SplatFitConfig()
+    """The fit's settings."""
+    render: SplatRenderConfig = SplatRenderConfig()
+    """The renders' settings."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _moved_fields(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            moved = [f"splat.{k} is now splat.{_SPLAT_SECTIONS[k]}.{k}" for k in data if k in _SPLAT_SECTIONS]
+            if moved:
+                raise ValueError("; ".join(moved))
+        return data
+
+    def fit_key(self) -> dict[str, Any]:
+        """What decides the fitted splat, as plain data (the splat stage's key hashes this)."""
+        return self.model_dump(mode="json", exclude={"render"})
+
+    def render_key(self) -> dict[str, Any]:
+        """What decides the renders given the splat, as plain data (the render stage's key hashes this)."""
+        return self.model_dump(mode="json", exclude={"fit"})
 
 
 class ContactGraspNetConfig(_Stage):
@@ -155,6 +209,14 @@ class ContactGraspNetConfig(_Stage):
     square of the density: a whole 640x360 synthetic view has 23-25 M (kept whole by the default);
     250,000 points of a 5 M-point plane-and-box cloud have ~100 M. What the default costs in time:
     docs/detect.md, Memory bounds."""
+    widths: Literal["reestimated", "network"] = "reestimated"
+    """Where each grasp's opening and closing-line centre come from (m; docs/detect.md, Widths:
+    re-estimated or the network's). ``reestimated`` (default, our rule): measured on the view's cloud
+    after the network: opening = the contact's surface extent along the closing axis + 2 x
+    ``detect.width_margin_m``, centre = the middle of that extent. ``network``: the width head as
+    cgn-pytorch's ``forward`` converts it: w = clamp(raw, -0.16, 0.08) m, opening = max(w, 0) (no
+    margin added), centre = contact + w/2 along the network's closing axis. Either way a grasp wider
+    than ``detect.max_width_m`` is dropped (network openings never are with the default 0.1)."""
 
 
 class AntipodalConfig(_Stage):
@@ -253,12 +315,16 @@ class DetectConfig(_Stage):
 
 
 class PostprocessConfig(_Stage):
-    """The three post-processing branches (raw, nms, cluster)."""
+    """The post-processing branches (raw, nms at 15°, nms30 at 30°, cluster)."""
 
     nms_translation_m: float = Field(0.03, gt=0)
     """Pose-NMS: suppress when translation distance < this, m (paper and graspnetAPI: 0.03)."""
     nms_rotation_deg: float = Field(15.0, gt=0, le=180)
-    """Pose-NMS: ... and rotation angle < this, degrees (paper: 15; graspnetAPI's default: 30)."""
+    """Pose-NMS (branch ``nms``): ... and rotation angle < this, degrees (the paper's text: 15, which it
+    calls GraspNet's default)."""
+    nms30_rotation_deg: float = Field(30.0, gt=0, le=180)
+    """Pose-NMS of branch ``nms30``: rotation angle, degrees (graspnetAPI's ``GraspGroup.nms`` default: 30);
+    its translation threshold is ``nms_translation_m``."""
     cluster_top_fraction: float = Field(0.5, gt=0, le=1)
     """Cluster branch: keep this top fraction by score before clustering (paper: 50 %)."""
     cluster_translation_m: float = Field(0.05, gt=0)
@@ -266,16 +332,68 @@ class PostprocessConfig(_Stage):
     cluster_rotation_deg: float = Field(10.0, gt=0, le=180)
     """Cluster branch: rotation radius of a cluster, degrees (paper: 10)."""
 
+    def key_config(self, branch: str) -> dict[str, Any]:
+        """The settings branch ``branch`` uses, as plain data (its post stage's key hashes only these, so
+        tuning one branch keeps the others' cached results)."""
+        used = _BRANCH_FIELDS.get(branch)
+        if used is None:
+            raise ValueError(f"branch {branch!r}: no post-processing settings declared (known: {sorted(_BRANCH_FIELDS)})")
+        return self.model_dump(mode="json", include=set(used))
+
+
+#: The PostprocessConfig fields each post-processing branch reads (nvsgrasp.postprocess.BRANCHES).
+_BRANCH_FIELDS: dict[str, tuple[str, ...]] = {
+    "raw": (),
+    "nms": ("nms_translation_m", "nms_rotation_deg"),
+    "nms30": ("nms_translation_m", "nms30_rotation_deg"),
+    "cluster": ("cluster_top_fraction", "cluster_translation_m", "cluster_rotation_deg"),
+}
+
 
 class EvaluateConfig(_Stage):
     """Force-closure evaluation and coverage (Dex-Net 2.0 style, docs/evaluate.md §3)."""
 
+    mode: Literal["strict", "graspnetapi"] = "strict"
+    """``strict``: jaws cast against all objects, both contacts on one object, exact mesh collision
+    (python-fcl), FC counted regardless of collision (docs/evaluate.md §3). ``graspnetapi``:
+    graspnetAPI's reading (docs/evaluate.md §3.3): owner = object of the nearest 8 mm model point,
+    jaws closed on the owner only, point-count collision and "empty" test, score −1 for colliding or
+    empty grasps, μ from ``graspnetapi_friction_coefficients``."""
     friction_coefficients: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
-    """μ list: a grasp is force-closure if it is at any μ (paper); graspnetAPI's eval adds 1.2."""
+    """μ list: a grasp is force-closure if it is at any μ (paper); graspnetAPI's eval adds 1.2.
+    Strict mode only (graspnetapi mode uses ``graspnetapi_friction_coefficients``)."""
+    graspnetapi_friction_coefficients: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0, 1.2)
+    """graspnetapi mode: μ list, sorted here; a grasp must be force-closed at the largest μ, else its
+    score is −1, and its score is the smallest μ at which it is (default graspnetAPI
+    graspnet_eval.eval_scene / eval_utils.eval_grasp: 0.2 ... 1.2)."""
+    model_voxel_size_m: float = Field(0.008, gt=0)
+    """graspnetapi mode: voxel size of the object model points (owner assignment and point
+    collision), m (default 0.008: graspnetAPI eval_scene, voxel_sample_points(model, 0.008))."""
+    model_samples_per_voxel: float = Field(20.0, gt=0)
+    """graspnetapi mode: mesh surface samples per ``model_voxel_size_m``² of surface area drawn before
+    the voxel downsampling (ours: graspnetAPI voxelises its dense scanned models' vertices; we sample
+    the mesh surface, seeded, so that coarse meshes also fill every surface voxel)."""
+    model_sample_seed: int = 0
+    """graspnetapi mode: seed of the surface sampling (ours; the model points are deterministic)."""
+    empty_threshold_points: int = Field(10, ge=0)
+    """graspnetapi mode: a grasp with fewer scene points than this between the fingers is "empty" and
+    scores −1 (default 10: graspnetAPI eval_utils.collision_detection, empty_thresh)."""
+    table_grid_m: float = Field(0.008, gt=0)
+    """graspnetapi mode: the table's point grid over x, y in [±table_half_extent_m], z in
+    [−table_thickness_m, 0], int(extent / this) points per axis, ends included, m (default 0.008:
+    graspnetAPI eval_scene, create_table_points(1.0, 1.0, 0.05, grid_size=0.008))."""
+    workspace_margin_m: float = Field(0.05, ge=0)
+    """graspnetapi mode: only scene points strictly inside the owner's model-point bounds grown by
+    this are tested for collision and emptiness, m (default 0.05: collision_detection, outlier)."""
+    sdf_normal_offset_m: float = Field(0.0, ge=0)
+    """graspnetapi mode: contact normals are the owner's distance-field gradient at the contact
+    moved back this far along the jaw's travel: the face normal at 0, normals rounded off near
+    edges and vertices (as Dex-Net's SDF grid does over ~1.5 cells) above 0, m (default 0.0; ours)."""
     max_width_m: float = Field(0.1, gt=0)
     """Widths are clipped to [0, this] before evaluation, m (graspnetAPI: 0.1)."""
     check_collision: bool = True
-    """Also test the evaluation gripper (docs/evaluate.md §3) against objects and table with python-fcl."""
+    """Also test the evaluation gripper (docs/evaluate.md §3) against objects and table with python-fcl
+    (strict mode; graspnetapi mode always runs its point test, part of its score)."""
     finger_width_m: float = Field(0.01, gt=0)
     """Evaluation gripper: finger thickness along the closing axis, also the palm's thickness
     along the approach, m (default 0.01: graspnetAPI eval_utils.collision_detection, docs/evaluate.md §3)."""
@@ -290,12 +408,12 @@ class EvaluateConfig(_Stage):
     1 m x 1 m table grid, docs/dataset.md, The table)."""
     table_thickness_m: float = Field(0.05, gt=0)
     """Table slab for collision: z in [-this, 0], m (default 0.05, graspnetAPI's table grid)."""
-    collision_inside_test: bool = True
+    collision_inside_test: bool = True  # strict mode only
     """Also count a gripper box whose centre lies inside an object mesh (ray parity, needs
     watertight meshes) as a collision; fcl meshes are surfaces and miss wholly buried boxes
     (default True; ours, graspnetAPI's point test has no equivalent)."""
 
-    @field_validator("friction_coefficients")
+    @field_validator("friction_coefficients", "graspnetapi_friction_coefficients")
     @classmethod
     def _mu_sorted_positive(cls, v: tuple[float, ...]) -> tuple[float, ...]:
         if not v:
@@ -316,6 +434,11 @@ class RunConfig(_Stage):
     """``threads``: ThreadPoolTaskRunner; ``dask``: prefect-dask's DaskTaskRunner at ``dask_address``."""
     dask_address: str | None = None
     """Address of a running Dask scheduler (``tcp://host:8786``) for the ``dask`` runner."""
+    readings: bool = True
+    """After each scene, also run it under the other readings of the paper's open choices (the other
+    force-closure mode; for Contact-GraspNet the other widths), for the report's sensitivity table
+    (nvsgrasp.readings, docs/evaluate.md, Readings). Shared stages come from the cache: the FC-mode
+    reading recomputes the evaluations only, the widths readings the detections onward."""
 
 
 class PipelineConfig(_Stage):
@@ -346,16 +469,19 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         # Joint mapping, one Gaussian per pixel, SplaTAM's learning rates x4, 75 iterations: chosen on
         # bench_splat's fit curve (quality vs iterations and seconds) over the pixels some real view
         # sees; the figures and the command that prints them: docs/splat.md, "Fit quality vs
-        # iterations and seconds".
-        "splat": {"iterations": 75, "init_stride": 1, "mapping": "joint", "lr_scale": 4.0},
+        # iterations and seconds". The opacity logits' rate x4 too (0.2): better real-view PSNR and
+        # depth L1 at the same cost (docs/splat.md, "Reconstruction in SplaTAM's terms").
+        "splat": {"fit": {"iterations": 75, "init_stride": 1, "mapping": "joint", "lr_scale": 4.0,
+                          "lr_opacity_logits": 0.2}},
     },
     # Small images, few iterations, the pretrained detector: seconds per scene, and still FC grasps
     # and covered objects in every scene, branch and set (tested; the figures are in docs/flow.md).
     "smoke": {
         "dataset": {"synthetic_scenes": 2, "synthetic_width": 160, "synthetic_height": 90},
         "views": {"num_novel": 4},
-        "splat": {"iterations": 20, "init_stride": 2, "mapping": "joint", "lr_scale": 4.0},
+        "splat": {"fit": {"iterations": 20, "init_stride": 2, "mapping": "joint", "lr_scale": 4.0}},
         "detect": {"num_points": 4096, "max_grasps_per_view": 200},
+        "run": {"readings": False},
     },
 }
 
@@ -364,11 +490,12 @@ class ConfigError(ValueError):
     """A configuration value was rejected; the message names the dotted field."""
 
 
-def _deep_merge(base: dict, over: dict) -> dict:
+def merge_overrides(base: dict, over: dict) -> dict:
+    """``over`` merged into ``base`` section by section (nested dicts merged, other values replaced); new dicts."""
     out = dict(base)
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _deep_merge(out[k], v)
+            out[k] = merge_overrides(out[k], v)
         else:
             out[k] = v
     return out
@@ -418,13 +545,13 @@ def build_config(
     """
     if profile not in PROFILES:
         raise ConfigError(f"unknown profile {profile!r}; choose one of {sorted(PROFILES)}")
-    data: dict[str, Any] = _deep_merge({}, PROFILES[profile])
+    data: dict[str, Any] = merge_overrides({}, PROFILES[profile])
     if overrides:
         if not isinstance(overrides, dict):
             raise ConfigError(f"{source}: expected a mapping of sections, got {type(overrides).__name__}")
-        data = _deep_merge(data, overrides)
+        data = merge_overrides(data, overrides)
     for s in sets:
-        data = _deep_merge(data, parse_override(s))
+        data = merge_overrides(data, parse_override(s))
     try:
         return PipelineConfig.model_validate(data)
     except ValidationError as exc:
@@ -449,7 +576,7 @@ def read_overrides(path: str | Path | None = None, sets: list[str] | tuple[str, 
         if not isinstance(overrides, dict):
             raise ConfigError(f"{p}: expected a mapping of sections, got {type(overrides).__name__}")
     for s in sets:
-        overrides = _deep_merge(overrides, parse_override(s))
+        overrides = merge_overrides(overrides, parse_override(s))
     return overrides
 
 

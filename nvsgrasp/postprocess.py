@@ -1,4 +1,4 @@
-"""The three post-processing branches (raw, pose-NMS, cluster), each applied to G_real, G_nvs, G_real+nvs.
+"""The post-processing branches (raw, pose-NMS at 15° and at 30°, cluster), each applied to G_real, G_nvs, G_real+nvs.
 
 Every branch is a pure function ``GraspSet -> GraspSet`` with the same signature, registered in
 :data:`BRANCHES`; :func:`postprocess` applies one branch to each of the three sets separately and
@@ -10,6 +10,9 @@ Definitions (docs/evaluate.md has the long form):
   walk the grasps in descending score; keep the current grasp unless an earlier *kept* grasp is
   closer than ``t`` in translation **and** than ``r`` in geodesic rotation angle (both strict, no
   jaw-symmetry folding). Suppression only; kept rows come out in descending score order.
+  Rotation threshold 15°, the paper's text (it calls 15° GraspNet's default).
+* **nms30** -- the same at graspnetAPI's own default rotation threshold, 30° (``GraspGroup.nms``):
+  the two readings of "GraspNet's default" side by side.
 * **cluster** -- keep the top ``cluster_top_fraction`` by score (``ceil(f * N)`` grasps); greedy
   leader clustering in score order with the cluster radii (the first unassigned grasp opens a
   cluster, and every later unassigned grasp closer than both radii *to that leader* joins it);
@@ -45,6 +48,7 @@ __all__ = [
     "leader_labels",
     "nms_indices",
     "pose_nms",
+    "pose_nms30",
     "postprocess",
     "raw",
     "split_sets",
@@ -291,6 +295,14 @@ def pose_nms(grasps: GraspSet, cfg: PostprocessConfig) -> GraspSet:
     return grasps.subset(keep)
 
 
+def pose_nms30(grasps: GraspSet, cfg: PostprocessConfig) -> GraspSet:
+    """Pose-NMS at graspnetAPI's default rotation threshold (``cfg.nms30_rotation_deg``, 30°); same translation."""
+    keep = nms_indices(
+        grasps.translation, grasps.rotation, grasps.score, cfg.nms_translation_m, math.radians(cfg.nms30_rotation_deg)
+    )
+    return grasps.subset(keep)
+
+
 @dataclass(frozen=True)
 class ClusterResult:
     """Every step of the cluster branch, for inspection and tests (indices into the input set).
@@ -351,6 +363,7 @@ def raw(grasps: GraspSet, cfg: PostprocessConfig) -> GraspSet:
 BRANCHES: dict[str, Callable[[GraspSet, PostprocessConfig], GraspSet]] = {
     "raw": raw,
     "nms": pose_nms,
+    "nms30": pose_nms30,
     "cluster": cluster_filter,
 }
 

@@ -10,8 +10,10 @@ these return (storage owns the paths). Definitions, per scene and post-processin
   ``covered_gain = n_covered(real+nvs) − n_covered(real)`` (also the collision-free FC gain).
   The paper's Fig. 3 is the histogram over scenes of the FC gain, Fig. 4 that of the covered-object
   gain, one per branch.
-* reconstruction (paper Sec. IV-A): PSNR, MS-SSIM, LPIPS (when available) and depth L1 averaged
-  over every scored view, per view kind and over all; also PSNR and depth L1 over the pixels some real
+* reconstruction (paper Sec. IV-A): PSNR, MS-SSIM, LPIPS (when its weights are there) and depth L1
+  averaged over every scored view, per view kind, over all, and over the novel views SplaTAM's
+  ``eval_nvs`` hole rule keeps; report.md leads with the real views in SplaTAM's units beside the
+  paper's numbers (:func:`reconstruction_markdown`); also PSNR and depth L1 over the pixels some real
   view observes and the share of such pixels (nvsgrasp.splat.metrics.seen_mask).
 * the answer (:func:`headline`): report.md opens with two sentences, the mean FC grasps and
   covered objects the novel views add and in how many scenes coverage grew.
@@ -36,9 +38,25 @@ import pandas as pd
 
 from nvsgrasp.grasps import SETS, GraspSet
 
-COUNT_COLUMNS = ["n_grasps", "n_fc", "n_fc_collision_free", "n_objects", "n_covered", "coverage"]
+COUNT_COLUMNS = ["n_grasps", "n_fc", "n_fc_collision_free", "n_objects", "n_covered", "coverage",
+                 "n_covered_collision_free", "n_fc_novel", "n_covered_novel_only", "n_fc_collision_free_novel",
+                 "n_covered_collision_free_novel_only"]
+#: What novel views add, per (scene, branch), in two readings (docs/evaluate.md, Contributions):
+#: by difference, real+nvs minus real, and by provenance, the real+nvs grasps whose view is novel and
+#: the objects only they cover; each also counting only collision-free FC grasps.
+CONTRIBUTION_READINGS = {
+    # reading: (FC grasps added, objects added) columns of the contributions table
+    "difference": ("fc_gain", "covered_gain"),
+    "difference, collision-free": ("fc_collision_free_gain", "covered_collision_free_gain"),
+    "provenance": ("fc_novel", "covered_novel_only"),
+    "provenance, collision-free": ("fc_collision_free_novel", "covered_collision_free_novel_only"),
+}
 #: The render stage's metrics, the columns of its metrics table after view_id and kind (storage.codecs).
 METRIC_COLUMNS = ["psnr", "ms_ssim", "lpips", "depth_l1", "psnr_seen", "depth_l1_seen", "seen_fraction"]
+#: What the render stage also writes to its metrics table (docs/formats.md), optional on read (older
+#: render artifacts lack them): ``hole_fraction`` (float64, SplaTAM eval_nvs's holes), ``nvs_eval``
+#: (bool, a novel view that eval_nvs's hole rule keeps) and ``lpips_note`` (string, why LPIPS is NaN).
+EXTRA_METRIC_COLUMNS = ["depth_l1_acc", "hole_fraction", "nvs_eval", "lpips_note"]
 
 
 @dataclass(frozen=True)
@@ -91,8 +109,9 @@ def counts_table(results: Sequence[SceneResult]) -> pd.DataFrame:
     if not frames:
         return _empty(cols)
     out = pd.concat(frames, ignore_index=True)[cols]
-    for c in ("n_grasps", "n_fc", "n_fc_collision_free", "n_objects", "n_covered"):
-        out[c] = out[c].astype("int64")
+    for c in COUNT_COLUMNS:
+        if c != "coverage":
+            out[c] = out[c].astype("int64")
     out["coverage"] = out["coverage"].astype("float64")
     order = {s: i for i, s in enumerate(SETS)}
     return out.sort_values(["scene", "branch", "set"], key=lambda c: c.map(order) if c.name == "set" else c,
@@ -100,22 +119,32 @@ def counts_table(results: Sequence[SceneResult]) -> pd.DataFrame:
 
 
 def contributions_table(counts: pd.DataFrame) -> pd.DataFrame:
-    """Per (scene, branch): what adding the novel views changes, real+nvs minus real."""
+    """Per (scene, branch): what adding the novel views changes, in both readings of
+    :data:`CONTRIBUTION_READINGS` (by difference: real+nvs minus real; by provenance: in real+nvs,
+    the FC grasps from novel views and the objects only they cover)."""
     cols = ["scene", "branch", "n_fc_real", "n_fc_real_nvs", "fc_gain", "fc_collision_free_gain",
-            "n_covered_real", "n_covered_real_nvs", "covered_gain", "n_objects"]
+            "n_covered_real", "n_covered_real_nvs", "covered_gain", "covered_collision_free_gain",
+            "fc_novel", "covered_novel_only", "fc_collision_free_novel", "covered_collision_free_novel_only",
+            "n_objects"]
     if counts.empty:
         return _empty(cols)
-    wide = counts.pivot_table(index=["scene", "branch"], columns="set",
-                              values=["n_fc", "n_fc_collision_free", "n_covered", "n_objects"], aggfunc="first")
+    values = ["n_fc", "n_fc_collision_free", "n_covered", "n_covered_collision_free", "n_objects", "n_fc_novel",
+              "n_covered_novel_only", "n_fc_collision_free_novel", "n_covered_collision_free_novel_only"]
+    wide = counts.pivot_table(index=["scene", "branch"], columns="set", values=values, aggfunc="first")
     for s in ("real", "real+nvs"):
         if ("n_fc", s) not in wide.columns:
             raise ValueError(f"counts table has no rows for set {s!r}; contributions need sets real and real+nvs")
+
+    def gain(c: str) -> pd.Series:
+        return wide[(c, "real+nvs")] - wide[(c, "real")]
+
     out = pd.DataFrame({
         "n_fc_real": wide[("n_fc", "real")], "n_fc_real_nvs": wide[("n_fc", "real+nvs")],
-        "fc_gain": wide[("n_fc", "real+nvs")] - wide[("n_fc", "real")],
-        "fc_collision_free_gain": wide[("n_fc_collision_free", "real+nvs")] - wide[("n_fc_collision_free", "real")],
+        "fc_gain": gain("n_fc"), "fc_collision_free_gain": gain("n_fc_collision_free"),
         "n_covered_real": wide[("n_covered", "real")], "n_covered_real_nvs": wide[("n_covered", "real+nvs")],
-        "covered_gain": wide[("n_covered", "real+nvs")] - wide[("n_covered", "real")],
+        "covered_gain": gain("n_covered"), "covered_collision_free_gain": gain("n_covered_collision_free"),
+        **{c: wide[(f"n_{c}", "real+nvs")] for c in ("fc_novel", "covered_novel_only", "fc_collision_free_novel",
+                                                    "covered_collision_free_novel_only")},
         "n_objects": wide[("n_objects", "real")],
     }).reset_index()
     for c in cols[2:]:
@@ -126,23 +155,101 @@ def contributions_table(counts: pd.DataFrame) -> pd.DataFrame:
 def reconstruction_table(results: Sequence[SceneResult]) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(per-scene means, dataset means) of the render metrics, by view kind and over all views.
 
-    LPIPS is NaN where it was not computed. Columns: [scene,] kind, n_views, then METRIC_COLUMNS.
+    Rows (``kind``): ``all``, ``novel``, ``novel_eval_nvs`` (the novel views SplaTAM's ``eval_nvs``
+    keeps, ``nvs_eval``; absent when no metrics table has that column) and ``real``. LPIPS is NaN
+    where it was not computed; ``depth_l1_acc`` (the accumulated depth Σwz's L1, SplaTAM's) and
+    ``hole_fraction`` NaN where the metrics table predates them. Columns: [scene,] kind, n_views, then
+    METRIC_COLUMNS, depth_l1_acc and hole_fraction; SI units (depth in m).
     """
     frames = [r.metrics.assign(scene=r.scene) for r in results if len(r.metrics)]
-    cols = ["kind", "n_views", *METRIC_COLUMNS]
+    metrics = [*METRIC_COLUMNS, "depth_l1_acc", "hole_fraction"]
+    cols = ["kind", "n_views", *metrics]
     if not frames:
-        return _empty(["scene", *cols]), _empty(cols)
+        return (_empty(["scene", *cols]).astype({"depth_l1_acc": "float64", "hole_fraction": "float64"}),
+                _empty(cols).astype({"depth_l1_acc": "float64", "hole_fraction": "float64"}))
     m = pd.concat(frames, ignore_index=True)
-    m[METRIC_COLUMNS] = m[METRIC_COLUMNS].astype("float64")
-    m_all = pd.concat([m, m.assign(kind="all")], ignore_index=True)
+    m = m.reindex(columns=[*m.columns, *(c for c in metrics if c not in m.columns)])
+    m[metrics] = m[metrics].astype("float64")
+    parts = [m, m.assign(kind="all")]
+    if "nvs_eval" in m.columns:
+        keep = (m["kind"] == "novel") & m["nvs_eval"].astype("boolean").fillna(False).to_numpy(bool)
+        parts.append(m[keep].assign(kind="novel_eval_nvs"))
+    m_all = pd.concat(parts, ignore_index=True)
 
     def agg(df: pd.DataFrame, by: list[str]) -> pd.DataFrame:
         g = df.groupby(by, sort=True)
-        out = g[METRIC_COLUMNS].mean()
+        out = g[metrics].mean()
         out.insert(0, "n_views", g.size().astype("int64"))
         return out.reset_index()
 
     return agg(m_all, ["scene", "kind"]), agg(m_all, ["kind"])
+
+
+#: The paper's reconstruction figures (Sec. IV-A, mean over 190 GraspNet scenes): PSNR dB, MS-SSIM,
+#: LPIPS, depth L1 read as cm (SplaTAM prints its metres × 100 as "cm"; docs/splat.md, Metrics).
+PAPER_RECONSTRUCTION = {"psnr": 30.608, "ms_ssim": 0.984, "lpips": 0.053, "depth_l1_cm": 0.105}
+
+
+def reconstruction_markdown(results: Sequence[SceneResult], recon: pd.DataFrame) -> list[str]:
+    """The report's reconstruction section: SplaTAM's terms first, then this project's extras.
+
+    1. The real views (SplaTAM ``eval`` scores the mapped frames) beside the paper's four numbers,
+       in SplaTAM's units (depth L1 in cm = 100 × m), then the novel views over all their pixels,
+       then the novel views ``eval_nvs``'s hole rule keeps ("k of N novel views survive").
+    2. "LPIPS not computed: <why>" once, when some view has no LPIPS (the render stage's ``lpips_note``).
+    3. The seen-pixel figures (our extra), then every mean in SI units (the reconstruction table).
+    """
+    lines = ["## Reconstruction (paper Sec. IV-A)", ""]
+    if recon.empty:
+        return [*lines, "_(no scored views)_", ""]
+    by = recon.set_index("kind")
+    n_novel = int(by.loc["novel", "n_views"]) if "novel" in by.index else 0
+    rows = [{"views": "paper (SplaTAM's eval, 190 GraspNet scenes)", "n_views": "–",
+             **PAPER_RECONSTRUCTION}]
+    labels = {"real": "real views (SplaTAM `eval`: the mapped frames)", "novel": "novel views, all",
+              "novel_eval_nvs": "novel views `eval_nvs` keeps (hole rule)"}
+    for kind, label in labels.items():
+        if kind in by.index:
+            r = by.loc[kind]
+            rows.append({"views": label, "n_views": int(r["n_views"]), "psnr": r["psnr"], "ms_ssim": r["ms_ssim"],
+                         "lpips": r["lpips"], "depth_l1_cm": 100.0 * r["depth_l1_acc"],
+                         "expected_cm": 100.0 * r["depth_l1"]})
+    lead = pd.DataFrame(rows).rename(columns={"psnr": "PSNR dB", "ms_ssim": "MS-SSIM", "lpips": "LPIPS",
+                                              "depth_l1_cm": "depth L1 cm",
+                                              "expected_cm": "depth L1 cm, expected depth"})
+    terms = ("In SplaTAM's terms (its `utils/eval_helpers.py`): PSNR and MS-SSIM on the images masked by "
+             "valid GT depth, PSNR over all H·W pixels; LPIPS (AlexNet) on the same masked images; depth L1 "
+             "over the pixels with GT depth of the depth SplaTAM renders, the accumulated Σwᵢzᵢ, in cm = 100 × "
+             "the stored metres (SplaTAM stores metres and prints them × 100 as cm, so the paper's 0.105 reads as "
+             "cm, about 1 mm). The last column scores the expected depth Σwᵢzᵢ / Σwᵢ instead, the depth the "
+             "detector is given.")
+    lines += [terms, "", markdown_table(lead)]
+    if "novel" in by.index:
+        k = int(by.loc["novel_eval_nvs", "n_views"]) if "novel_eval_nvs" in by.index else 0
+        holes = by.loc["novel", "hole_fraction"]
+        rule = (f"{k} of {n_novel} novel views survive `eval_nvs`'s hole rule (SplaTAM skips a novel view when "
+                "more than 0.1 % of its pixels are holes, pixels with GT depth the render leaves empty; "
+                "`splat.render.nvs_max_hole_fraction`)")
+        if np.isfinite(holes):
+            rule += f"; the novel views' mean hole fraction is {100 * holes:.3f} %"
+        lines += [rule + ".", ""]
+    notes: list[str] = []
+    for r in results:
+        if "lpips_note" in r.metrics.columns:
+            notes += [str(n) for n in r.metrics["lpips_note"].dropna() if str(n)]
+    if notes:
+        lines += [f"LPIPS not computed: {'; '.join(dict.fromkeys(notes))}.", ""]
+    elif recon["lpips"].isna().all():
+        lines += ["LPIPS not computed (these render artifacts do not record why).", ""]
+    seen = recon[["kind", "n_views", "psnr_seen", "depth_l1_seen", "seen_fraction"]].assign(
+        depth_l1_seen=lambda d: 100.0 * d["depth_l1_seen"]).rename(
+        columns={"psnr_seen": "PSNR seen dB", "depth_l1_seen": "depth L1 seen cm", "seen_fraction": "seen fraction"})
+    extra = ("Seen pixels (this project's own extra, not SplaTAM's): the same PSNR and depth L1 with the mask "
+             "narrowed to the GT pixels some real view observes (`seen_fraction` of them); no fit can "
+             "reconstruct the others.")
+    lines += [extra, "", markdown_table(seen),
+              "Every mean, SI units (depth in m; `reconstruction.parquet`):", "", markdown_table(recon)]
+    return lines
 
 
 # ---------------------------------------------------------------------- figures
@@ -176,6 +283,26 @@ def histogram_png(values: Sequence[int], title: str, xlabel: str) -> bytes:
     ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))  # gains are whole numbers
     fig.tight_layout()
     return _png(fig)
+
+
+#: Novel views shown per scene in the render-vs-dataset check.
+CHECK_VIEWS = 3
+
+
+def shown_views(views: pd.DataFrame) -> tuple[list[int], list[int]]:
+    """The views whose dataset images a scene's report shows: (check views, real views).
+
+    Check views: the first :data:`CHECK_VIEWS` novel views with a dataset image (any views with
+    one when no novel view has it), drawn rendered vs dataset. Real views: the grasp pictures are
+    drawn over the first, the scene's .glb fuses all of them. The render stage stores these views'
+    dataset images with its renders, so the report reads no dataset image itself.
+    """
+    gt = views[views["has_gt"] & (views["kind"] == "novel")]
+    if gt.empty:
+        gt = views[views["has_gt"]]
+    check = gt["view_id"].astype(int).head(CHECK_VIEWS).tolist()
+    real = views.loc[views["kind"] == "real", "view_id"].astype(int).tolist()
+    return check, real
 
 
 def render_check_png(
@@ -519,6 +646,63 @@ def _picture_title(name: str) -> str:
     return name.rsplit("/", 1)[-1].removesuffix(".png").replace("_", " ")
 
 
+#: The histograms per branch: (file stem, contributions column, title, x label); the paper's Figs. 3
+#: and 4 are the difference reading (docs/evaluate.md, Contributions).
+HISTOGRAMS = (
+    ("fig3_fc_gain", "fc_gain", "FC grasps added by novel views, by difference", "FC(real+nvs) − FC(real)"),
+    ("fig3_fc_novel", "fc_novel", "FC grasps added by novel views, by provenance",
+     "FC grasps of real+nvs from novel views"),
+    ("fig4_covered_gain", "covered_gain", "objects added to coverage, by difference",
+     "covered(real+nvs) − covered(real)"),
+    ("fig4_covered_novel_only", "covered_novel_only", "objects added to coverage, by provenance",
+     "objects of real+nvs covered only by novel-view grasps"),
+)
+CONTRIBUTION_LEGEND = (
+    "Two readings of \"contributed by the novel views\" (docs/evaluate.md, Contributions). *By difference* "
+    "(the paper's histograms): real+nvs minus real, `fc_gain`, `covered_gain`; after NMS or clustering a novel "
+    "grasp can displace a real one, so it can be negative. *By provenance*: in real+nvs, the FC grasps detected "
+    "in a novel view (`fc_novel`) and the objects only novel-view grasps cover (`covered_novel_only`); never "
+    "negative. `*_collision_free_*`: the same counting only FC grasps whose gripper is collision-free.")
+
+
+def _cell(row: pd.Series) -> str:
+    return (f"{row.fc_added_mean:+.1f} ({row.fc_added_positive:.0%}) / {row.objects_added_mean:+.2f} "
+            f"({row.objects_added_positive:.0%}) {'✓' if row.holds else '✗'}")
+
+
+def sensitivity_markdown(sens: pd.DataFrame, branches: Sequence[str]) -> list[str]:
+    """report.md's sensitivity section: the verdict over every reading, then one row per reading of the
+    FC mode, widths, collisions and contribution, one column per branch (the NMS angle is a branch)."""
+    out = ["## How much the answer depends on the paper's open choices", ""]
+    if sens.empty:
+        return [*out, "_(no finished scenes)_", ""]
+    n, held = len(sens), int(sens["holds"].sum())
+    out.append(f"Under **{held} of {n} readings** the paper's conclusion holds — on average the novel views add "
+               "force-closure grasps *and* covered objects (both means > 0). Readings: force-closure mode "
+               "(strict / graspnetapi), grasp widths (re-estimated / network), branch (nms = pose-NMS at 15°, "
+               "nms30 = at 30°, cluster, raw), collisions counted or not, contribution by difference or by "
+               "provenance (docs/evaluate.md, Readings). Each cell: mean FC grasps added (share of scenes with "
+               "more than 0) / mean objects added (share of scenes) ✓ holds, ✗ does not. Medians: "
+               "sensitivity.parquet.")
+    fails = sens[~sens["holds"]]
+    if len(fails):
+        named = "; ".join(f"{r.fc_mode}, {r.widths} widths, {r.branch}, "
+                          f"{'collision-free' if r.collisions else 'collisions not counted'}, by {r.contribution}"
+                          for r in fails.head(8).itertuples())
+        out.append("")
+        out.append(f"It does not hold under: {named}" + (f"; and {len(fails) - 8} more" if len(fails) > 8 else "")
+                   + ".")
+    out.append("")
+    keys = ["fc_mode", "widths", "collisions", "contribution"]
+    rows = []
+    for key, g in sens.groupby(keys, sort=False):
+        row = dict(zip(["FC mode", "widths", "collisions counted", "contribution"], key))
+        cells = {r.branch: _cell(r) for _, r in g.iterrows()}
+        rows.append({**row, **{b: cells.get(b, "") for b in branches}})
+    out += [markdown_table(pd.DataFrame(rows)), ""]
+    return out
+
+
 def build_report(
     results: Sequence[SceneResult],
     failed: Mapping[str, str],
@@ -527,6 +711,7 @@ def build_report(
     meta: Mapping[str, str] | None = None,
     scene_figures: Mapping[str, Sequence[str]] | None = None,
     primary: str = "nms",
+    readings: Mapping[tuple[str, str], Sequence[SceneResult]] | None = None,
 ) -> Report:
     """Tables, histogram PNGs and report.md for the finished scenes; failed scenes are named.
 
@@ -537,18 +722,21 @@ def build_report(
         scene_figures: scene -> relative names of its visual checks, in that order: PNGs (shown) and
             .glb 3D scenes (linked).
         primary: the branch the opening sentences speak of first (:func:`headline`).
+        readings: (fc_mode, widths) -> the finished scenes under that reading (nvsgrasp.readings), the
+            base reading (``results``) included; None = ``results`` alone, as (strict, reestimated).
     """
+    from nvsgrasp.readings import sensitivity_table
+
     counts = counts_table(results)
     contrib = contributions_table(counts)
     recon_scene, recon = reconstruction_table(results)
+    sens = sensitivity_table({k: contributions_table(counts_table(v)) for k, v in
+                              (readings or {("strict", "reestimated"): results}).items()}, branches)
     figures: dict[str, bytes] = {}
     for b in branches:
         cb = contrib[contrib["branch"] == b]
-        figures[f"fig3_fc_gain_{b}.png"] = histogram_png(
-            cb["fc_gain"].tolist(), f"FC grasps contributed by novel views ({b})", "FC(real+nvs) − FC(real)")
-        figures[f"fig4_covered_gain_{b}.png"] = histogram_png(
-            cb["covered_gain"].tolist(), f"objects contributed to coverage ({b})",
-            "covered(real+nvs) − covered(real)")
+        for fig, col, what, xlabel in HISTOGRAMS:
+            figures[f"{fig}_{b}.png"] = histogram_png(cb[col].tolist(), f"{what} ({b})", xlabel)
 
     lines = [f"# {title}", "", headline(counts, branches, primary), ""]
     for k, v in (meta or {}).items():
@@ -558,20 +746,20 @@ def build_report(
         lines += ["## Failed scenes", ""]
         lines += [f"- `{sid}`: {str(err).splitlines()[0] if err else ''}" for sid, err in sorted(failed.items())]
         lines.append("")
-    lines += ["## Novel-view contributions per branch (mean over scenes)", ""]
+    lines += ["## Novel-view contributions per branch (mean over scenes)", "", CONTRIBUTION_LEGEND, ""]
     if not contrib.empty:
-        mean = contrib.groupby("branch", sort=False)[["fc_gain", "fc_collision_free_gain", "covered_gain"]].mean()
+        cols = [c for pair in CONTRIBUTION_READINGS.values() for c in pair]
+        mean = contrib.groupby("branch", sort=False)[cols].mean()
         mean = mean.reindex([b for b in branches if b in mean.index]).reset_index()
         lines.append(markdown_table(mean))
     else:
         lines.append("_(no finished scenes)_\n")
-    lines += ["## Histograms (paper Figs. 3 and 4)", ""]
+    lines += sensitivity_markdown(sens, branches)
+    lines += ["## Histograms (paper Figs. 3 and 4), by difference and by provenance", ""]
     for b in branches:
-        lines.append(f"![FC gain, {b}](fig3_fc_gain_{b}.png) ![coverage gain, {b}](fig4_covered_gain_{b}.png)")
-    legend = ("psnr, ms_ssim, depth_l1 (m): SplaTAM's definitions over every pixel with GT depth; psnr_seen, "
-              "depth_l1_seen: the same over the pixels some real view observes (seen_fraction of them); "
-              "no fit can reconstruct the others.")
-    lines += ["", "## Reconstruction (paper Sec. IV-A)", "", legend, "", markdown_table(recon)]
+        lines.append(" ".join(f"![{what}, {b}]({fig}_{b}.png)" for fig, _, what, _ in HISTOGRAMS))
+    lines.append("")
+    lines += ["", *reconstruction_markdown(results, recon)]
     lines += ["## Contributions per scene", "", markdown_table(contrib)]
     lines += ["## Counts per scene, branch and set", "", markdown_table(counts)]
     if scene_figures:
@@ -584,5 +772,5 @@ def build_report(
                 else:
                     lines += [f"![{_picture_title(n)}]({n})", ""]
     tables = {"counts": counts, "contributions": contrib, "reconstruction": recon,
-              "reconstruction_per_scene": recon_scene}
+              "reconstruction_per_scene": recon_scene, "sensitivity": sens}
     return Report(tables=tables, figures=figures, markdown="\n".join(lines))

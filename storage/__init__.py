@@ -215,10 +215,11 @@ def gc(
     horizon = max(run_created(d) for d in runs)
     kept = runs[len(runs) - keep_runs:] if keep_runs else []
     keep: set[tuple[str, str, str]] = set()
-    for doc in kept:
-        for sid, entry in doc["scenes"].items():
-            for st, art in entry["artifacts"].items():
-                keep.add((sid, st, art["key"]))
+    for doc in kept:  # the scenes' artifacts and those of the run's other readings
+        for scenes in [doc["scenes"], *(r["scenes"] for r in doc.get("readings", []))]:
+            for sid, entry in scenes.items():
+                for st, art in entry["artifacts"].items():
+                    keep.add((sid, st, art["key"]))
     doomed = [run_dir(store, d["run_key"]) for d in runs if d not in kept]
 
     def older(t: datetime | None) -> bool:

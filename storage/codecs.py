@@ -9,7 +9,7 @@ unit. Decoders check the columns / arrays a payload must have and raise
 from __future__ import annotations
 
 import io
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -186,8 +186,14 @@ def read_splat(store: ArtifactStore, ref: ArtifactRef) -> tuple[dict[str, np.nda
 def encode_render(
     view_ids: np.ndarray, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray | None, metrics: pd.DataFrame,
     alpha: np.ndarray | None = None, seen: np.ndarray | None = None,
+    shown: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, bytes]:
-    """Payload of the ``render`` stage: render.npz (view_ids, rgb, depth[, valid, alpha, seen]) + metrics.parquet."""
+    """Payload of the ``render`` stage: render.npz (view_ids, rgb, depth[, valid, alpha, seen][, gt_view_ids,
+    gt_rgb, gt_depth]) + metrics.parquet.
+
+    ``shown``: (view ids, (S, H, W, 3) uint8 colour, (S, H, W) float32 depth in m) of the dataset
+    images the report shows (nvsgrasp.report.shown_views), stored so that it reads none itself.
+    """
     view_ids = np.asarray(view_ids, np.int64)
     rgb = np.asarray(rgb)
     depth = np.asarray(depth, np.float32)
@@ -203,6 +209,13 @@ def encode_render(
         arrays["alpha"] = np.asarray(alpha, np.float32).reshape(rgb.shape[:3])
     if seen is not None:
         arrays["seen"] = np.asarray(seen, bool).reshape(rgb.shape[:3])
+    if shown is not None:
+        ids, gt_rgb, gt_depth = np.asarray(shown[0], np.int64), np.asarray(shown[1]), np.asarray(shown[2], np.float32)
+        s = (len(ids), *rgb.shape[1:3])
+        if gt_rgb.dtype != np.uint8 or gt_rgb.shape != (*s, 3) or gt_depth.shape != s:
+            raise ValueError(f"render shown dataset images: expected {(*s, 3)} uint8 and {s} depth, "
+                             f"got {gt_rgb.dtype} {gt_rgb.shape} and {gt_depth.shape}")
+        arrays.update(gt_view_ids=ids, gt_rgb=gt_rgb, gt_depth=gt_depth)
     missing = [c for c in METRICS_COLUMNS if c not in metrics.columns]
     if missing:
         raise ValueError(f"render metrics table: missing column(s) {missing}")
@@ -210,8 +223,20 @@ def encode_render(
 
 
 def read_render(store: ArtifactStore, ref: ArtifactRef) -> dict[str, np.ndarray]:
-    """render.npz arrays of a ``render`` artifact (view_ids, rgb, depth; valid, alpha, seen if stored)."""
+    """render.npz arrays of a ``render`` artifact (view_ids, rgb, depth; valid, alpha, seen and the shown
+    dataset images gt_view_ids, gt_rgb, gt_depth if stored)."""
     return read_arrays(store, ref, RENDER_NPZ, ["view_ids", "rgb", "depth"])
+
+
+def shown_images(render: Mapping[str, np.ndarray], view_ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray] | None:
+    """(rgb, depth) dataset images of ``view_ids`` from a render artifact's arrays, None if it stored none of them."""
+    if "gt_view_ids" not in render:
+        return None
+    pos = {int(v): k for k, v in enumerate(render["gt_view_ids"])}
+    if any(int(v) not in pos for v in view_ids):
+        return None
+    idx = [pos[int(v)] for v in view_ids]
+    return render["gt_rgb"][idx], render["gt_depth"][idx]
 
 
 def read_metrics(store: ArtifactStore, ref: ArtifactRef) -> pd.DataFrame:

@@ -27,6 +27,8 @@ from storage.keys import validate_file_name, validate_key, validate_scene_id, va
 MANIFEST_FORMAT = 1
 MANIFEST = "manifest.json"
 RUN_FIELDS = ("run_key", "created", "dataset", "profile", "config", "scenes", "report")
+#: Fields a run.json may lack (written before they existed).
+RUN_OPTIONAL_FIELDS = ("readings",)
 
 
 def parse_timestamp(value: str) -> datetime:
@@ -124,8 +126,18 @@ class RunScene(_Strict):
         return self
 
 
+class RunReading(_Strict):
+    """One alternative reading run beside the base (nvsgrasp.readings): its choices, the overrides that
+    made it from the run's config, and its scenes' artifacts."""
+
+    fc_mode: str
+    widths: str
+    overrides: dict[str, Any]
+    scenes: dict[SceneId, RunScene]
+
+
 class RunDoc(_Strict):
-    """run.json: exactly these fields."""
+    """run.json: exactly these fields (``readings`` may be absent: runs before it existed have none)."""
 
     run_key: Key
     created: Timestamp
@@ -133,6 +145,7 @@ class RunDoc(_Strict):
     profile: str
     config: dict[str, Any]
     scenes: dict[SceneId, RunScene]
+    readings: list[RunReading] = Field(default_factory=list)
     report: str | None
 
 
@@ -147,8 +160,9 @@ def check(model: type[BaseModel], doc: Any) -> str | None:
     """None if ``doc`` validates against ``model``, else the first problem as one line."""
     if not isinstance(doc, Mapping):
         return f"expected a JSON object, got {type(doc).__name__}"
-    if model is RunDoc and set(doc) != set(RUN_FIELDS):
-        return f"expected fields {sorted(RUN_FIELDS)}, got {sorted(map(str, doc))}"
+    if model is RunDoc and not set(RUN_FIELDS) <= set(doc) <= set(RUN_FIELDS + RUN_OPTIONAL_FIELDS):
+        return (f"expected fields {sorted(RUN_FIELDS)} (and optionally {list(RUN_OPTIONAL_FIELDS)}), "
+                f"got {sorted(map(str, doc))}")
     try:
         model.model_validate(doc)
     except ValidationError as exc:

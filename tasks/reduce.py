@@ -10,7 +10,7 @@ contributions table.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -18,26 +18,42 @@ from prefect import task
 from prefect.artifacts import create_image_artifact, create_markdown_artifact, create_table_artifact
 
 from nvsgrasp import report as rp
-from storage import ArtifactRef, ArtifactStore, codecs, hash_key
+from storage import ArtifactError, ArtifactRef, ArtifactStore, codecs, hash_key
 from storage.runs import REPORT_DIR, current_report, report_dir, write_report_files
-from tasks.common import STAGE_TASK_OPTIONS, SceneInput, logger
+from tasks.common import STAGE_TASK_OPTIONS, logger
 
-#: Novel views shown per scene in the render-vs-dataset check.
-VISUAL_VIEWS = 3
 #: Branch the report's first sentence speaks of (falls back to the first branch); every branch is drawn.
 VISUAL_BRANCH = "nms"
 #: Cloud points in each scene's .glb in the report (every k-th of the fused real views): ~1.5 MB a scene.
 VISUAL_GLB_POINTS = 50_000
 #: Bump when the report's content or layout changes, so that current reports are rebuilt.
-REPORT_VERSION = 4
+REPORT_VERSION = 5
 
 
-def scene_glb(store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef], sc: Any, branch: str,
+def _dataset_images(store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef], r: Mapping[str, np.ndarray],
+                    view_ids: list[int]) -> tuple[np.ndarray, np.ndarray] | None:
+    """(rgb, depth) dataset images of ``view_ids``: from the render artifact, which stores the ones the report
+    shows; an older render artifact without them has them read from the dataset (None if that fails)."""
+    from nvsgrasp.data.graspnet import DatasetError
+
+    images = codecs.shown_images(r, view_ids)
+    if images is not None:
+        return images
+    try:
+        sc = codecs.read_loaded_scene(store, refs["load"])
+        return np.stack([sc.rgb(v) for v in view_ids]), np.stack([sc.depth(v) for v in view_ids])
+    except (DatasetError, OSError) as exc:
+        logger().warning("%s: no dataset images for the report's pictures (%s)", scene, exc)
+        return None
+
+
+def scene_glb(store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef], branch: str,
               grasp_set: str, max_points: int) -> tuple[bytes, dict[str, Any]]:
     """One scene as a .glb: object meshes at their poses, the real views' fused cloud, and the grippers
     of ``branch`` / ``grasp_set`` coloured by outcome (nvsgrasp.viz); also what it holds, for a summary.
 
-    ``sc`` is the dataset scene (nvsgrasp.data.graspnet.Scene): meshes and the real views' images.
+    Reads the artifacts ``load`` (the meshes' paths and poses), ``views``, ``render`` (the real views'
+    dataset images), ``post-<branch>`` and ``eval-<branch>`` of ``refs``.
     """
     from nvsgrasp.evaluate.scene import scene_meshes
     from nvsgrasp.gripper import grasp_categories
@@ -47,10 +63,15 @@ def scene_glb(store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef],
     views = codecs.read_views(store, refs["views"])
     grasps = codecs.read_grasps(store, refs[f"post-{branch}"])
     table, _ = codecs.read_eval(store, refs[f"eval-{branch}"])
+    sc = codecs.read_loaded_scene(store, refs["load"])
     real = views[views["kind"] == "real"]
     real_ids = real["view_id"].astype(int).tolist()
-    points, colors = fuse_views([sc.depth(v) for v in real_ids], [sc.rgb(v) for v in real_ids], sc.K,
-                                codecs.column_to_poses(real["pose"]), max_points=max_points)
+    images = _dataset_images(store, scene, refs, codecs.read_render(store, refs["render"]), real_ids)
+    if images is None:
+        raise ArtifactError(f"{scene}: the real views' images are neither in its render artifact nor readable "
+                            f"from the dataset at {sc.root}")
+    points, colors = fuse_views(list(images[1]), list(images[0]), sc.K, codecs.column_to_poses(real["pose"]),
+                                max_points=max_points)
     keep = np.asarray(grasps.extra["set"]).astype(str) == grasp_set
     fc = table["fc"].to_numpy(bool)[keep]
     collision = table["collision"].to_numpy(object)[keep]
@@ -60,36 +81,26 @@ def scene_glb(store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef],
                  "grasps": int(keep.sum()), "categories": grasp_categories(fc, collision)}
 
 
-def _scene_visuals(
-    store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef], si: SceneInput | None, branches: list[str]
-) -> dict[str, bytes]:
+def _scene_visuals(store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef], branches: list[str]
+                   ) -> dict[str, bytes]:
     """Per-scene PNGs: rendered vs dataset images of a few novel views, and per branch the grasps of the
-    three sets (real | novel | real + novel) as grippers over the first real view."""
-    from nvsgrasp.data.graspnet import DatasetError, load_scene
-
+    three sets (real | novel | real + novel) as grippers over the first real view. The dataset images
+    come from the render artifact (nvsgrasp.report.shown_views)."""
     out: dict[str, bytes] = {}
     views = codecs.read_views(store, refs["views"])
     r = codecs.read_render(store, refs["render"])
-    try:
-        sc = load_scene(si.dataset_root, si.scene_id, si.camera) if si is not None else None
-    except DatasetError as exc:
-        logger().warning("%s: no visual checks against the dataset images (%s)", scene, exc)
-        sc = None
-    if sc is not None:
-        gt = views[views["has_gt"] & (views["kind"] == "novel")]
-        if gt.empty:
-            gt = views[views["has_gt"]]
-        pick = gt.head(VISUAL_VIEWS)
-        if len(pick):
-            idx = [int(np.flatnonzero(r["view_ids"] == v)[0]) for v in pick["view_id"]]
-            ids = pick["view_id"].astype(int).tolist()
+    check, _ = rp.shown_views(views)
+    if check:
+        images = _dataset_images(store, scene, refs, r, check)
+        if images is not None:
+            idx = [int(np.flatnonzero(r["view_ids"] == v)[0]) for v in check]
             out[f"scenes/{scene}/render_vs_dataset.png"] = rp.render_check_png(
-                ids, r["rgb"][idx], np.stack([sc.rgb(i) for i in ids]), r["depth"][idx],
-                np.stack([sc.depth(i) for i in ids]), seen=r["seen"][idx] if "seen" in r else None)
+                check, r["rgb"][idx], images[0], r["depth"][idx], images[1],
+                seen=r["seen"][idx] if "seen" in r else None)
     real = views[views["kind"] == "real"].iloc[0]
     vid = int(real["view_id"])
-    k = int(np.flatnonzero(r["view_ids"] == vid)[0])
-    image = sc.rgb(vid) if sc is not None else r["rgb"][k]
+    first = _dataset_images(store, scene, refs, r, [vid])
+    image = first[0][0] if first is not None else r["rgb"][int(np.flatnonzero(r["view_ids"] == vid)[0])]
     K = codecs.read_scene(store, refs["load"])[0]["K"]
     T = codecs.column_to_poses(views.loc[[real.name], "pose"])[0]
     for branch in branches:
@@ -98,13 +109,16 @@ def _scene_visuals(
             continue
         table, summary = codecs.read_eval(store, ev)
         panels = rp.grasp_panels(codecs.read_grasps(store, post), table, summary)
-        source = "dataset image" if sc is not None else "splat render"
+        source = "dataset image" if first is not None else "splat render"
         out[f"scenes/{scene}/grasps_{branch}.png"] = rp.grasp_sets_png(
             image, K, T, panels, title=f"scene {scene}, branch {branch}: grasps over real view {vid} ({source})")
     branch = VISUAL_BRANCH if VISUAL_BRANCH in branches else branches[0]
-    if sc is not None and f"post-{branch}" in refs and f"eval-{branch}" in refs:
-        out[f"scenes/{scene}/scene_{branch}.glb"] = scene_glb(store, scene, refs, sc, branch, "real+nvs",
-                                                              VISUAL_GLB_POINTS)[0]
+    if first is not None and f"post-{branch}" in refs and f"eval-{branch}" in refs:
+        try:
+            out[f"scenes/{scene}/scene_{branch}.glb"] = scene_glb(store, scene, refs, branch, "real+nvs",
+                                                                  VISUAL_GLB_POINTS)[0]
+        except (ArtifactError, OSError) as exc:  # e.g. the dataset's meshes are gone
+            logger().warning("%s: no 3-D scene in the report (%s)", scene, exc)
     return out
 
 
@@ -113,9 +127,9 @@ def write_report(
     run_key: str,
     completed: Mapping[str, Mapping[str, ArtifactRef]],
     failed: Mapping[str, str],
-    inputs: Mapping[str, SceneInput],
     branches: list[str],
     meta: Mapping[str, str] | None = None,
+    readings: Sequence[Mapping[str, Any]] = (),
     force: bool = False,
 ) -> dict[str, Any]:
     """Build and write ``runs/<run_key>/report/`` from the finished scenes' artifacts.
@@ -128,8 +142,10 @@ def write_report(
     Args:
         completed: scene -> stage -> ref, for the scenes that finished.
         failed: scene -> error text, for the scenes that did not.
-        inputs: scene -> where its dataset files are (for the visual checks).
         branches: post-processing branches in display order.
+        readings: the run's readings for the sensitivity table (nvsgrasp.readings), the base reading
+            (whose scenes are ``completed``) first: ``{"fc_mode", "widths", "scenes": scene -> stage -> ref}``;
+            empty = the base reading alone, labelled by ``meta``-less defaults.
         force: rebuild even if the report on disk is current.
 
     Returns:
@@ -141,7 +157,10 @@ def write_report(
     report_key = hash_key({
         "version": REPORT_VERSION, "branches": list(branches), "meta": dict(meta or {}), "failed": dict(failed),
         "completed": {s: {st: r.key for st, r in refs.items()} for s, refs in completed.items()},
-        "visual": [VISUAL_VIEWS, VISUAL_BRANCH, rp.MAX_DRAWN, VISUAL_GLB_POINTS],
+        "visual": [rp.CHECK_VIEWS, VISUAL_BRANCH, rp.MAX_DRAWN, VISUAL_GLB_POINTS],
+        "readings": [{"fc_mode": r["fc_mode"], "widths": r["widths"],
+                      "scenes": {s: {st: ref.key for st, ref in refs.items()} for s, refs in r["scenes"].items()}}
+                     for r in readings],
     })
     cached = None if force else current_report(store, run_key, report_key)
     if cached is not None:
@@ -153,12 +172,18 @@ def write_report(
         refs = completed[scene]
         summaries = {b: codecs.read_eval(store, refs[f"eval-{b}"])[1] for b in branches}
         results.append(rp.SceneResult(scene, summaries, codecs.read_metrics(store, refs["render"])))
-        visuals.update(_scene_visuals(store, scene, refs, inputs.get(scene), branches))
+        visuals.update(_scene_visuals(store, scene, refs, branches))
     scene_figs: dict[str, list[str]] = {}
     for name in visuals:
         scene_figs.setdefault(name.split("/")[1], []).append(name)
+    by_reading = {}
+    for i, r in enumerate(readings):
+        res = results if i == 0 else [
+            rp.SceneResult(sc, {b: codecs.read_eval(store, refs[f"eval-{b}"])[1] for b in branches})
+            for sc, refs in sorted(r["scenes"].items())]
+        by_reading[(r["fc_mode"], r["widths"])] = res
     report = rp.build_report(results, failed, branches, meta=meta, scene_figures=scene_figs,
-                             primary=VISUAL_BRANCH)
+                             primary=VISUAL_BRANCH, readings=by_reading or None)
     files: dict[str, bytes] = {f"{name}.parquet": codecs.encode_table(df) for name, df in report.tables.items()}
     files.update(report.figures)
     files.update(visuals)
@@ -199,12 +224,12 @@ def reduce_task(
     run_key: str,
     completed: dict[str, dict[str, ArtifactRef]],
     failed: dict[str, str],
-    inputs: dict[str, SceneInput],
     branches: list[str],
     meta: dict[str, str] | None = None,
+    readings: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Write the dataset report and publish it in the Prefect UI; returns :func:`write_report`'s paths."""
-    out = write_report(artifacts, run_key, completed, failed, inputs, branches, meta)
+    out = write_report(artifacts, run_key, completed, failed, branches, meta, readings or ())
     figures = out.pop("figures")
     pictures = out.pop("pictures")
     for name, png in figures.items():

@@ -114,7 +114,7 @@ def splat_task(
             summary["final_loss"] = float(fit.history["loss"][-1])
         return codecs.encode_splat(fit.params, fit.history), summary
 
-    return run_stage(store, "splat", scene, config_to_dict(cfg), {"load": load_ref, "views": views_ref}, compute)
+    return run_stage(store, "splat", scene, cfg.fit_key(), {"load": load_ref, "views": views_ref}, compute)
 
 
 # ---------------------------------------------------------------------- render
@@ -124,9 +124,12 @@ def render_task(
     cfg: SplatConfig, torch_threads: int = 1,
 ) -> ArtifactRef:
     """Render every selected view from the splat; score renders that have a dataset image."""
+    from tasks.lpips_weights import find_backbone, load_lpips
+
     store = ArtifactStore(artifacts)
 
     def compute():
+        from nvsgrasp.report import shown_views
         from nvsgrasp.splat import render_splat, score_renders
 
         set_torch_threads(torch_threads)
@@ -135,13 +138,25 @@ def render_task(
         params, _ = codecs.read_splat(store, splat_ref)
         poses = codecs.column_to_poses(views["pose"])
         out = render_splat(params, poses, sc.K, sc.width, sc.height, cfg)
-        scores = score_renders(out.rgb, out.depth, poses, sc.K, views, sc.rgb, sc.depth)
+        # Every dataset image is read here once: scored, and those the report shows stored with the renders.
+        with_gt = views.loc[views["has_gt"] | (views["kind"] == "real"), "view_id"].astype(int)
+        rgb = {v: sc.rgb(v) for v in with_gt}
+        depth = {v: sc.depth(v) for v in with_gt}
+        net = load_lpips(cfg.render.lpips_backbone)  # tasks/lpips_weights.py: the files, read once per process
+        scores = score_renders(out.rgb, out.depth, poses, sc.K, views, rgb.__getitem__, depth.__getitem__,
+                               valid=out.valid, nvs_max_hole_fraction=cfg.render.nvs_max_hole_fraction,
+                               lpips=None if net.model is None else net.model.distance, lpips_note=net.note,
+                               depth_acc=out.depth_acc)
+        check, real = shown_views(views)
+        ids = list(dict.fromkeys(check + real))
+        shown = (np.array(ids, np.int64), np.stack([rgb[v] for v in ids]), np.stack([depth[v] for v in ids]))
         files = codecs.encode_render(views["view_id"].to_numpy(np.int64), out.rgb, out.depth, out.valid,
-                                     scores.metrics, alpha=out.alpha, seen=scores.seen)
+                                     scores.metrics, alpha=out.alpha, seen=scores.seen, shown=shown)
         return files, {**scores.summary, "n_views": len(views)}
 
-    return run_stage(store, "render", scene, config_to_dict(cfg),
-                     {"load": load_ref, "views": views_ref, "splat": splat_ref}, compute)
+    # Whether LPIPS can be computed decides the metrics: a backbone put in place later re-scores.
+    key = {**cfg.render_key(), "lpips_backbone_found": find_backbone(cfg.render.lpips_backbone) is not None}
+    return run_stage(store, "render", scene, key, {"load": load_ref, "views": views_ref, "splat": splat_ref}, compute)
 
 
 # ---------------------------------------------------------------------- detect
@@ -190,7 +205,7 @@ def post_task(
         sets = pd.Series(out.extra["set"]).value_counts().to_dict() if "set" in out.extra else {}
         return codecs.encode_grasps(out), {"n_grasps": len(out), **{f"n_{k}": int(v) for k, v in sets.items()}}
 
-    return run_stage(store, f"post-{branch}", scene, config_to_dict(cfg), {"detect": detect_ref}, compute)
+    return run_stage(store, f"post-{branch}", scene, cfg.key_config(branch), {"detect": detect_ref}, compute)
 
 
 # ---------------------------------------------------------------------- eval-<branch>

@@ -58,9 +58,9 @@ def test_set_overrides_and_messages():
 
 def test_yaml_file(tmp_path):
     p = tmp_path / "c.yaml"
-    p.write_text("views:\n  num_novel: 4\nsplat:\n  iterations: 7\n")
-    c = load_config("demo", p, ["splat.iterations=9"])
-    assert c.views.num_novel == 4 and c.splat.iterations == 9  # --set wins over the file
+    p.write_text("views:\n  num_novel: 4\nsplat:\n  fit:\n    iterations: 7\n")
+    c = load_config("demo", p, ["splat.fit.iterations=9"])
+    assert c.views.num_novel == 4 and c.splat.fit.iterations == 9  # --set wins over the file
     p.write_text("views:\n  num_novel: [\n")
     with pytest.raises(ConfigError, match=r"c\.yaml: not valid YAML"):
         load_config("demo", p)
@@ -94,3 +94,25 @@ def test_each_detector_has_its_own_section_and_only_the_active_one_is_in_the_key
         build_config("paper", sets=["detect.antipodal.cone=3"])
     with pytest.raises(ConfigError, match=r"detect\.antipodal_cone_deg: unknown field"):
         build_config("paper", sets=["detect.antipodal_cone_deg=3"])  # the old flat name is refused, by name
+
+
+def test_splat_has_fit_and_render_sections_and_each_stage_keys_only_its_own():
+    base = build_config("paper")
+    refit = build_config("paper", sets=["splat.fit.iterations=10"])
+    rerender = build_config("paper", sets=["splat.render.valid_alpha=0.7"])
+    raster = build_config("paper", sets=["splat.near_m=0.05"])
+    assert refit.splat.fit.iterations == 10 and rerender.splat.render.valid_alpha == 0.7
+    # a render setting leaves the fit's key (so the cached splat) as it is, and the other way round
+    assert rerender.splat.fit_key() == base.splat.fit_key()
+    assert rerender.splat.render_key() != base.splat.render_key()
+    assert refit.splat.render_key() == base.splat.render_key()
+    assert refit.splat.fit_key() != base.splat.fit_key()
+    # the rasterizer both use is in both keys
+    assert raster.splat.fit_key() != base.splat.fit_key() and raster.splat.render_key() != base.splat.render_key()
+
+
+def test_a_flat_splat_field_names_its_new_section():
+    with pytest.raises(ConfigError, match=r"splat\.iterations is now splat\.fit\.iterations"):
+        build_config("paper", sets=["splat.iterations=10"])
+    with pytest.raises(ConfigError, match=r"splat\.valid_alpha is now splat\.render\.valid_alpha"):
+        build_config("paper", {"splat": {"valid_alpha": 0.6}})

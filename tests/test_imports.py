@@ -136,3 +136,21 @@ def test_importing_a_whole_layer_loads_nothing_forbidden(layer):
 def test_cli_help_is_light():
     loaded = _loaded_after("import flows.cli")
     assert "prefect" not in loaded and "torch" not in loaded
+
+
+def test_folders_named_like_the_layers_elsewhere_on_sys_path_do_not_shadow_them(tmp_path):
+    """A Dask worker puts its local directory (which holds a ``storage/`` spill folder) first on
+    sys.path; pytest puts ``tests/`` (with ``tests/storage/``) there. Such folders must not become
+    namespace packages named ``storage``, ``tasks``, ``flows`` or ``nvsgrasp`` ahead of the project's."""
+    import os
+
+    for name in ("storage", "tasks", "flows", "nvsgrasp"):
+        (tmp_path / name).mkdir()
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import tasks.stages, flows.nvs_grasp, storage, nvsgrasp; "
+            "print(storage.__file__, tasks.__file__, flows.__file__, nvsgrasp.__file__)")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=tmp_path, env=env, check=False,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    files = out.stdout.split()
+    assert len(files) == 4 and all(Path(f).parent.parent == ROOT for f in files), out.stdout

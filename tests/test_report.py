@@ -15,11 +15,17 @@ from nvsgrasp.grasps import GraspSet
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
-def _summary(fc_real, fc_all, cov_real, cov_all, n_obj=4):
+def _summary(fc_real, fc_all, cov_real, cov_all, n_obj=4, fc_novel=None, cov_novel=1):
+    """An eval summary; in real+nvs, ``fc_novel`` FC grasps come from novel views (default: the raw
+    branch's fc_all − fc_real) and ``cov_novel`` objects are covered only by them."""
+    fc_novel = fc_all - fc_real if fc_novel is None else fc_novel
     return pd.DataFrame({
         "set": ["real", "nvs", "real+nvs"], "n_grasps": [10, 12, 22], "n_fc": [fc_real, fc_all - fc_real, fc_all],
         "n_fc_collision_free": [fc_real - 1, 0, fc_all - 2], "n_objects": [n_obj] * 3,
         "n_covered": [cov_real, 1, cov_all], "coverage": [cov_real / n_obj, 1 / n_obj, cov_all / n_obj],
+        "n_covered_collision_free": [cov_real, 0, cov_all - 1],
+        "n_fc_novel": [0, fc_all - fc_real, fc_novel], "n_covered_novel_only": [0, 1, cov_novel],
+        "n_fc_collision_free_novel": [0, 0, max(fc_novel - 1, 0)], "n_covered_collision_free_novel_only": [0, 0, 0],
     })
 
 
@@ -29,8 +35,9 @@ def _results():
                       "psnr_seen": [31.0, 27.0, 29.0], "depth_l1_seen": [0.01, 0.002, 0.004],
                       "seen_fraction": [1.0, 0.9, 0.8]})
     return [
-        rp.SceneResult("0000", {"raw": _summary(5, 9, 2, 3), "nms": _summary(3, 4, 2, 2)}, m),
-        rp.SceneResult("0001", {"raw": _summary(1, 8, 1, 4), "nms": _summary(1, 1, 1, 1)}),
+        rp.SceneResult("0000", {"raw": _summary(5, 9, 2, 3), "nms": _summary(3, 4, 2, 2, fc_novel=2, cov_novel=0)}, m),
+        rp.SceneResult("0001", {"raw": _summary(1, 8, 1, 4, cov_novel=3), "nms": _summary(1, 1, 1, 1, fc_novel=1,
+                                                                                         cov_novel=0)}),
     ]
 
 
@@ -45,6 +52,32 @@ def test_counts_and_contributions():
     # collision-free gain: (fc_all - 2) - (fc_real - 1)
     assert c.loc[("0000", "raw"), "fc_collision_free_gain"] == (9 - 2) - (5 - 1)
     assert c["fc_gain"].dtype == np.int64
+    # by provenance: in nms, scene 0001 has no more FC grasps (difference 0) but one of its FC grasps is
+    # from a novel view (it displaced a real one): the two readings differ
+    assert c.loc[("0001", "nms"), "fc_novel"] == 1 and c.loc[("0001", "raw"), "covered_novel_only"] == 3
+    assert c.loc[("0000", "nms"), "fc_novel"] == 2 and c.loc[("0000", "nms"), "fc_gain"] == 1
+    assert c.loc[("0000", "raw"), "covered_collision_free_gain"] == (3 - 1) - 2
+
+
+def test_sensitivity_table_crosses_every_reading():
+    from nvsgrasp.readings import SENSITIVITY_COLUMNS, sensitivity_table
+
+    base = rp.contributions_table(rp.counts_table(_results()))
+    # another reading of the stage-computed choices in which nms adds nothing in either scene
+    other = base.copy()
+    other.loc[other["branch"] == "nms", ["fc_gain", "covered_gain", "fc_novel", "covered_novel_only"]] = 0
+    sens = sensitivity_table({("strict", "reestimated"): base, ("graspnetapi", "reestimated"): other}, ["raw", "nms"])
+    assert list(sens.columns) == SENSITIVITY_COLUMNS and len(sens) == 2 * 2 * 4
+    row = sens.set_index(["fc_mode", "branch", "collisions", "contribution"]).sort_index()
+    r = row.loc[("strict", "nms", False, "difference")]
+    assert (r.fc_added_mean, r.fc_added_median, r.fc_added_positive) == (0.5, 0.5, 0.5)  # gains 1 and 0
+    assert (r.objects_added_mean, r.objects_added_positive) == (0.0, 0.0) and not r.holds
+    p = row.loc[("strict", "nms", False, "provenance")]
+    assert (p.fc_added_mean, p.fc_added_positive) == (1.5, 1.0) and p.objects_added_mean == 0 and not p.holds
+    assert row.loc[("strict", "raw", False, "difference")].holds  # +5.5 FC, +1 object on average
+    assert not row.loc[("graspnetapi", "nms", False, "provenance")].holds
+    md = "\n".join(rp.sensitivity_markdown(sens, ["raw", "nms"]))
+    assert f"Under **{int(sens.holds.sum())} of 16 readings**" in md and "It does not hold under:" in md
 
 
 def test_counts_reject_incomplete_summary():
@@ -66,8 +99,8 @@ def test_reconstruction_means():
 def test_report_markdown_names_failures_and_figures():
     rep = rp.build_report(_results(), {"0002": "splat: DatasetError: /x/rgb/0128.png: cannot read PNG"},
                           ["raw", "nms"], meta={"run": "abc"})
-    assert sorted(rep.figures) == ["fig3_fc_gain_nms.png", "fig3_fc_gain_raw.png", "fig4_covered_gain_nms.png",
-                                   "fig4_covered_gain_raw.png"]
+    assert sorted(rep.figures) == sorted(f"{fig}_{b}.png" for b in ("raw", "nms") for fig in (
+        "fig3_fc_gain", "fig3_fc_novel", "fig4_covered_gain", "fig4_covered_novel_only"))  # both readings
     assert all(png.startswith(PNG) for png in rep.figures.values())
     md = rep.markdown
     assert "## Failed scenes" in md and "`0002`: splat: DatasetError: /x/rgb/0128.png" in md

@@ -20,7 +20,8 @@ The detector (:class:`ContactGraspNetDetector`) takes a z-up cloud, mean-centres
 runs the network, converts the Panda-convention grasps to GraspNet's convention once
 (:func:`panda_to_graspnet`), and re-estimates each grasp's opening and centre from the cloud
 (:func:`reestimate_width_centre`), because the network's widths are poor and its closing-axis
-sign arbitrary (docs/detect.md, contact_graspnet).
+sign arbitrary (docs/detect.md, contact_graspnet). ``detect.contact_graspnet.widths=network`` keeps
+the network's own opening and the centre it implies instead (:func:`network_width_centre`).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ __all__ = [
     "RawPrediction",
     "assemble_panda_poses",
     "load_model",
+    "network_width_centre",
     "panda_to_graspnet",
     "reestimate_width_centre",
     "surface_components",
@@ -719,6 +721,28 @@ def reestimate_width_centre(
     return width, centre, ok
 
 
+def network_width_centre(panda: dict[str, np.ndarray], max_width_m: float = 0.1,
+                         depth_m: float = GRIPPER_DEPTH_M) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The network's own opening and closing-line centre (``detect.contact_graspnet.widths=network``).
+
+    As cgn-pytorch's ``forward`` converts them (:func:`assemble_panda_poses`): w = the width head
+    clamped to [-2g, g] (g = ``WIDTH_CLAMP_M``), opening = max(w, 0) with no margin, hand base
+    t = c - depth·a + (w/2)·b, so the centre of the closing line (``depth_m`` ahead of the hand base)
+    is c + (w/2)·b, b the network's own closing axis: the contact is one finger's point, the other
+    finger at c + w·b. A w < 0 (opening 0) puts the centre behind the contact, as ``forward`` does.
+
+    Args:
+        panda: :func:`assemble_panda_poses`' output.
+        max_width_m: openings wider than this are flagged invalid (as in the re-estimation).
+
+    Returns:
+        width (M,), centre (M, 3), ok (M,) bool.
+    """
+    width = np.asarray(panda["width"], np.float64)
+    centre = np.asarray(panda["t"], np.float64) + depth_m * np.asarray(panda["approach"], np.float64)
+    return width.copy(), centre, width <= max_width_m
+
+
 def _first_of_identical(raw: RawPrediction) -> np.ndarray:
     """(M,) bool: False for a prediction identical to an earlier one. A cloud of fewer points than
     the 2048 level-1 centres is padded with copies, and a copied centre repeats its prediction."""
@@ -754,8 +778,8 @@ class ContactGraspNetDetector:
         """Grasps on ``points`` (N, 3) float32 metres, z-up frame (colours and camera pose are not used).
 
         Steps: seeded random subsample to ``cfg.num_points`` (or shuffle all), mean-centre, forward
-        pass, score threshold, Panda → GraspNet conversion, width/centre re-estimation, table filter,
-        best ``cfg.max_grasps_per_view``.
+        pass, score threshold, Panda → GraspNet conversion, width/centre re-estimation (or the
+        network's own, ``detect.contact_graspnet.widths``), table filter, best ``cfg.max_grasps_per_view``.
         """
         from nvsgrasp.detect.base import check_points, sample_points
         from nvsgrasp.device import resolve_device
@@ -801,18 +825,22 @@ class ContactGraspNetDetector:
         score = score[keep]
         contact, a = P["contact"], P["approach"]
         b = _canonical_closing(P["closing"])
-        if cfg.table_height_m is None:  # table unknown (user cloud): measure on everything
-            above = cloud
+        if cfg.contact_graspnet.widths == "network":  # the network's own opening and implied centre
+            width, centre, ok = network_width_centre(P, max_width_m=cfg.max_width_m)
         else:
-            above = cloud[cloud[:, 2] > cfg.table_height_m + cfg.workspace_min_height_m]
-        width, centre, ok = reestimate_width_centre(
-            contact, a, b, above, margin_m=cfg.width_margin_m, max_width_m=cfg.max_width_m,
-            max_points=cfg.contact_graspnet.reestimate_max_points, max_pairs=cfg.contact_graspnet.reestimate_max_pairs,
-            batch_pairs=cfg.neighbour_batch_pairs, seed=cfg.seed,
-        )
+            if cfg.table_height_m is None:  # table unknown (user cloud): measure on everything
+                above = cloud
+            else:
+                above = cloud[cloud[:, 2] > cfg.table_height_m + cfg.workspace_min_height_m]
+            width, centre, ok = reestimate_width_centre(
+                contact, a, b, above, margin_m=cfg.width_margin_m, max_width_m=cfg.max_width_m,
+                max_points=cfg.contact_graspnet.reestimate_max_points,
+                max_pairs=cfg.contact_graspnet.reestimate_max_pairs, batch_pairs=cfg.neighbour_batch_pairs,
+                seed=cfg.seed,
+            )
         if cfg.drop_table_contacts and cfg.table_height_m is not None:
             ok &= contact[:, 2] > cfg.table_height_m + cfg.workspace_min_height_m
-        # Panda pose with the re-estimated centre: the hand base sits depth behind the closing line.
+        # Panda pose with the chosen centre: the hand base sits depth behind the closing line.
         R_p = np.stack([b, np.cross(a, b), a], axis=2)
         t_p = centre - GRIPPER_DEPTH_M * a
         R, t = panda_to_graspnet(R_p, t_p, width, graspnet_depth_m=cfg.grasp_depth_m)

@@ -9,6 +9,10 @@ Pipeline per scene (docs/evaluate.md):
 5. gripper collision with the objects and the table (:mod:`.collision`, python-fcl);
 6. a per-grasp table and a per-set summary with coverage (:mod:`.coverage`).
 
+``evaluate.mode = graspnetapi`` replaces steps 2-5 with graspnetAPI's reading (:mod:`.graspnetapi`):
+owner by the nearest model point, jaws closed on the owner only, point collision and the "empty"
+test, score −1 for colliding or empty grasps; same table columns.
+
 Example:
     >>> from nvsgrasp.evaluate import SceneMesh, evaluate_grasps          # doctest: +SKIP
     >>> result = evaluate_grasps(post_grasps, meshes, EvaluateConfig())  # doctest: +SKIP
@@ -24,9 +28,10 @@ import numpy as np
 import pandas as pd
 
 from nvsgrasp.config import EvaluateConfig
+from nvsgrasp.evaluate import graspnetapi
 from nvsgrasp.evaluate.assign import assign_owners
 from nvsgrasp.evaluate.collision import CollisionResult, gripper_boxes, gripper_collision, obb_overlaps_aabb
-from nvsgrasp.evaluate.contacts import JawContacts, close_jaws
+from nvsgrasp.evaluate.contacts import JawContacts, close_jaws, contact_columns
 from nvsgrasp.evaluate.coverage import SUMMARY_COLUMNS, summarize
 from nvsgrasp.evaluate.force_closure import FCResult, contact_angles, force_closure
 from nvsgrasp.evaluate.scene import MeshIndex, SceneMesh, scene_meshes
@@ -47,6 +52,7 @@ __all__ = [
     "contact_angles",
     "evaluate_grasps",
     "force_closure",
+    "graspnetapi",
     "gripper_boxes",
     "gripper_collision",
     "obb_overlaps_aabb",
@@ -60,7 +66,7 @@ TABLE_COLUMNS = [
     "contacts_same_object",
     "contact1_x", "contact1_y", "contact1_z", "normal1_x", "normal1_y", "normal1_z", "contact1_object_id",
     "contact2_x", "contact2_y", "contact2_z", "normal2_x", "normal2_y", "normal2_z", "contact2_object_id",
-    "angle1_deg", "angle2_deg", "collision_table", "collision_object",
+    "angle1_deg", "angle2_deg", "collision_table", "collision_object", "empty_grasp",
 ]
 
 
@@ -92,20 +98,59 @@ def _check_grasps(grasps: GraspSet) -> np.ndarray:
     return grasps.extra["set"].astype(str)
 
 
+def _strict_poses(g: GraspSet, width: np.ndarray, index: MeshIndex, cfg: EvaluateConfig) -> dict[str, object]:
+    """Strict-mode columns (all of TABLE_COLUMNS but ``set``), one row per grasp of ``g``."""
+    n = len(g)
+    contacts = close_jaws(g.tip_centers, g.closing, width, index)
+    fc = force_closure(
+        contacts.point[:, 0], contacts.normal[:, 0], contacts.point[:, 1], contacts.normal[:, 1],
+        cfg.friction_coefficients, valid=contacts.same_object,
+    )
+    owner = assign_owners(contacts, g.translation, index)
+    if cfg.check_collision:
+        col = gripper_collision(g.rotation, g.translation, width, g.depth, index, cfg)
+        collision = pd.array(col.collision, dtype="boolean")
+        col_table = pd.array(col.with_table, dtype="boolean")
+        col_object = pd.array(col.with_object, dtype="boolean")
+        fc_free = pd.array(fc.fc & ~col.collision, dtype="boolean")
+    else:
+        collision = col_table = col_object = fc_free = pd.array([pd.NA] * n, dtype="boolean")
+    data: dict[str, object] = {
+        "owner_object_id": owner,
+        "min_mu": fc.min_mu,
+        "fc": fc.fc,
+        "collision": collision,
+        "fc_collision_free": fc_free,
+        "contacts_found": contacts.both_found,
+        "contacts_same_object": contacts.same_object,
+    }
+    data.update(contact_columns(contacts, fc.angles))
+    data["collision_table"] = col_table
+    data["collision_object"] = col_object
+    data["empty_grasp"] = pd.array([pd.NA] * n, dtype="boolean")  # graspnetapi mode's test only
+    return data
+
+
 def evaluate_grasps(grasps: GraspSet, objects: Sequence[SceneMesh], cfg: EvaluateConfig) -> EvalResult:
     """Evaluate every grasp of a scene: contacts, force closure, owner, collision; then per-set coverage.
+
+    ``cfg.mode`` picks the reading: ``strict`` (the steps of docs/evaluate.md §3) or ``graspnetapi``
+    (graspnetAPI's, :mod:`.graspnetapi`, docs/evaluate.md §3.3); both give the same table columns.
 
     Args:
         grasps: N grasps in the scene frame with an ``extra['set']`` column (post-processing output).
         objects: every object of the scene at its true pose (at least one).
-        cfg: μ list, width clip, gripper and table dimensions.
+        cfg: mode, μ lists, width clip, gripper and table dimensions.
 
     Returns:
         :class:`EvalResult` with the per-grasp table (same order as ``grasps``) and the summary.
 
     Raises:
-        ValueError: no ``set`` column, bad rotations or non-finite values, no objects, duplicate ids.
+        ValueError: no ``set`` column, bad rotations or non-finite values, no objects, duplicate ids,
+            unknown mode.
     """
+    if cfg.mode not in ("strict", "graspnetapi"):
+        raise ValueError(f"evaluate.mode: expected 'strict' or 'graspnetapi', got {cfg.mode!r}")
     sets = _check_grasps(grasps)
     index = MeshIndex(objects)
     # The same grasp appears once per set it belongs to (real+nvs repeats real and nvs): evaluate
@@ -118,43 +163,11 @@ def evaluate_grasps(grasps: GraspSet, objects: Sequence[SceneMesh], cfg: Evaluat
     inverse = inverse.reshape(-1)
     g = grasps.subset(first)
     width = width_all[first]
-    contacts = close_jaws(g.tip_centers, g.closing, width, index)
-    fc = force_closure(
-        contacts.point[:, 0], contacts.normal[:, 0], contacts.point[:, 1], contacts.normal[:, 1],
-        cfg.friction_coefficients, valid=contacts.same_object,
-    )
-    owner = assign_owners(contacts, g.translation, index)
-    if cfg.check_collision:
-        col = gripper_collision(g.rotation, g.translation, width, g.depth, index, cfg)
-        collision = pd.array(col.collision[inverse], dtype="boolean")
-        col_table = pd.array(col.with_table[inverse], dtype="boolean")
-        col_object = pd.array(col.with_object[inverse], dtype="boolean")
-        fc_free = pd.array((fc.fc & ~col.collision)[inverse], dtype="boolean")
-    else:
-        collision = col_table = col_object = fc_free = pd.array([pd.NA] * len(grasps), dtype="boolean")
-    data: dict[str, object] = {
-        "set": sets,
-        "owner_object_id": owner[inverse],
-        "min_mu": fc.min_mu[inverse],
-        "fc": fc.fc[inverse],
-        "collision": collision,
-        "fc_collision_free": fc_free,
-        "contacts_found": contacts.both_found[inverse],
-        "contacts_same_object": contacts.same_object[inverse],
-    }
-    point, normal, oid = contacts.point[inverse], contacts.normal[inverse], contacts.object_id[inverse]
-    for jaw in (0, 1):
-        k = jaw + 1
-        for a, axis in enumerate("xyz"):
-            data[f"contact{k}_{axis}"] = point[:, jaw, a]
-        for a, axis in enumerate("xyz"):
-            data[f"normal{k}_{axis}"] = normal[:, jaw, a]
-        data[f"contact{k}_object_id"] = oid[:, jaw]
-    angles = np.degrees(fc.angles[inverse])
-    data["angle1_deg"] = angles[:, 0]
-    data["angle2_deg"] = angles[:, 1]
-    data["collision_table"] = col_table
-    data["collision_object"] = col_object
+    poses = _strict_poses if cfg.mode == "strict" else graspnetapi.evaluate_poses
+    cols = poses(g, width, index, cfg)
+    data: dict[str, object] = {"set": sets}
+    for name in TABLE_COLUMNS[1:]:
+        data[name] = cols[name][inverse]
     table = pd.DataFrame(data, columns=TABLE_COLUMNS)
-    summary = summarize(table, index.object_ids.tolist(), SETS)
+    summary = summarize(table, index.object_ids.tolist(), SETS, view_kind=grasps.view_kind)
     return EvalResult(table=table, summary=summary)

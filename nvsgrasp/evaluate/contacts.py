@@ -18,7 +18,7 @@ import numpy as np
 
 from nvsgrasp.evaluate.scene import MeshIndex
 
-__all__ = ["JawContacts", "close_jaws"]
+__all__ = ["JawContacts", "close_jaws", "contact_columns"]
 
 
 @dataclass(frozen=True)
@@ -83,3 +83,21 @@ def close_jaws(tip_centers: np.ndarray, closing: np.ndarray, width: np.ndarray, 
         normal=nrm.reshape(2, n, 3).transpose(1, 0, 2).copy(),
         object_id=oid.reshape(2, n).T.copy(),
     )
+
+
+def contact_columns(contacts: JawContacts, angles_rad: np.ndarray) -> dict[str, np.ndarray]:
+    """The evaluation table's per-jaw columns (``contact{1,2}_{x,y,z}``, ``normal{1,2}_{x,y,z}``,
+    ``contact{1,2}_object_id``, then ``angle1_deg``, ``angle2_deg``) from the contacts and their (N, 2)
+    friction-cone angles in radians; both evaluation modes write them the same way."""
+    data: dict[str, np.ndarray] = {}
+    for jaw in (0, 1):
+        k = jaw + 1
+        for a, axis in enumerate("xyz"):
+            data[f"contact{k}_{axis}"] = contacts.point[:, jaw, a]
+        for a, axis in enumerate("xyz"):
+            data[f"normal{k}_{axis}"] = contacts.normal[:, jaw, a]
+        data[f"contact{k}_object_id"] = contacts.object_id[:, jaw]
+    angles = np.degrees(angles_rad)
+    data["angle1_deg"] = angles[:, 0]
+    data["angle2_deg"] = angles[:, 1]
+    return data

@@ -4,7 +4,7 @@ Public entry points (numpy in, numpy out):
 
 * :func:`fit_splat` -> :class:`FitResult` (SplaTAM-style mapping with known poses)
 * :func:`render_splat` -> :class:`RenderResult` (colour, depth, validity at any poses)
-* :func:`image_metrics` (PSNR, MS-SSIM, LPIPS (None), depth L1; SplaTAM's definitions)
+* :func:`image_metrics` (PSNR, MS-SSIM, LPIPS when given the network, depth L1, holes; SplaTAM's definitions)
 * :func:`score_renders` -> :class:`RenderScores` (a scene's renders against the dataset: metrics, seen masks)
 * :func:`rasterize` (differentiable torch rasterizer, one view)
 

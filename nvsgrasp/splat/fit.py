@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from pytorch_msssim import ssim
 
-from nvsgrasp.config import SplatConfig
+from nvsgrasp.config import SplatConfig, SplatFitConfig
 from nvsgrasp.geometry import as_pose, invert
 from nvsgrasp.splat.model import PARAM_KEYS, init_gaussians
 from nvsgrasp.splat.render import render_view, resolve_backend, resolve_device
@@ -85,7 +85,7 @@ def _check_inputs(rgbs, depths, poses, K) -> tuple[np.ndarray, np.ndarray, np.nd
     return rgbs, np.nan_to_num(depths.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0), poses, K
 
 
-def _iteration_shares(cfg: SplatConfig, M: int) -> list[int]:
+def _iteration_shares(cfg: SplatFitConfig, M: int) -> list[int]:
     total = cfg.iterations
     if M == 1:
         return [total]
@@ -98,7 +98,7 @@ def _iteration_shares(cfg: SplatConfig, M: int) -> list[int]:
     return shares
 
 
-def learning_rates(cfg: SplatConfig) -> dict[str, float]:
+def learning_rates(cfg: SplatFitConfig) -> dict[str, float]:
     """Adam learning rate per parameter: SplaTAM's mapping rates × ``lr_scale`` (opacity logits unscaled)."""
     return {
         "means": cfg.lr_means * cfg.lr_scale,
@@ -109,7 +109,7 @@ def learning_rates(cfg: SplatConfig) -> dict[str, float]:
     }
 
 
-def make_optimizer(params: dict[str, torch.Tensor], cfg: SplatConfig) -> torch.optim.Adam:
+def make_optimizer(params: dict[str, torch.Tensor], cfg: SplatFitConfig) -> torch.optim.Adam:
     """SplaTAM's mapping Adam: one parameter group per parameter, named by its key (``group["name"]``)."""
     lrs = learning_rates(cfg)
     groups = [{"params": [p], "lr": lrs[k], "name": k} for k, p in params.items()]
@@ -117,7 +117,7 @@ def make_optimizer(params: dict[str, torch.Tensor], cfg: SplatConfig) -> torch.o
 
 
 def mapping_loss(
-    rgb: torch.Tensor, depth_acc: torch.Tensor, gt_rgb: torch.Tensor, gt_depth: torch.Tensor, cfg: SplatConfig
+    rgb: torch.Tensor, depth_acc: torch.Tensor, gt_rgb: torch.Tensor, gt_depth: torch.Tensor, cfg: SplatFitConfig
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """SplaTAM's mapping loss of one rendered view; returns (total, colour term, depth term).
 
@@ -160,7 +160,7 @@ class _Views:
 
     def gaussians(self, view: int, mask: np.ndarray | None = None) -> dict[str, torch.Tensor]:
         """One Gaussian per valid ``init_stride`` grid pixel of ``view`` (where ``mask``), on the device."""
-        c = self.cfg
+        c = self.cfg.fit
         p = init_gaussians(self.rgbs[view], self.depths[view], self.poses[view], self.K, c.init_stride, mask,
                            c.isotropic, c.init_scale_stride)
         return {k: torch.as_tensor(p[k], device=self.device) for k in PARAM_KEYS}
@@ -221,7 +221,7 @@ def fit_splat(
         depths: (M, H, W) float32 depth, m; 0 = no depth.
         poses: (M, 4, 4) float64 T_scene←cam (OpenCV).
         K: (3, 3) intrinsics, px.
-        cfg: splat stage config.
+        cfg: the splat config: its rasterizer settings and its ``fit`` section.
         callback: optional ``callback(iterations_done, params)``, called before the first iteration,
             every ``callback_every`` iterations and after the last (for fit-quality curves); its time
             is not counted in ``history['elapsed_s']``.
@@ -234,20 +234,20 @@ def fit_splat(
         ValueError: inputs with wrong shapes/dtypes, invalid poses or a first view without depth.
 
     Example:
-        >>> fit = fit_splat(rgbs, depths, poses, scene.K, SplatConfig(iterations=100))
+        >>> fit = fit_splat(rgbs, depths, poses, scene.K, SplatConfig(fit=SplatFitConfig(iterations=100)))
         >>> fit.params["means"].shape[1], fit.history["loss"].shape
         (3, (100,))
     """
     rgbs, depths, poses, K = _check_inputs(rgbs, depths, poses, K)
     M = len(rgbs)
     device = resolve_device(cfg)
-    rng = np.random.default_rng(cfg.seed)
+    rng = np.random.default_rng(cfg.fit.seed)
     t_start = time.perf_counter()
     views = _Views(rgbs, depths, poses, K, cfg, device, resolve_backend(cfg, device))
-    strategy = SplaTAMStrategy(cfg, depths[0])
+    strategy = SplaTAMStrategy(cfg.fit, depths[0])
     params = {k: torch.nn.Parameter(v) for k, v in views.gaussians(0).items()}
-    optimizer = make_optimizer(params, cfg)
-    shares = _iteration_shares(cfg, M)
+    optimizer = make_optimizer(params, cfg.fit)
+    shares = _iteration_shares(cfg.fit, M)
     hist = _History(sum(shares), M, t_start, callback, callback_every)
     hist.num_added[0] = params["means"].shape[0]
     init_time = time.perf_counter() - t_start
@@ -262,7 +262,7 @@ def fit_splat(
             t0 = time.perf_counter()
             v = int(rng.integers(0, t + 1))
             rgb, depth_acc, _ = views.render(params, v)
-            losses = mapping_loss(rgb, depth_acc, views.gt_rgb[v], views.gt_depth[v], cfg)
+            losses = mapping_loss(rgb, depth_acc, views.gt_rgb[v], views.gt_depth[v], cfg.fit)
             optimizer.zero_grad(set_to_none=True)
             losses[0].backward()
             strategy.step_post_backward(params, optimizer, i)

@@ -15,14 +15,22 @@
   be reconstructed by any fit; ``psnr_seen`` / ``depth_l1_seen`` are the same metrics with the mask
   narrowed to the seen pixels (so they measure the fit, the all-pixel figures measure the fit and the
   views' coverage). The mask depends on GT geometry only, never on the render.
-* LPIPS: None. SplaTAM uses AlexNet-LPIPS (torchmetrics); its backbone weights come from
-  torchvision's download server, which no PyPI package ships, so it cannot be had offline here.
-  It is reported as unavailable, never approximated.
+* LPIPS: SplaTAM's AlexNet-LPIPS (torchmetrics ``LearnedPerceptualImagePatchSimilarity(net_type="alex",
+  normalize=True)``) on the masked images clamped to [0, 1]: :class:`nvsgrasp.splat.lpips.LPIPS`,
+  passed in as ``lpips`` (its weights are files the caller reads). None when not passed (no weights)
+  or when the image is too small for AlexNet; never approximated.
+* Hole fraction (SplaTAM's ``eval_nvs``): a *hole* is a pixel with GT depth that the render leaves
+  empty, i.e. whose silhouette is not above the validity threshold (``presence_sil_mask =
+  silhouette > sil_thres``, sil_thres 0.5 = ``splat.render.valid_alpha``); ``hole_fraction`` =
+  holes / (H·W), all pixels in the denominator. ``eval_nvs`` skips a novel view whose holes exceed
+  0.1 % of its pixels (``splat.render.nvs_max_hole_fraction``, applied in
+  :func:`nvsgrasp.splat.scoring.score_renders`).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -145,8 +153,11 @@ def image_metrics(
     rgb_gt: np.ndarray,
     depth_gt: np.ndarray,
     seen: np.ndarray | None = None,
+    valid_pred: np.ndarray | None = None,
+    lpips: Callable[[np.ndarray, np.ndarray], float | None] | None = None,
+    depth_acc: np.ndarray | None = None,
 ) -> dict[str, float | int | None]:
-    """PSNR, MS-SSIM, LPIPS and depth L1 of one rendered view against its ground truth.
+    """PSNR, MS-SSIM, LPIPS, depth L1 and hole fraction of one rendered view against its ground truth.
 
     Args:
         rgb_pred, rgb_gt: (H, W, 3) uint8 (or float in [0, 1]) colour images.
@@ -154,11 +165,20 @@ def image_metrics(
         seen: optional (H, W) bool (:func:`seen_mask`): also report ``psnr_seen``, ``depth_l1_seen``
             (the same definitions with the mask narrowed to seen pixels) and ``seen_fraction`` (share
             of the GT-valid pixels that are seen).
+        valid_pred: (H, W) bool, the render's valid pixels (silhouette > ``valid_alpha``,
+            ``RenderResult.valid``); default ``depth_pred > 0`` (the render's depth is 0 exactly
+            where it is not valid).
+        lpips: LPIPS of two (H, W, 3) float images in [0, 1] (``nvsgrasp.splat.lpips.LPIPS.distance``),
+            called with the masked images; None = not computed.
+        depth_acc: optional (H, W) accumulated depth Σwᵢzᵢ, m (``RenderResult.depth_acc``): the depth
+            SplaTAM renders and scores (it does not divide by the silhouette); also report
+            ``depth_l1_acc``, its L1 over the GT-valid pixels.
 
     Returns:
         dict with ``psnr`` (dB), ``ms_ssim`` (None below 11 px), ``ms_ssim_levels`` (scales used),
-        ``lpips`` (always None, see the module docstring), ``depth_l1`` (m; None if no GT depth)
-        and ``valid_fraction`` (share of pixels with GT depth).
+        ``lpips`` (None without ``lpips``), ``depth_l1`` (m; None if no GT depth),
+        ``valid_fraction`` (share of pixels with GT depth) and ``hole_fraction`` (share of all
+        pixels with GT depth that the render leaves empty, SplaTAM's ``eval_nvs`` holes).
 
     Raises:
         ValueError: shapes that do not match or are not images (naming the argument).
@@ -166,7 +186,7 @@ def image_metrics(
     Example:
         >>> m = image_metrics(render.rgb[0], render.depth[0], scene.rgb(126), scene.depth(126))
         >>> sorted(m)
-        ['depth_l1', 'lpips', 'ms_ssim', 'ms_ssim_levels', 'psnr', 'valid_fraction']
+        ['depth_l1', 'hole_fraction', 'lpips', 'ms_ssim', 'ms_ssim_levels', 'psnr', 'valid_fraction']
     """
     p = _as_unit_rgb(rgb_pred, "rgb_pred")
     g = _as_unit_rgb(rgb_gt, "rgb_gt")
@@ -182,6 +202,9 @@ def image_metrics(
         seen = np.asarray(seen, bool)
         if seen.shape != valid.shape:
             raise ValueError(f"seen: expected shape {valid.shape} (the images' H, W), got {seen.shape}")
+    rendered = np.nan_to_num(dp) > 0 if valid_pred is None else np.asarray(valid_pred, bool)
+    if rendered.shape != valid.shape:
+        raise ValueError(f"valid_pred: expected shape {valid.shape} (the images' H, W), got {rendered.shape}")
     m = valid[..., None].astype(np.float64)
     pm, gm = p * m, g * m
     dpm = np.nan_to_num(dp) * valid
@@ -201,10 +224,16 @@ def image_metrics(
         "psnr": psnr,
         "ms_ssim": msv,
         "ms_ssim_levels": levels,
-        "lpips": None,
+        "lpips": None if lpips is None else lpips(np.clip(pm, 0.0, 1.0), np.clip(gm, 0.0, 1.0)),
         "depth_l1": depth_l1,
         "valid_fraction": n_valid / valid.size,
+        "hole_fraction": int((valid & ~rendered).sum()) / valid.size,
     }
+    if depth_acc is not None:
+        da = np.nan_to_num(np.asarray(depth_acc, dtype=np.float64))
+        if da.shape != valid.shape:
+            raise ValueError(f"depth_acc: expected shape {valid.shape} (the images' H, W), got {da.shape}")
+        out["depth_l1_acc"] = float(np.abs(da - dg)[valid].sum() / n_valid) if n_valid else None
     if seen is not None:
         sv = seen & valid
         out["psnr_seen"], out["depth_l1_seen"] = psnr_and_depth_l1(sv)

@@ -1,7 +1,7 @@
 """Render a fitted splat at any list of poses: colour (uint8), depth (float32 m) and a validity mask.
 
 Validity: a pixel is valid where the silhouette (accumulated opacity Σwᵢ = 1 − T_final) exceeds
-``SplatConfig.valid_alpha`` (0.5, SplaTAM's silhouette threshold). Depth there is the expected
+``splat.render.valid_alpha`` (0.5, SplaTAM's silhouette threshold). Depth there is the expected
 depth Σwᵢzᵢ / Σwᵢ (gsplat's "ED"), 0 elsewhere. Colour is Σwᵢcᵢ on a black background (as SplaTAM
 renders), clipped to [0, 1] and rounded to uint8; it is kept at invalid pixels too.
 """
@@ -29,12 +29,15 @@ class RenderResult:
         depth: (V, H, W) float32 expected depth, m; 0 where not valid.
         valid: (V, H, W) bool, silhouette > ``valid_alpha``.
         alpha: (V, H, W) float32 silhouette Σwᵢ in [0, 1].
+        depth_acc: (V, H, W) float32 accumulated depth Σwᵢzᵢ, m, at every pixel (SplaTAM's rendered
+            depth, which its evaluation scores; not stored: depth × alpha where valid).
     """
 
     rgb: np.ndarray
     depth: np.ndarray
     valid: np.ndarray
     alpha: np.ndarray
+    depth_acc: np.ndarray
 
 
 def resolve_device(cfg: SplatConfig) -> torch.device:
@@ -91,8 +94,8 @@ BYTES_PER_SAVED_ELEMENT = 8
 
 
 def saved_elements(cfg: SplatConfig) -> int:
-    """``cfg.backward_memory_mib`` as a number of composited elements the forward may keep."""
-    return int(cfg.backward_memory_mib * 2**20) // BYTES_PER_SAVED_ELEMENT
+    """``cfg.fit.backward_memory_mib`` as a number of composited elements the forward may keep."""
+    return int(cfg.fit.backward_memory_mib * 2**20) // BYTES_PER_SAVED_ELEMENT
 
 
 def params_to_tensors(params: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
@@ -153,6 +156,7 @@ def render_splat(
     rgb = np.zeros((V, height, width, 3), np.uint8)
     depth = np.zeros((V, height, width), np.float32)
     alpha = np.zeros((V, height, width), np.float32)
+    depth_acc = np.zeros((V, height, width), np.float32)
     Kt = torch.as_tensor(K)
     with torch.no_grad():
         for v in range(V):
@@ -160,6 +164,7 @@ def render_splat(
             c, d, a = render_view(tensors, T_cam_scene, Kt, width, height, cfg, backend)
             rgb[v] = (c.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
             ed = d / a.clamp_min(1e-10)
-            depth[v] = torch.where(a > cfg.valid_alpha, ed, torch.zeros_like(ed)).cpu().numpy()
+            depth[v] = torch.where(a > cfg.render.valid_alpha, ed, torch.zeros_like(ed)).cpu().numpy()
             alpha[v] = a.cpu().numpy()
-    return RenderResult(rgb=rgb, depth=depth, valid=alpha > cfg.valid_alpha, alpha=alpha)
+            depth_acc[v] = d.cpu().numpy()
+    return RenderResult(rgb=rgb, depth=depth, valid=alpha > cfg.render.valid_alpha, alpha=alpha, depth_acc=depth_acc)

@@ -10,7 +10,7 @@ so the optimiser's per-row state (Adam's ``exp_avg`` and ``exp_avg_sq``) must ch
   (densification).
 
 :class:`SplaTAMStrategy` decides when and what: densification when a view is added, pruning every
-``prune_every`` iterations of a view's loop up to ``prune_until``, settings from :class:`SplatConfig`
+``prune_every`` iterations of a view's loop up to ``prune_until``, settings from :class:`SplatFitConfig`
 (docs/splat.md, Fit).
 """
 
@@ -23,7 +23,7 @@ from functools import partial
 import numpy as np
 import torch
 
-from nvsgrasp.config import SplatConfig
+from nvsgrasp.config import SplatFitConfig
 
 #: Per-row state tensors of Adam (the scalar ``step`` is shared by all rows and left as it is).
 _ROW_STATE = ("exp_avg", "exp_avg_sq")
@@ -79,7 +79,7 @@ def _with_zero_rows(state: torch.Tensor, n: int) -> torch.Tensor:
     return torch.cat([state, state.new_zeros((n, *state.shape[1:]))])
 
 
-def densify_mask(alpha: np.ndarray, depth_acc: np.ndarray, gt: np.ndarray, cfg: SplatConfig) -> np.ndarray:
+def densify_mask(alpha: np.ndarray, depth_acc: np.ndarray, gt: np.ndarray, cfg: SplatFitConfig) -> np.ndarray:
     """SplaTAM's ``add_new_gaussians`` mask (docs/splat.md, Fit), (H, W) bool.
 
     True where GT depth > 0 and either the rendered silhouette ``alpha`` < ``cfg.densify_silhouette``
@@ -103,7 +103,7 @@ class SplaTAMStrategy:
         first_depth: (H, W) depth of view 0, m: scene radius = its maximum / ``scene_radius_depth_ratio``.
     """
 
-    def __init__(self, cfg: SplatConfig, first_depth: np.ndarray) -> None:
+    def __init__(self, cfg: SplatFitConfig, first_depth: np.ndarray) -> None:
         self.cfg = cfg
         self.scene_radius = float(first_depth.max()) / cfg.scene_radius_depth_ratio
         self.max_log_scale = math.log(cfg.prune_big_fraction * self.scene_radius)

@@ -18,13 +18,14 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from nvsgrasp.postprocess import BRANCHES as POST_BRANCHES
 from storage import ArtifactStore
 
 pytestmark = pytest.mark.e2e
 
 ROOT = Path(__file__).resolve().parents[2]
 PREFECT = [sys.executable, "-m", "prefect"]
-BRANCHES = ("raw", "nms", "cluster")
+BRANCHES = tuple(POST_BRANCHES)  # every declared branch: raw, nms, nms30, cluster
 
 
 def _free_port() -> int:
@@ -124,7 +125,7 @@ def test_deployment_run_completes(prefect_stack):
     # run.json and every artifact it names: manifest present, payload sha256 verified
     (run_json,) = artifacts.glob("runs/*/run.json")
     doc = json.loads(run_json.read_text())
-    assert set(doc) == {"run_key", "created", "dataset", "profile", "config", "scenes", "report"}
+    assert set(doc) == {"run_key", "created", "dataset", "profile", "config", "scenes", "readings", "report"}
     assert doc["profile"] == "smoke" and Path(doc["dataset"]).parent == artifacts / "datasets"
     assert list(doc["scenes"]) == ["0000"] and doc["scenes"]["0000"]["status"] == "completed"
     store = ArtifactStore(artifacts)

@@ -29,7 +29,9 @@ def scene_grasps():
     miss_near_b = grasps(TOP, [0.2, 0.1, 0.05], set_name="real")  # misses, nearest object 20
     on_b_in_table = grasps(frame((1, 0, 0), (0, 1, 0)), [0.18, 0, 0.005], depth=0.02, set_name="nvs")  # FC, hits table
     both = concat([g.with_extra(set=np.full(1, "real+nvs", object)) for g in (on_a, miss_near_b, on_b_in_table)])
-    return concat([on_a, miss_near_b, on_b_in_table, both])
+    g = concat([on_a, miss_near_b, on_b_in_table, both])
+    kinds = np.array(["real", "real", "novel", "real", "real", "novel"], object)  # the nvs grasp is from a novel view
+    return type(g)(**{**g._fields(), "view_kind": kinds})
 
 
 def test_table_rows_follow_input_order_with_owner_and_flags():
@@ -49,9 +51,27 @@ def test_summary_counts_and_coverage_per_set():
     assert list(s.columns) == SUMMARY_COLUMNS
     s = s.set_index("set")
     assert list(s.index) == ["real", "nvs", "real+nvs"]
-    assert s.loc["real"].tolist() == [2, 1, 1, 2, 1, 0.5, 1, 0.5]
-    assert s.loc["nvs"].tolist() == [1, 1, 0, 2, 1, 0.5, 0, 0.0]
-    assert s.loc["real+nvs"].tolist() == [3, 2, 1, 2, 2, 1.0, 1, 0.5]
+    # n_grasps, n_fc, n_fc_collision_free, n_objects, n_covered, coverage, n_covered_collision_free,
+    # coverage_collision_free, then by provenance: n_fc_novel, n_covered_novel_only and their collision-free twins
+    assert s.loc["real"].tolist() == [2, 1, 1, 2, 1, 0.5, 1, 0.5, 0, 0, 0, 0]
+    assert s.loc["nvs"].tolist() == [1, 1, 0, 2, 1, 0.5, 0, 0.0, 1, 1, 0, 0]
+    # real+nvs: object 20 is covered only by the novel-view grasp (which collides with the table)
+    assert s.loc["real+nvs"].tolist() == [3, 2, 1, 2, 2, 1.0, 1, 0.5, 1, 1, 0, 0]
+
+
+def test_provenance_counts_objects_only_novel_views_cover():
+    from nvsgrasp.evaluate.coverage import summarize
+
+    table = pd.DataFrame({"set": ["real+nvs"] * 5, "owner_object_id": [1, 1, 2, 3, 3],
+                          "fc": [True, True, True, False, True], "fc_collision_free": [True, False, True, False, False]})
+    kind = np.array(["real", "novel", "novel", "novel", "novel"])
+    row = summarize(table, [1, 2, 3, 4], ["real+nvs"], view_kind=kind).iloc[0]
+    assert (row.n_fc_novel, row.n_covered_novel_only) == (3, 2)  # objects 2 and 3; object 1 has a real FC grasp
+    assert (row.n_fc_collision_free_novel, row.n_covered_collision_free_novel_only) == (1, 1)  # object 2
+    without = summarize(table, [1, 2, 3, 4], ["real+nvs"]).iloc[0]
+    assert pd.isna(without.n_fc_novel) and without.n_fc == 4
+    with pytest.raises(ValueError, match="view_kind: 2 entries for 5 table rows"):
+        summarize(table, [1, 2], ["real+nvs"], view_kind=kind[:2])
 
 
 def test_empty_sets_get_zero_rows():

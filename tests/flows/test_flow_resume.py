@@ -21,11 +21,12 @@ import pytest
 from flow_helpers import manifests
 
 from nvsgrasp.config import build_config
+from nvsgrasp.postprocess import BRANCHES as POST_BRANCHES
 from storage import ArtifactStore, codecs
 from tasks.graph import artifact_names
 
 REPO = Path(__file__).resolve().parents[2]
-BRANCHES = ("raw", "nms", "cluster")
+BRANCHES = tuple(POST_BRANCHES)  # every declared branch: raw, nms, nms30, cluster
 STAGES = tuple(artifact_names(BRANCHES))  # load, views, splat, render, detect, post-<b>..., eval-<b>...
 TABLES = ("counts", "contributions", "reconstruction", "reconstruction_per_scene")
 
@@ -66,7 +67,8 @@ def _copy(base, tmp_path) -> Path:
 def test_base_run_outputs(base, smoke_dataset):
     result, root = base["result"], base["root"]
     doc = json.loads(Path(result["run_json"]).read_text())
-    assert set(doc) == {"run_key", "created", "dataset", "profile", "config", "scenes", "report"}
+    assert set(doc) == {"run_key", "created", "dataset", "profile", "config", "scenes", "readings", "report"}
+    assert doc["readings"] == []  # the smoke profile runs the base reading only (run.readings false)
     assert doc["dataset"] == str(smoke_dataset) and doc["profile"] == "smoke"
     assert doc["config"]["detect"]["detector"] == "contact_graspnet"
     assert sorted(doc["scenes"]) == ["0000", "0001"]

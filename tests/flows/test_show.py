@@ -19,9 +19,10 @@ from PIL import Image
 
 from nvsgrasp import report as rp
 from nvsgrasp.gripper import CATEGORY_COLORS, grasp_colors
+from nvsgrasp.postprocess import BRANCHES as POST_BRANCHES
 from storage import ArtifactStore, codecs
 
-BRANCHES = ("raw", "nms", "cluster")
+BRANCHES = tuple(POST_BRANCHES)  # every declared branch: raw, nms, nms30, cluster
 PICTURE_LINK = re.compile(r"\]\(([^()\s]+\.png)\)")
 
 
@@ -30,7 +31,8 @@ def run(prefect_api, smoke_dataset, tmp_path_factory):
     from flows.nvs_grasp import run_pipeline
 
     root = tmp_path_factory.mktemp("show") / "artifacts"
-    result = run_pipeline(dataset=str(smoke_dataset), num_scenes=1, profile="smoke", artifacts=str(root))
+    result = run_pipeline(dataset=str(smoke_dataset), num_scenes=1, profile="smoke", artifacts=str(root),
+                          config={"run": {"readings": True}})  # and the scene under the other readings
     doc = json.loads(Path(result["run_json"]).read_text())
     return {"root": root, "result": result, "doc": doc, "report": Path(result["report_dir"])}
 
@@ -187,3 +189,83 @@ def test_show_out_that_cannot_be_written(run, tmp_path, capsys):
     folder.mkdir()
     assert main(["show", "--scene", "0", "--artifacts", str(run["root"]), "--out", str(folder)]) == 2
     assert capsys.readouterr().err.startswith(f"nvsgrasp: error: --out {folder}: cannot write")
+
+
+def test_the_report_reads_no_dataset_image(run, tmp_path):
+    """The render stage reads every dataset image once and stores those the report shows: with the
+    scene's rgb/ and depth/ folders gone, a rebuilt report has the same pictures and 3-D scene."""
+    import shutil
+
+    from flows.nvs_grasp import rebuild_report
+    from nvsgrasp.data.graspnet import DatasetError
+
+    store, refs = _refs(run)
+    sc = codecs.read_loaded_scene(store, refs["load"])
+    r = codecs.read_render(store, refs["render"])
+    check, real = rp.shown_views(codecs.read_views(store, refs["views"]))
+    assert len(check) == rp.CHECK_VIEWS and len(real) == 3
+    assert sorted(r["gt_view_ids"].tolist()) == sorted(set(check + real))
+    for k, v in enumerate(r["gt_view_ids"]):  # the stored images are the dataset's, exactly
+        np.testing.assert_array_equal(r["gt_rgb"][k], sc.rgb(int(v)))
+        np.testing.assert_array_equal(r["gt_depth"][k], sc.depth(int(v)))
+
+    root = tmp_path / "artifacts"
+    shutil.copytree(run["root"], root)
+    pictures = ["render_vs_dataset.png", *(f"grasps_{b}.png" for b in BRANCHES), "scene_nms.glb"]
+    before = {n: (run["report"] / "scenes" / "0000" / n).read_bytes() for n in pictures}
+    cam = sc.root / "scenes" / "scene_0000" / sc.camera
+    hidden = [(cam / d, tmp_path / f"hidden_{d}") for d in ("rgb", "depth")]
+    for src, dst in hidden:
+        src.rename(dst)
+    try:
+        with pytest.raises(DatasetError):  # the dataset's images are really gone
+            sc.rgb(real[0])
+        report = Path(rebuild_report(str(root))).parent
+    finally:
+        for src, dst in hidden:
+            dst.rename(src)
+    for n in pictures:
+        assert (report / "scenes" / "0000" / n).read_bytes() == before[n], n
+
+
+def test_readings_share_the_cache_and_fill_the_sensitivity_table(run):
+    from nvsgrasp.readings import SENSITIVITY_COLUMNS
+
+    doc = run["doc"]
+    base = doc["scenes"]["0000"]["artifacts"]
+    got = {(r["fc_mode"], r["widths"]): r["scenes"]["0000"]["artifacts"] for r in doc["readings"]}
+    assert set(got) == {("graspnetapi", "reestimated"), ("strict", "network"), ("graspnetapi", "network")}
+
+    def keys(arts, prefix):
+        return {st: a["key"] for st, a in arts.items() if st.startswith(prefix)}
+
+    for (mode, widths), arts in got.items():
+        same = [st for st in arts if arts[st]["key"] == base[st]["key"]]
+        assert {"load", "views", "splat", "render"} <= set(same)  # fitted and rendered once for all readings
+        assert (keys(arts, "detect") == keys(base, "detect")) == (widths == "reestimated")
+        assert (keys(arts, "post-") == keys(base, "post-")) == (widths == "reestimated")
+        assert not set(keys(arts, "eval-").items()) & set(keys(base, "eval-").items())
+    # the graspnetapi readings' FC counts are that mode's, computed on the same grasps
+    store = ArtifactStore(run["root"])
+    api = got[("graspnetapi", "reestimated")]
+    _, s_api = codecs.read_eval(store, store.ref("eval-nms", "0000", api["eval-nms"]["key"]))
+    _, s_str = codecs.read_eval(store, store.ref("eval-nms", "0000", base["eval-nms"]["key"]))
+    assert (s_api["n_grasps"] == s_str["n_grasps"]).all() and not s_api["n_fc"].equals(s_str["n_fc"])
+
+    sens = pd.read_parquet(run["report"] / "sensitivity.parquet")
+    assert list(sens.columns) == SENSITIVITY_COLUMNS
+    assert len(sens) == 4 * len(BRANCHES) * 4  # (mode, widths) x branch x (collisions, contribution)
+    nms = sens[(sens.fc_mode == "strict") & (sens.widths == "reestimated") & (sens.branch == "nms")
+               & ~sens.collisions & (sens.contribution == "difference")].iloc[0]
+    contrib = pd.read_parquet(run["report"] / "contributions.parquet").set_index("branch")
+    assert nms.fc_added_mean == contrib.loc["nms", "fc_gain"] and nms.n_scenes == 1
+    md = (run["report"] / "report.md").read_text()
+    assert f"Under **{int(sens.holds.sum())} of {len(sens)} readings**" in md
+    # rebuilt from run.json alone, the table is the same
+    import shutil
+
+    from flows.nvs_grasp import rebuild_report
+    root = run["root"].parent / "rebuilt"
+    shutil.copytree(run["root"], root)
+    again = Path(rebuild_report(str(root))).parent
+    pd.testing.assert_frame_equal(pd.read_parquet(again / "sensitivity.parquet"), sens)

@@ -17,6 +17,7 @@ from nvsgrasp.postprocess import (
     leader_labels,
     nms_indices,
     pose_nms,
+    pose_nms30,
     postprocess,
     split_sets,
 )
@@ -115,6 +116,36 @@ def test_thresholds_are_strict_and_rotation_threshold_is_one_setting():
                         score=[1.0, 0.5])
     assert len(pose_nms(h, PostprocessConfig())) == 2  # paper: 15°
     assert len(pose_nms(h, PostprocessConfig(nms_rotation_deg=30))) == 1  # graspnetAPI: 30°
+
+
+def test_nms30_branch_is_pose_nms_at_graspnetapis_30_degrees():
+    h = GraspSet.create(rotation=[np.eye(3), rot_about([0, 0, 1], 20)], translation=[[0, 0, 0], [0.01, 0, 0]],
+                        score=[1.0, 0.5])
+    assert len(pose_nms(h, PostprocessConfig())) == 2 and len(pose_nms30(h, PostprocessConfig())) == 1
+    rng = np.random.default_rng(3)
+    n = 400
+    g = GraspSet.create(rotation=Rotation.random(n, random_state=4).as_matrix(),
+                        translation=rng.uniform(-0.05, 0.05, (n, 3)), score=rng.uniform(0, 1, n))
+    cfg = PostprocessConfig()
+    at30 = pose_nms30(g, cfg)
+    np.testing.assert_array_equal(at30.score, pose_nms(g, PostprocessConfig(nms_rotation_deg=30)).score)
+    assert len(at30) < len(pose_nms(g, cfg))  # a wider angle suppresses more
+    assert "nms30" in BRANCHES
+
+
+def test_each_branch_keys_only_the_settings_it_uses():
+    base = PostprocessConfig()
+    assert base.key_config("raw") == {}
+    assert base.key_config("nms30") == {"nms_translation_m": 0.03, "nms30_rotation_deg": 30.0}
+    tuned = PostprocessConfig(cluster_translation_m=0.08, nms30_rotation_deg=45)
+    assert tuned.key_config("nms") == base.key_config("nms")  # tuning others keeps nms's cached results
+    assert tuned.key_config("cluster") != base.key_config("cluster")
+    assert tuned.key_config("nms30") != base.key_config("nms30")
+    assert set(BRANCHES) == {"raw", "nms", "nms30", "cluster"}
+    for b in BRANCHES:
+        base.key_config(b)
+    with pytest.raises(ValueError, match="no post-processing settings declared"):
+        base.key_config("bogus")
 
 
 def test_no_jaw_symmetry_folding():

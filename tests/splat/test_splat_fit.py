@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from nvsgrasp.config import PROFILES, SplatConfig, build_config
+from nvsgrasp.config import (
+    _SPLAT_SECTIONS,
+    PROFILES,
+    SplatConfig,
+    SplatFitConfig,
+    SplatRenderConfig,
+    build_config,
+)
 from nvsgrasp.data.graspnet import load_scene
 from nvsgrasp.data.synthetic import generate_dataset
 from nvsgrasp.splat import fit_splat, image_metrics, init_gaussians, render_splat
@@ -17,6 +24,16 @@ torch.set_num_threads(2)
 
 REAL = [126, 128, 130]
 HELD_OUT = [127, 129]
+
+
+def _cfg(**fields) -> SplatConfig:
+    """A SplatConfig from flat field names, each put in its section (rasterizer, fit or render)."""
+    sections: dict[str, dict] = {"fit": {}, "render": {}}
+    top = {}
+    for name, value in fields.items():
+        section = _SPLAT_SECTIONS.get(name)
+        (sections[section] if section else top)[name] = value
+    return SplatConfig(**top, fit=SplatFitConfig(**sections["fit"]), render=SplatRenderConfig(**sections["render"]))
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +59,8 @@ def _held_out_psnr(params, s, cfg):
 
 
 def test_fit_improves_held_out_psnr(scene):
-    cfg = SplatConfig(device="cpu", iterations=90, init_stride=1, lr_scale=4.0)
-    init = fit_splat(scene["rgbs"], scene["depths"], scene["poses"], scene["scene"].K, cfg.model_copy(update={"iterations": 0}))
+    cfg = _cfg(device="cpu", iterations=90, init_stride=1, lr_scale=4.0)
+    init = fit_splat(scene["rgbs"], scene["depths"], scene["poses"], scene["scene"].K, _cfg(device="cpu", iterations=0, init_stride=1, lr_scale=4.0))
     fit = fit_splat(scene["rgbs"], scene["depths"], scene["poses"], scene["scene"].K, cfg)
     p0, d0 = _held_out_psnr(init.params, scene, cfg)
     p1, d1 = _held_out_psnr(fit.params, scene, cfg)
@@ -60,7 +77,7 @@ def test_fit_improves_held_out_psnr(scene):
 
 
 def test_fit_is_deterministic_and_savable(scene, tmp_path):
-    cfg = SplatConfig(device="cpu", iterations=6, init_stride=2, seed=3)
+    cfg = _cfg(device="cpu", iterations=6, init_stride=2, seed=3)
     a = fit_splat(scene["rgbs"], scene["depths"], scene["poses"], scene["scene"].K, cfg)
     b = fit_splat(scene["rgbs"], scene["depths"], scene["poses"], scene["scene"].K, cfg)
     for k in a.params:
@@ -72,26 +89,26 @@ def test_fit_is_deterministic_and_savable(scene, tmp_path):
 
 
 def test_anisotropic_fit_runs(scene):
-    cfg = SplatConfig(device="cpu", iterations=4, init_stride=3, isotropic=False)
+    cfg = _cfg(device="cpu", iterations=4, init_stride=3, isotropic=False)
     fit = fit_splat(scene["rgbs"], scene["depths"], scene["poses"], scene["scene"].K, cfg)
     assert fit.params["log_scales"].shape[1] == 3
     assert not np.allclose(fit.params["quats"], [1, 0, 0, 0])  # rotations are optimised
 
 
 def test_pruning_removes_transparent_gaussians(scene):
-    cfg = SplatConfig(device="cpu", iterations=1, init_stride=2, prune_opacity=0.6)  # init opacity 0.5
+    cfg = _cfg(device="cpu", iterations=1, init_stride=2, prune_opacity=0.6)  # init opacity 0.5
     fit = fit_splat(scene["rgbs"][:1], scene["depths"][:1], scene["poses"][:1], scene["scene"].K, cfg)
     assert len(fit.params["means"]) == 0
 
 
 def test_render_outputs_and_validity(scene):
     sc = scene["scene"]
-    cfg = SplatConfig(device="cpu")
+    cfg = _cfg(device="cpu")
     params = init_gaussians(scene["rgbs"][1], scene["depths"][1], scene["poses"][1], sc.K, stride=1)
     r = render_splat(params, sc.poses[[128, 0]], sc.K, sc.width, sc.height, cfg)
     assert r.rgb.shape == (2, 36, 64, 3) and r.rgb.dtype == np.uint8
     assert r.depth.dtype == np.float32 and r.valid.dtype == bool
-    assert np.array_equal(r.valid, r.alpha > cfg.valid_alpha)
+    assert np.array_equal(r.valid, r.alpha > cfg.render.valid_alpha)
     assert np.all(r.depth[~r.valid] == 0) and np.all(r.depth[r.valid] > 0)
     # At its own pose the init reproduces the depth image where it is valid. At 64×36 a pixel spans
     # about 1.5 cm of the slanted table and compositing favours the nearer neighbours, hence 3 cm.
@@ -114,11 +131,11 @@ def test_densify_mask_known_answer():
     depth_acc[0, 2] = 3.0  # model far behind the GT surface (error 2 > 50 × median 0) -> densify
     depth_acc[0, 3] = 0.2  # model in front of the GT: not a densification cue
     expect = [True, False, True] + [False] * (n - 3)
-    assert densify_mask(alpha, depth_acc, gt, SplatConfig()).tolist() == [expect]
+    assert densify_mask(alpha, depth_acc, gt, _cfg().fit).tolist() == [expect]
 
 
 def test_bad_inputs_name_the_argument(scene):
-    sc, cfg = scene["scene"], SplatConfig(device="cpu", iterations=1)
+    sc, cfg = scene["scene"], _cfg(device="cpu", iterations=1)
     with pytest.raises(ValueError, match="rgbs: expected"):
         fit_splat(scene["rgbs"].astype(np.float32), scene["depths"], scene["poses"], sc.K, cfg)
     with pytest.raises(ValueError, match="depths: expected shape"):
@@ -135,19 +152,19 @@ def test_bad_inputs_name_the_argument(scene):
         render_splat({"means": np.zeros((1, 3))}, sc.poses[:1], sc.K, 64, 36, cfg)
     with pytest.raises(ValueError, match="gsplat"):
         render_splat(init_gaussians(scene["rgbs"][0], scene["depths"][0], scene["poses"][0], sc.K, stride=8),
-                     sc.poses[:1], sc.K, 64, 36, SplatConfig(device="cpu", backend="gsplat"))
+                     sc.poses[:1], sc.K, 64, 36, _cfg(device="cpu", backend="gsplat"))
 
 
 def test_iteration_shares():
-    assert _iteration_shares(SplatConfig(iterations=100), 3) == [33, 33, 34]
-    assert _iteration_shares(SplatConfig(iterations=100, iterations_first_view=10), 3) == [10, 45, 45]
-    assert _iteration_shares(SplatConfig(iterations=100, mapping="joint"), 3) == [0, 0, 100]
-    assert _iteration_shares(SplatConfig(iterations=7), 1) == [7]
+    assert _iteration_shares(_cfg(iterations=100).fit, 3) == [33, 33, 34]
+    assert _iteration_shares(_cfg(iterations=100, iterations_first_view=10).fit, 3) == [10, 45, 45]
+    assert _iteration_shares(_cfg(iterations=100, mapping="joint").fit, 3) == [0, 0, 100]
+    assert _iteration_shares(_cfg(iterations=7).fit, 1) == [7]
 
 
 def test_joint_mapping_adds_every_view_before_optimising(scene):
     # prune_big_fraction: at 64x36 a stride-2 footprint exceeds SplaTAM's 0.1 x scene radius
-    cfg = SplatConfig(device="cpu", iterations=3, init_stride=2, mapping="joint", prune_big_fraction=10.0)
+    cfg = _cfg(device="cpu", iterations=3, init_stride=2, mapping="joint", prune_big_fraction=10.0)
     fit = fit_splat(scene["rgbs"], scene["depths"], scene["poses"], scene["scene"].K, cfg)
     assert fit.history["view_start_iteration"].tolist() == [0, 0, 0]
     assert fit.history["num_gaussians"][0] == fit.history["num_added"].sum()
@@ -227,8 +244,8 @@ def test_append_gaussians_adds_rows_with_zero_adam_state():
 
 
 def test_strategy_prunes_on_schedule_and_add_view_resets_adam():
-    cfg = SplatConfig(prune_opacity=0.4, prune_every=5, prune_until=10, prune_big_fraction=10.0)
-    strategy = SplaTAMStrategy(cfg, np.full((2, 2), 3.0))
+    cfg = _cfg(prune_opacity=0.4, prune_every=5, prune_until=10, prune_big_fraction=10.0)
+    strategy = SplaTAMStrategy(cfg.fit, np.full((2, 2), 3.0))
     logits = torch.tensor([0.0, -1.0, 1.0, -2.0])  # opacities 0.5, 0.27, 0.73, 0.12
     params = {"means": torch.nn.Parameter(torch.zeros(4, 3)), "log_scales": torch.nn.Parameter(torch.full((4, 1), -3.0)),
               "opacity_logits": torch.nn.Parameter(logits.clone())}

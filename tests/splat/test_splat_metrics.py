@@ -155,3 +155,127 @@ def test_seen_metrics_narrow_the_mask():
     assert m["psnr"] == pytest.approx(-10 * math.log10(0.125)) and m["depth_l1"] == pytest.approx(0.5)
     with pytest.raises(ValueError, match="seen"):
         image_metrics(pred, d_pred, gt, depth, seen=seen[:5])
+
+
+# ---------------------------------------------------------------------- holes (SplaTAM eval_nvs) and LPIPS
+def test_hole_fraction_counts_gt_pixels_the_render_leaves_empty_over_all_pixels():
+    gt = _gray(10, 20, 0.5)
+    depth = np.ones((10, 20))
+    depth[:, :4] = 0.0  # no GT depth: never a hole, rendered or not
+    d_pred = np.ones((10, 20))
+    d_pred[:, :6] = 0.0  # the render is empty in the first 6 columns: columns 4 and 5 are holes
+    m = image_metrics(gt, d_pred, gt, depth)
+    assert m["hole_fraction"] == pytest.approx(2 * 10 / 200)  # all H·W pixels in the denominator
+    # The render's own validity mask, when given, decides instead of its depth.
+    valid = np.ones((10, 20), bool)
+    valid[0, 10] = False
+    assert image_metrics(gt, d_pred, gt, depth, valid_pred=valid)["hole_fraction"] == pytest.approx(1 / 200)
+    assert image_metrics(gt, depth, gt, depth)["hole_fraction"] == 0.0
+    with pytest.raises(ValueError, match="valid_pred"):
+        image_metrics(gt, d_pred, gt, depth, valid_pred=valid[:5])
+
+
+def test_lpips_is_called_with_the_masked_images_clamped_to_unit_range():
+    rng = np.random.default_rng(1)
+    pred = rng.uniform(-0.2, 1.2, (8, 8, 3))
+    gt = rng.uniform(0, 1, (8, 8, 3))
+    depth = np.ones((8, 8))
+    depth[:2] = 0.0
+    seen = []
+
+    def fake_lpips(a, b):
+        seen.append((a, b))
+        return 0.25
+
+    assert image_metrics(pred, depth, gt, depth, lpips=fake_lpips)["lpips"] == 0.25
+    a, b = seen[0]
+    assert (a[:2] == 0).all() and (b[:2] == 0).all()  # SplaTAM: LPIPS of the depth-masked images
+    np.testing.assert_array_equal(a[2:], np.clip(pred[2:], 0, 1))
+    np.testing.assert_array_equal(b[2:], gt[2:])
+
+
+def _scoring_case():
+    """4 views of 40x50 px: a real view, novel views with 0.1 % and 0.15 % holes, a novel view without GT."""
+    import pandas as pd
+
+    h, w = 40, 50  # 2000 px: 0.1 % = 2 holes
+    views = pd.DataFrame({"view_id": [1, 2, 3, 4], "kind": ["real", "novel", "novel", "novel"],
+                          "has_gt": [True, True, True, False]})
+    rgb = np.full((4, h, w, 3), 128, np.uint8)
+    depth = np.ones((4, h, w), np.float32)
+    valid = np.ones((4, h, w), bool)
+    valid[1].reshape(-1)[:2] = False  # 2 holes = 0.1 %: eval_nvs keeps it (it skips > 0.1 %)
+    valid[2].reshape(-1)[:3] = False  # 3 holes = 0.15 %: skipped
+    depth[~valid] = 0.0
+    poses = np.stack([np.eye(4)] * 4)
+    K = np.array([[50.0, 0, 24.5], [0, 50.0, 19.5], [0, 0, 1]])
+    return rgb, depth, valid, poses, K, views, (lambda v: np.full((h, w, 3), 128, np.uint8)), (
+        lambda v: np.ones((h, w), np.float32))
+
+
+def test_score_renders_marks_the_novel_views_eval_nvs_keeps():
+    from nvsgrasp.splat.scoring import score_renders
+
+    rgb, depth, valid, poses, K, views, gt_rgb, gt_depth = _scoring_case()
+    s = score_renders(rgb, depth, poses, K, views, gt_rgb, gt_depth, valid=valid, lpips_note="no AlexNet weights at /x")
+    m = s.metrics.set_index("view_id")
+    assert list(m.index) == [1, 2, 3]  # view 4 has no dataset image
+    np.testing.assert_allclose(m["hole_fraction"], [0.0, 0.001, 0.0015])
+    assert m["nvs_eval"].tolist() == [False, True, False] and m["nvs_eval"].dtype == bool  # real views: False
+    assert m["lpips"].isna().all() and set(m["lpips_note"]) == {"no AlexNet weights at /x"}
+    assert s.summary["n_novel_scored"] == 2 and s.summary["n_novel_eval_nvs"] == 1
+    assert s.summary["mean_hole_fraction_novel_eval_nvs"] == pytest.approx(0.001)
+    assert not any(k.startswith("mean_lpips") for k in s.summary)  # NaN means stay out of the manifest
+    # A stricter rule keeps no novel view; with an LPIPS function every view has a value and no note.
+    strict = score_renders(rgb, depth, poses, K, views, gt_rgb, gt_depth, valid=valid, nvs_max_hole_fraction=0.0)
+    assert not strict.metrics["nvs_eval"].any()
+    scored = score_renders(rgb, depth, poses, K, views, gt_rgb, gt_depth, valid=valid, lpips=lambda a, b: 0.5)
+    assert (scored.metrics["lpips"] == 0.5).all() and (scored.metrics["lpips_note"] == "").all()
+    assert scored.summary["mean_lpips_real"] == 0.5
+
+
+def test_report_leads_with_the_real_views_in_splatams_units_and_counts_the_survivors():
+    from nvsgrasp import report as rp
+    from nvsgrasp.splat.scoring import score_renders
+
+    rgb, depth, valid, poses, K, views, gt_rgb, gt_depth = _scoring_case()
+    metrics = score_renders(rgb, depth, poses, K, views, gt_rgb, gt_depth, valid=valid,
+                            lpips_note="no AlexNet weights at /x/alexnet-owt-7be5be79.pth").metrics
+    metrics.loc[metrics["kind"] == "real", "depth_l1"] = 0.0016  # 0.16 cm, the expected depth's
+    metrics.loc[metrics["kind"] == "real", "depth_l1_acc"] = 0.0012  # 0.12 cm, SplaTAM's accumulated depth
+    results = [rp.SceneResult("0000", {}, metrics), rp.SceneResult("0001", {}, metrics)]
+    per_scene, recon = rp.reconstruction_table(results)
+    by = recon.set_index("kind")
+    assert list(recon["kind"]) == ["all", "novel", "novel_eval_nvs", "real"]
+    assert per_scene.groupby("scene").size().tolist() == [4, 4]
+    assert by.loc["novel_eval_nvs", "n_views"] == 2 and by.loc["novel", "n_views"] == 4
+    assert by.loc["novel", "hole_fraction"] == pytest.approx(0.00125)
+    md = "\n".join(rp.reconstruction_markdown(results, recon))
+    lead = md[md.index("| views |"):]
+    assert lead.index("paper") < lead.index("real views") < lead.index("novel views, all") < lead.index("`eval_nvs` keeps")
+    assert "| 30.608 | 0.984 | 0.053 | 0.105 |" in md
+    # SplaTAM's depth L1 scores the accumulated depth (0.12 cm); the expected depth's (0.16 cm) beside it
+    assert "| real views (SplaTAM `eval`: the mapped frames) | 2 | inf | 1.000 | – | 0.120 | 0.160 |" in md
+    assert "2 of 4 novel views survive `eval_nvs`'s hole rule" in md
+    assert md.count("LPIPS not computed: no AlexNet weights at /x/alexnet-owt-7be5be79.pth.") == 1
+    assert md.index("`eval_nvs` keeps") < md.index("Seen pixels (this project's own extra")
+    # Older metrics tables (no hole columns) still make a table, without the eval_nvs row.
+    old = metrics.drop(columns=["depth_l1_acc", "hole_fraction", "nvs_eval", "lpips_note"])
+    _, recon_old = rp.reconstruction_table([rp.SceneResult("0000", {}, old)])
+    assert "novel_eval_nvs" not in set(recon_old["kind"]) and recon_old["hole_fraction"].isna().all()
+    rep = rp.build_report(results, {}, ["raw"])
+    assert rep.markdown.count("## Reconstruction (paper Sec. IV-A)") == 1 and "2 of 4 novel views survive" in rep.markdown
+
+
+def test_depth_l1_acc_scores_the_accumulated_depth_as_splatam_does():
+    """SplaTAM scores Σwz (not divided by the silhouette): half-opaque depth 1 m against GT 1 m is 0.5 m off."""
+    rgb = np.zeros((20, 20, 3), np.uint8)
+    gt = np.ones((20, 20))
+    gt[:, :10] = 0  # no GT depth on the left half: not scored
+    alpha = np.full((20, 20), 0.5)
+    expected = np.ones((20, 20))  # Σwz / Σw
+    m = image_metrics(rgb, expected, rgb, gt, depth_acc=expected * alpha)
+    assert m["depth_l1"] == pytest.approx(0.0) and m["depth_l1_acc"] == pytest.approx(0.5)
+    assert "depth_l1_acc" not in image_metrics(rgb, expected, rgb, gt)
+    with pytest.raises(ValueError, match="depth_acc: expected shape"):
+        image_metrics(rgb, expected, rgb, gt, depth_acc=np.ones((3, 3)))

@@ -163,3 +163,20 @@ def test_gc_on_a_memory_root():
     views = f"{store.root}/scenes/0000/views"
     assert sorted(storage.gc(root)) == sorted([f"{views}/{K2}", f"{views}/.tmp-x"])
     assert [r["key"] for r in storage.list_artifacts(root)] == [K1]
+
+
+def test_gc_keeps_the_artifacts_of_a_runs_other_readings(tmp_path):
+    """A run's alternative readings (run.json ``readings``) use artifacts of their own: gc keeps them."""
+    store = _root(tmp_path)
+    rk = make_run_key("d", ["0000"], "smoke", {"v": 1})
+    write_run(store, {
+        "run_key": rk, "created": "2099-01-01T00:00:00+00:00", "dataset": "d", "profile": "smoke", "config": {},
+        "scenes": {"0000": {"status": "completed", "error": None,
+                            "artifacts": {"views": {"key": K1, "path": store.ref("views", "0000", K1).uri}}}},
+        "readings": [{"fc_mode": "graspnetapi", "widths": "reestimated", "overrides": {"evaluate": {"mode": "graspnetapi"}},
+                      "scenes": {"0000": {"status": "completed", "error": None,
+                                          "artifacts": {"views": {"key": K2, "path": store.ref("views", "0000", K2).uri}}}}}],
+        "report": None,
+    })
+    assert storage.gc(tmp_path, keep_runs=1) == [str(tmp_path / "scenes/0000/views" / K3)]
+    assert sorted(r["key"] for r in storage.list_artifacts(tmp_path)) == [K1, K2]
