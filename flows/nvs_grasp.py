@@ -32,7 +32,7 @@ from flows import progress
 from flows.prefect_server import prefect_api
 from flows.runners import make_task_runner
 from nvsgrasp.config import PipelineConfig, build_config, config_to_dict, merge_overrides
-from nvsgrasp.readings import Reading, alternative_readings, base_reading
+from nvsgrasp.readings import Reading, alternative_readings, base_reading, prerequisites
 from storage import ArtifactRef, ArtifactStore, make_run_key, scene_dir_name, write_run
 from storage.runs import list_runs, read_run
 from tasks import graph
@@ -236,12 +236,16 @@ def nvs_grasp(
                 update_progress_artifact(ui_progress, progress=100.0 * done / n_items)
                 observer.scene_finished(item, sched.failed.get(item))
                 log.info("%s %s (%d/%d)", item, "failed" if item in sched.failed else "finished", done, n_items)
-                if item in inputs and item not in sched.failed:  # a scene's base run: its other readings next
-                    for r, rcfg in reading_cfgs:
-                        sched.add(_reading_item(item, r), item, rcfg)
-                        waiting.insert(0, _reading_item(item, r))
-                elif item in inputs:  # a failed scene has no readings: count them as done
+                scene = sched.items[item][0]
+                if scene in sched.failed:  # a failed scene has no readings: count them as done
                     update_progress_artifact(ui_progress, progress=100.0 * (done + len(readings)) / n_items)
+                    continue
+                for r, rcfg in reading_cfgs:  # the scene's readings whose prerequisites are done, next
+                    it = _reading_item(scene, r)
+                    before = [_reading_item(scene, p) for p in prerequisites(r, readings)]
+                    if it not in sched.items and all(b in sched.items and sched.finished(b) for b in before):
+                        sched.add(it, scene, rcfg)
+                        waiting.insert(0, it)
 
     scene_failed = {s: e for s, e in sched.failed.items() if s in inputs}
     completed = {s: sched.refs[s] for s in sorted(sched.completed) if s in inputs}

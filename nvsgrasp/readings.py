@@ -105,6 +105,14 @@ def alternative_readings(cfg: PipelineConfig) -> list[Reading]:
     return out
 
 
+def prerequisites(reading: Reading, readings: Sequence[Reading]) -> list[Reading]:
+    """The readings among ``readings`` that change a strict part of what ``reading`` changes: run them
+    first and ``reading`` finds what it shares with them in the cache (graspnetapi with network widths
+    reuses the network-widths reading's detections instead of computing them beside it)."""
+    mine = set(reading.overrides)
+    return [r for r in readings if r is not reading and set(r.overrides) < mine]
+
+
 def _stats(v: np.ndarray) -> tuple[float, float, float]:
     return float(np.mean(v)), float(np.median(v)), float(np.mean(v > 0))
 

@@ -220,3 +220,21 @@ def test_inline_pictures_embeds_every_linked_picture_as_a_thumbnail():
     widths = {Image.open(io.BytesIO(base64.b64decode(u))).width for u in uris}
     assert max(widths) <= 800 and 800 in widths  # the wide picture became an 800 px thumbnail
     assert rp.thumbnail_png(b"not a png") == b"not a png"
+
+
+def test_alternative_readings_and_their_order():
+    from nvsgrasp.config import build_config
+    from nvsgrasp.readings import alternative_readings, base_reading, prerequisites
+
+    cfg = build_config("paper")
+    assert (base_reading(cfg).fc_mode, base_reading(cfg).widths) == ("strict", "reestimated")
+    alt = alternative_readings(cfg)
+    assert [r.name for r in alt] == ["graspnetapi", "network widths", "graspnetapi, network widths"]
+    assert alt[2].overrides == {"evaluate": {"mode": "graspnetapi"}, "detect": {"contact_graspnet": {"widths": "network"}}}
+    # the combined reading waits for both single ones, which share its evaluations' and detections' inputs
+    assert prerequisites(alt[2], alt) == alt[:2] and prerequisites(alt[0], alt) == []
+    # the analytic detector has no network widths: one other reading
+    assert [r.name for r in alternative_readings(build_config("paper", sets=["detect.detector=antipodal"]))] == [
+        "graspnetapi"]
+    # a run.json's config as plain data, older than the readings fields, reads as the default reading
+    assert base_reading({"detect": {"detector": "contact_graspnet"}, "evaluate": {}}).name == ""
