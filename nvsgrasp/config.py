@@ -469,10 +469,12 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         # Joint mapping, one Gaussian per pixel, SplaTAM's learning rates x4, 75 iterations: chosen on
         # bench_splat's fit curve (quality vs iterations and seconds) over the pixels some real view
         # sees; the figures and the command that prints them: docs/splat.md, "Fit quality vs
-        # iterations and seconds". The opacity logits' rate x4 too (0.2): better real-view PSNR and
-        # depth L1 at the same cost (docs/splat.md, "Reconstruction in SplaTAM's terms").
+        # iterations and seconds". Then, measured in SplaTAM's terms on the real views (docs/splat.md,
+        # "Reconstruction in SplaTAM's terms"): the opacity logits' rate x4 (0.2), the log-scales'
+        # x20 (0.02, then x lr_scale) and the depth term x3: +0.9 dB and depth L1 0.125 -> 0.099 cm
+        # on the 3 demo scenes, at the same cost.
         "splat": {"fit": {"iterations": 75, "init_stride": 1, "mapping": "joint", "lr_scale": 4.0,
-                          "lr_opacity_logits": 0.2}},
+                          "lr_opacity_logits": 0.2, "lr_log_scales": 0.02, "weight_depth": 3.0}},
     },
     # Small images, few iterations, the pretrained detector: seconds per scene, and still FC grasps
     # and covered objects in every scene, branch and set (tested; the figures are in docs/flow.md).
