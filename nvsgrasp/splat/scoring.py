@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from nvsgrasp.config import SplatRenderConfig
 from nvsgrasp.report import EXTRA_METRIC_COLUMNS
 from nvsgrasp.report import METRIC_COLUMNS as RENDER_METRICS  # the metrics table's columns, one home
 from nvsgrasp.splat.lpips import MIN_SIDE as LPIPS_MIN_SIDE
@@ -22,8 +23,9 @@ from nvsgrasp.splat.metrics import image_metrics, seen_mask
 #: Metrics averaged per view kind in the summary.
 SUMMARY_METRICS = ("psnr", "ms_ssim", "lpips", "depth_l1", "depth_l1_acc", "psnr_seen", "depth_l1_seen",
                    "hole_fraction")
-#: SplaTAM eval_nvs's rule: a novel view with more holes than this share of its pixels is not scored.
-NVS_MAX_HOLE_FRACTION = 0.001
+#: SplaTAM eval_nvs's rule: a novel view with more holes than this share of its pixels is not scored
+#: (the default of ``splat.render.nvs_max_hole_fraction``, one home).
+NVS_MAX_HOLE_FRACTION = SplatRenderConfig.model_fields["nvs_max_hole_fraction"].default
 
 
 @dataclass(frozen=True)
