@@ -48,12 +48,14 @@ def _dataset_images(store: ArtifactStore, scene: str, refs: Mapping[str, Artifac
 
 
 def scene_glb(store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef], branch: str,
-              grasp_set: str, max_points: int) -> tuple[bytes, dict[str, Any]]:
+              grasp_set: str, max_points: int, render: Mapping[str, np.ndarray] | None = None
+              ) -> tuple[bytes, dict[str, Any]]:
     """One scene as a .glb: object meshes at their poses, the real views' fused cloud, and the grippers
     of ``branch`` / ``grasp_set`` coloured by outcome (nvsgrasp.viz); also what it holds, for a summary.
 
     Reads the artifacts ``load`` (the meshes' paths and poses), ``views``, ``render`` (the real views'
-    dataset images), ``post-<branch>`` and ``eval-<branch>`` of ``refs``.
+    dataset images; ``render``: its arrays when the caller has read them already), ``post-<branch>``
+    and ``eval-<branch>`` of ``refs``.
     """
     from nvsgrasp.evaluate.scene import scene_meshes
     from nvsgrasp.gripper import grasp_categories
@@ -66,7 +68,8 @@ def scene_glb(store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef],
     sc = codecs.read_loaded_scene(store, refs["load"])
     real = views[views["kind"] == "real"]
     real_ids = real["view_id"].astype(int).tolist()
-    images = _dataset_images(store, scene, refs, codecs.read_render(store, refs["render"]), real_ids)
+    r = codecs.read_render(store, refs["render"]) if render is None else render
+    images = _dataset_images(store, scene, refs, r, real_ids)
     if images is None:
         raise ArtifactError(f"{scene}: the real views' images are neither in its render artifact nor readable "
                             f"from the dataset at {sc.root}")
@@ -116,7 +119,7 @@ def _scene_visuals(store: ArtifactStore, scene: str, refs: Mapping[str, Artifact
     if first is not None and f"post-{branch}" in refs and f"eval-{branch}" in refs:
         try:
             out[f"scenes/{scene}/scene_{branch}.glb"] = scene_glb(store, scene, refs, branch, "real+nvs",
-                                                                  VISUAL_GLB_POINTS)[0]
+                                                                  VISUAL_GLB_POINTS, render=r)[0]
         except (ArtifactError, OSError) as exc:  # e.g. the dataset's meshes are gone
             logger().warning("%s: no 3-D scene in the report (%s)", scene, exc)
     return out
