@@ -24,7 +24,7 @@ test: setup
 ## constraints.txt (then run `make test` and commit the file). torch stays at the pinned CPU wheel.
 lock:
 	@test -x $(BIN)/python || python3 -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade --upgrade-strategy eager "torch==2.13.0" -e ".[dev]" --config-settings editable_mode=compat
+	$(BIN)/python -m pip install -q --upgrade --upgrade-strategy eager "torch==2.13.0" -e ".[dev,dask]" --config-settings editable_mode=compat
 	$(BIN)/python -m pip install -q --upgrade --no-deps lpips
 	@{ echo "# The versions the test suite ran on; scripts/setup.sh installs with these. Regenerate: make lock"; \
 	  $(BIN)/python -m pip freeze --exclude-editable | sed -E 's/^(torch==[^+]+)\+.*/\1/' | grep -v '^nvsgrasp'; } > constraints.txt

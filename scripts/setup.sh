@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up nvsgrasp from nothing on a fresh Debian-like machine: system libraries, .venv/ at the repo
-# root, torch 2.13.0 (CPU), the project with its dev extra, lpips (LPIPS's linear weights, --no-deps) and
+# root, torch 2.13.0 (CPU), the project with its dev and dask extras, lpips (LPIPS's linear weights, --no-deps) and
 # the pretrained detector weights.
 # Idempotent and quick when everything is already there (a stamp file records the pyproject hash).
 set -euo pipefail
@@ -49,7 +49,7 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$want" ]; then
   # packages found on sys.path; the default (a finder consulted after sys.path) let any folder named
   # storage/, tasks/ or flows/ earlier on sys.path (a Dask worker's spill space, tests/storage/) shadow
   # them as namespace packages (tests/test_imports.py).
-  "${PIP[@]}" install -c constraints.txt -e ".[dev]" --config-settings editable_mode=compat
+  "${PIP[@]}" install -c constraints.txt -e ".[dev,dask]" --config-settings editable_mode=compat
   # lpips only for LPIPS's linear weights (its weights/v0.1/alex.pth; nvsgrasp/splat/lpips.py is the
   # network): --no-deps, as its torchvision and tqdm are never imported (tasks/lpips_weights.py).
   "${PIP[@]}" install --no-deps -c constraints.txt lpips  # the locked version (constraints.txt)
