@@ -18,7 +18,9 @@ deployments:
     description: >-
       The nvs-grasp pipeline on a laptop: a process work pool, the synthetic demo by default.
       Override parameters with -p, e.g. -p profile=smoke -p num_scenes=1.
-    entrypoint: flows/nvs_grasp.py:nvs_grasp
+    # A module path, not flows/nvs_grasp.py: Prefect loads a file path as a top-level module named
+    # nvs_grasp, which Dask workers cannot import (docs/flow.md, The deployment).
+    entrypoint: flows.nvs_grasp:nvs_grasp
     # The synthetic demo (README): 3 scenes of the built-in dataset, demo profile, ./artifacts.
     parameters:
       dataset: synthetic

@@ -24,6 +24,7 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
 
 from bench._machine import describe
+from nvsgrasp.config import PROFILES
 from tasks.graph import STAGES
 
 STAGE_ORDER = ["dataset", *(s.name for s in STAGES), "reduce"]  # task names, in the declared graph's order
@@ -65,7 +66,7 @@ def _one(label: str, kwargs: dict) -> tuple[float, dict, dict]:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--profile", default="demo", choices=["paper", "demo", "smoke"])
+    p.add_argument("--profile", default="demo", choices=list(PROFILES))
     p.add_argument("--num-scenes", type=int, default=None, help="default: the profile's synthetic_scenes")
     p.add_argument("--dataset", default="synthetic")
     p.add_argument("--artifacts", default=None, help="artifact root (default: a temporary folder, removed after)")

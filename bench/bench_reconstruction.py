@@ -8,7 +8,8 @@ views and their scores (nvsgrasp.splat.score_renders, with LPIPS when its weight
 tasks/lpips_weights.py), exactly as the splat and render stages compute them. Prints the real views'
 PSNR dB / MS-SSIM / LPIPS / depth L1 cm (SplaTAM's ``eval``: the mapped frames; cm = 100 × m), the
 novel views over all pixels, the novel views SplaTAM's ``eval_nvs`` hole rule keeps (k of N), and the
-seen-pixel figures.
+seen-pixel figures. Below full scale (``--set splat.image_scale=0.5``) the figures come twice: scored at
+that scale, as the pipeline scores them, and with the same splat rendered and scored at the dataset's size.
 
 ``--breakdown``: the real views' depth L1 split by where it sits, as contributions in cm to the
 mean (they add up to the depth L1): GT pixels the render leaves empty (depth 0: the whole GT depth
@@ -30,6 +31,7 @@ from bench._machine import describe
 from nvsgrasp.config import build_config
 from nvsgrasp.data.graspnet import load_scene
 from nvsgrasp.splat import fit_splat, render_splat, score_renders
+from nvsgrasp.splat.scale import ScaledCamera
 from nvsgrasp.views import poses_from_column, select_views
 from tasks.lpips_weights import load_lpips
 
@@ -80,24 +82,35 @@ def breakdown(depth_pred, valid_pred, alpha, depth_gt) -> dict[str, float]:
 
 
 def run_scene(root: str, scene: int, cfg, lp, do_breakdown: bool) -> tuple[pd.DataFrame, dict, list[dict]]:
+    """One scene as the splat and render stages compute it (at ``splat.image_scale``); below full scale
+    the splat is also rendered at the dataset's size and scored against its full-size images
+    (rows with ``scored_at`` = ``full size``)."""
     sc = load_scene(root, scene)
+    cam = ScaledCamera.of(cfg.splat.image_scale, sc.K, sc.width, sc.height)
     views = select_views(sc.poses, cfg.views)
     poses = poses_from_column(views["pose"])
     real = views["kind"].to_numpy() == "real"
     ids = views["view_id"].to_numpy(np.int64)
     t0 = time.perf_counter()
-    fit = fit_splat(np.stack([sc.rgb(int(i)) for i in ids[real]]), np.stack([sc.depth(int(i)) for i in ids[real]]),
-                    poses[real], sc.K, cfg.splat)
+    fit = fit_splat(np.stack([cam.rgb(sc.rgb(int(i))) for i in ids[real]]),
+                    np.stack([cam.depth(sc.depth(int(i))) for i in ids[real]]), poses[real], cam.K, cfg.splat)
     fit_s = time.perf_counter() - t0
-    out = render_splat(fit.params, poses, sc.K, sc.width, sc.height, cfg.splat)
-    rgb = {int(v): sc.rgb(int(v)) for v in ids}
-    dep = {int(v): sc.depth(int(v)) for v in ids}
-    s = score_renders(out.rgb, out.depth, poses, sc.K, views, rgb.__getitem__, dep.__getitem__, valid=out.valid,
-                      nvs_max_hole_fraction=cfg.splat.render.nvs_max_hole_fraction,
-                      lpips=None if lp.model is None else lp.model.distance, lpips_note=lp.note)
-    bd = [breakdown(out.depth[k], out.valid[k], out.alpha[k], dep[int(ids[k])]) for k in np.flatnonzero(real)] \
-        if do_breakdown else []
-    return s.metrics.assign(scene=scene), {"fit_s": fit_s, "gaussians": len(fit.params["means"])}, bd
+    full_rgb = {int(v): sc.rgb(int(v)) for v in ids}
+    full_dep = {int(v): sc.depth(int(v)) for v in ids}
+    frames, bd = [], []
+    sizes = [(cam, "image_scale")] + ([(ScaledCamera.of(1.0, sc.K, sc.width, sc.height), "full size")]
+                                      if cam.k > 1 else [])
+    for c, label in sizes:
+        out = render_splat(fit.params, poses, c.K, c.width, c.height, cfg.splat)
+        rgb = {v: c.rgb(img) for v, img in full_rgb.items()}
+        dep = {v: c.depth(img) for v, img in full_dep.items()}
+        s = score_renders(out.rgb, out.depth, poses, c.K, views, rgb.__getitem__, dep.__getitem__, valid=out.valid,
+                          nvs_max_hole_fraction=cfg.splat.render.nvs_max_hole_fraction,
+                          lpips=None if lp.model is None else lp.model.distance, lpips_note=lp.note)
+        frames.append(s.metrics.assign(scene=scene, scored_at=label))
+        if do_breakdown and c is cam:
+            bd = [breakdown(out.depth[k], out.valid[k], out.alpha[k], dep[int(ids[k])]) for k in np.flatnonzero(real)]
+    return pd.concat(frames, ignore_index=True), {"fit_s": fit_s, "gaussians": len(fit.params["means"])}, bd
 
 
 def summarize(m: pd.DataFrame) -> pd.DataFrame:
@@ -140,14 +153,18 @@ def main(argv: list[str] | None = None) -> None:
         m, info, bd = run_scene(a.dataset, sid, cfg, lp, a.breakdown)
         frames.append(m)
         bds += bd
-        t = summarize(m)
-        real, nov = t.iloc[0], t.iloc[1]
-        print(f"scene {sid}: fit {info['fit_s']:.1f} s, {info['gaussians']} Gaussians; real {real['PSNR dB']:.2f} dB "
-              f"/ {real['MS-SSIM']:.4f} / depth {real['depth L1 cm']:.4f} cm (holes {real['hole %']:.3f} %); novel "
-              f"{nov['PSNR dB']:.2f} dB / {nov['depth L1 cm']:.3f} cm; eval_nvs keeps {int(t.iloc[2]['n'])} of {int(nov['n'])}")
-    m = pd.concat(frames, ignore_index=True)
-    print(f"\nmean over {len(a.scenes)} scene(s) (views pooled):")
-    print(summarize(m).to_string(index=False, float_format=lambda v: f"{v:.4f}"))
+        for label, g in m.groupby("scored_at", sort=False):
+            t = summarize(g)
+            real, nov = t.iloc[0], t.iloc[1]
+            print(f"scene {sid}: fit {info['fit_s']:.1f} s, {info['gaussians']} Gaussians; scored at {label}: real "
+                  f"{real['PSNR dB']:.2f} dB / {real['MS-SSIM']:.4f} / depth {real['depth L1 cm']:.4f} cm (holes "
+                  f"{real['hole %']:.3f} %); novel {nov['PSNR dB']:.2f} dB / {nov['depth L1 cm']:.3f} cm; eval_nvs "
+                  f"keeps {int(t.iloc[2]['n'])} of {int(nov['n'])}")
+    all_m = pd.concat(frames, ignore_index=True)
+    for label, m in all_m.groupby("scored_at", sort=False):
+        print(f"\nmean over {len(a.scenes)} scene(s) (views pooled), scored at {label}:")
+        print(summarize(m).to_string(index=False, float_format=lambda v: f"{v:.4f}"))
+    m = all_m[all_m["scored_at"] == "image_scale"]
     nov = m[m["kind"] == "novel"].sort_values("hole_fraction")
     print("novel views' hole % (sorted): " + " ".join(f"{100 * v:.3f}" for v in nov["hole_fraction"]))
     if bds:

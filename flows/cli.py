@@ -16,6 +16,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from nvsgrasp.config import PROFILES
+
 if TYPE_CHECKING:  # imported lazily, so that `nvsgrasp --help` stays fast
     import numpy as np
 
@@ -251,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--scenes", default=None, help="comma-separated scene ids")
     g.add_argument("--num-scenes", type=int, default=None, help="the first N scenes")
     r.add_argument("--artifacts", default="./artifacts", help="artifact root, path or fsspec URL (default ./artifacts)")
-    r.add_argument("--profile", default="demo", choices=["paper", "demo", "smoke"], help="settings profile (default demo)")
+    r.add_argument("--profile", default="demo", choices=list(PROFILES), help="settings profile (default demo)")
     r.add_argument("--config", default=None, help="YAML file of overrides (sections as in PipelineConfig)")
     r.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="override one field (repeatable)")
     r.add_argument("--quiet", action="store_true",
@@ -317,9 +319,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         restore_warnings = _one_line_warnings()
     if args.command == "run":
         from flows.prefect_server import PrefectServerError
+        from flows.runners import ClusterError
         from storage.store import ArtifactError
 
-        expected += (PrefectServerError, ArtifactError)
+        expected += (PrefectServerError, ArtifactError, ClusterError)
         _stop_on_sigterm()
     try:
         return func(args)

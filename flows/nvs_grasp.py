@@ -22,7 +22,7 @@ import os
 import queue
 from collections.abc import Callable
 from datetime import UTC, datetime
-from typing import Any, Literal
+from typing import Any
 
 from prefect import flow
 from prefect.artifacts import create_progress_artifact, create_table_artifact, update_progress_artifact
@@ -30,8 +30,8 @@ from prefect.states import Completed
 
 from flows import progress
 from flows.prefect_server import prefect_api
-from flows.runners import make_task_runner
-from nvsgrasp.config import PipelineConfig, build_config, config_to_dict, merge_overrides
+from flows.runners import check_cluster, make_task_runner
+from nvsgrasp.config import PipelineConfig, ProfileName, build_config, config_to_dict, merge_overrides
 from nvsgrasp.readings import Reading, alternative_readings, base_reading, prerequisites
 from storage import ArtifactRef, ArtifactStore, make_run_key, scene_dir_name, write_run
 from storage.runs import list_runs, read_run
@@ -121,12 +121,29 @@ class _Scheduler:
     def finished(self, item: str) -> bool:
         return self.inflight[item] == 0 and (item in self.failed or item in self.completed)
 
+    def _wait(self) -> tuple[str, str, Any]:
+        """The next finished task; with a runner that can tell (flows.runners.DaskRunner), its
+        cluster is checked while nothing finishes, so a cluster without workers fails the run."""
+        check = getattr(self.runner, "check_alive", None)
+        if check is None:
+            return self.events.get()
+        while True:
+            try:
+                return self.events.get(timeout=self.runner.poll_s)
+            except queue.Empty:
+                check()
+
     def next_event(self) -> str:
         """Wait for one task to finish, record it, submit what follows; returns its item."""
-        item, stage, fut = self.events.get()
+        item, stage, fut = self._wait()
         self.inflight[item] -= 1
         progress.current().stage_finished(item, stage)
-        value = fut.result(raise_on_failure=False)
+        try:
+            value = fut.result(raise_on_failure=False)
+        except Exception as exc:  # noqa: BLE001 (the runner's own verdict: e.g. Dask's KilledWorker, a cancelled future)
+            if hasattr(self.runner, "check_alive"):
+                self.runner.check_alive()  # a lost cluster fails the run with one line, not every scene
+            value = exc
         if isinstance(value, BaseException) or not isinstance(value, ArtifactRef):
             if item not in self.failed:
                 err = value if isinstance(value, BaseException) else RuntimeError(f"unexpected result {value!r}")
@@ -175,7 +192,7 @@ def nvs_grasp(
     dataset: str = "synthetic",
     scenes: list[int] | None = None,
     num_scenes: int | None = None,
-    profile: Literal["paper", "demo", "smoke"] = "demo",
+    profile: ProfileName = "demo",
     config: dict[str, Any] | None = None,
     artifacts: str = "./artifacts",
 ) -> dict:
@@ -309,9 +326,13 @@ def run_pipeline(
 
     Raises:
         Whatever stopped the flow itself (bad config, missing dataset), with its message;
-        :class:`~flows.prefect_server.PrefectServerError` when no Prefect API could be had.
+        :class:`~flows.prefect_server.PrefectServerError` when no Prefect API could be had;
+        :class:`~flows.runners.ClusterError` when ``run.task_runner = 'dask'`` and the cluster at
+        ``run.dask_address`` does not answer, has no worker, or loses every worker for
+        ``run.dask_worker_timeout_s`` (checked before Prefect starts, and during the run).
     """
     check_inputs(dataset, scenes, num_scenes, artifacts)
+    check_cluster(build_config(profile, config or {}, source="config").run)  # dask: scheduler and a worker
     with prefect_api(say=say), progress.observing(observer or progress.RunObserver()):
         state = nvs_grasp(dataset=dataset, scenes=scenes, num_scenes=num_scenes, profile=profile, config=config,
                           artifacts=os.fspath(artifacts), return_state=True)
@@ -379,3 +400,9 @@ def rebuild_report(artifacts: str = "./artifacts", run_key: str | None = None) -
 
 
 __all__ = ["ScenesFailed", "nvs_grasp", "rebuild_report", "run_pipeline", "write_report"]
+
+if __name__ != "flows.nvs_grasp":  # (loaded from its file path, e.g. `prefect deploy flows/nvs_grasp.py:nvs_grasp`)
+    # Prefect imports a file-path entrypoint as a top-level module named after the file; the flow
+    # object it finds travels with every task to Dask workers, which cannot import that name. Hand
+    # out the package's flow instead (the same code, importable everywhere as flows.nvs_grasp).
+    from flows.nvs_grasp import nvs_grasp  # noqa: PLW0406

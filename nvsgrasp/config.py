@@ -161,14 +161,21 @@ class SplatConfig(_Stage):
     (:meth:`render_key`); the render key also chains through the splat's.
     """
 
-    backend: Literal["auto", "torch", "gsplat"] = "auto"
-    """Rasterizer: ``torch`` (pure PyTorch, CPU/GPU), ``gsplat`` (CUDA only), ``auto`` = gsplat if CUDA is there."""
+    backend: Literal["auto", "torch", "numba", "gsplat"] = "auto"
+    """Rasterizer: ``torch`` (pure PyTorch, CPU/GPU), ``numba`` (compiled, CPU only; ignores ``tile_size``),
+    ``gsplat`` (CUDA only); ``auto`` = gsplat on CUDA when it imports (else torch), numba on the CPU when
+    it imports (else torch)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Torch device for fitting and rendering."""
     near_m: float = Field(0.01, gt=0)
     """Near plane: Gaussians closer to the camera are not rendered, m (gsplat: 0.01; Inria: 0.2)."""
     tile_size: Literal[4, 8, 16] = 8
     """Tile edge of the pure-PyTorch rasterizer, px (8: measured optimum for σ₂D ≈ 2 px)."""
+    image_scale: float = Field(1.0, gt=0, le=1)
+    """Fit, render and score at this fraction of the dataset's image size, 1/k for a whole k (1, 0.5,
+    0.25, ...): images reduced by area averaging (depth: each block's lower median), intrinsics scaled
+    to match; the detector's clouds then come from those renders (nvsgrasp/splat/scale.py,
+    docs/splat.md, "Image scale")."""
     fit: SplatFitConfig = SplatFitConfig()
     """The fit's settings."""
     render: SplatRenderConfig = SplatRenderConfig()
@@ -182,6 +189,14 @@ class SplatConfig(_Stage):
             if moved:
                 raise ValueError("; ".join(moved))
         return data
+
+    @field_validator("image_scale")
+    @classmethod
+    def _whole_reduction(cls, v: float) -> float:
+        k = round(1.0 / v)
+        if abs(k * v - 1.0) > 1e-6:
+            raise ValueError(f"expected 1/k for a whole k (1, 0.5, 0.25, ...), got {v}")
+        return 1.0 / k
 
     def fit_key(self) -> dict[str, Any]:
         """What decides the fitted splat, as plain data (the splat stage's key hashes this)."""
@@ -434,6 +449,9 @@ class RunConfig(_Stage):
     """``threads``: ThreadPoolTaskRunner; ``dask``: prefect-dask's DaskTaskRunner at ``dask_address``."""
     dask_address: str | None = None
     """Address of a running Dask scheduler (``tcp://host:8786``) for the ``dask`` runner."""
+    dask_worker_timeout_s: float = Field(60.0, gt=0)
+    """``dask`` runner: how long a run waits for the scheduler to answer, for a first worker at the
+    start, and whenever the cluster has no worker left, before it fails naming ``dask_address``."""
     readings: bool = True
     """After each scene, also run it under the other readings of the paper's open choices (the other
     force-closure mode; for Contact-GraspNet the other widths), for the report's sensitivity table
@@ -459,10 +477,18 @@ class PipelineConfig(_Stage):
         return self
 
 
+#: The profiles' names (the flow's ``profile`` parameter and ``--profile`` offer these; = PROFILES' keys, tested).
+ProfileName = Literal["paper", "laptop", "demo", "smoke"]
+
 #: Overrides per profile, applied on top of the defaults (and under the user's own overrides).
 PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     # The paper's settings; the defaults are already the paper's.
     "paper": {},
+    # The paper's settings with the splat fitted, rendered and scored at a quarter of the image size
+    # (splat.image_scale, docs/splat.md): a GraspNet-sized scene (1280x720, M = 3, N = 16) in under
+    # two minutes, all stages, on a 2-core laptop instead of ~25 min at full size (docs/cost.md,
+    # where the figures and what the reduction costs in reconstruction and FC counts are).
+    "laptop": {"splat": {"image_scale": 0.25}},
     # The README demo on the synthetic dataset: minutes on a laptop.
     "demo": {
         "dataset": {"synthetic_scenes": 3},

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Set up nvsgrasp from nothing on a fresh Debian-like machine: system libraries, .venv/ at the repo
+# Set up nvsgrasp from nothing on a fresh Debian-like machine: system libraries (and PostgreSQL for the
+# Postgres-backed Prefect server test), .venv/ at the repo
 # root, torch 2.13.0 (CPU), the project with its dev and dask extras, lpips (LPIPS's linear weights, --no-deps) and
 # the pretrained detector weights.
 # Idempotent and quick when everything is already there (a stamp file records the pyproject hash).
@@ -26,6 +27,33 @@ if [ ${#need[@]} -gt 0 ]; then
     echo "setup: missing system libraries for open3d: ${need[*]}" >&2
     echo "setup: install them (e.g. sudo apt-get install ${need[*]}) and run this again" >&2
     exit 1
+  fi
+fi
+
+# 1b. PostgreSQL's server binaries (initdb, pg_ctl) for the Prefect server on PostgreSQL
+#     (tests/e2e/test_postgres_deployment.py, docs/flow.md "On real machines"). Debian keeps them in
+#     /usr/lib/postgresql/<version>/bin, off PATH; the test looks in the same places. Debian's package
+#     would also create and start a "main" cluster; the test makes its own, so that is turned off.
+have_postgres() {
+  command -v initdb >/dev/null && command -v pg_ctl >/dev/null && return 0
+  for d in /usr/lib/postgresql/*/bin; do
+    [ -x "$d/initdb" ] && [ -x "$d/pg_ctl" ] && return 0
+  done
+  return 1
+}
+if ! have_postgres; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "setup: installing system packages: postgresql (initdb, pg_ctl)"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql-common >/dev/null
+    conf=/etc/postgresql-common/createcluster.conf
+    if [ -f "$conf" ]; then
+      sed -i -E 's/^#?[[:space:]]*create_main_cluster[[:space:]]*=.*/create_main_cluster = false/' "$conf"
+    fi
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null
+  else
+    echo "setup: PostgreSQL's initdb/pg_ctl not found (tests/e2e/test_postgres_deployment.py needs them):" >&2
+    echo "setup: install them (e.g. sudo apt-get install postgresql); continuing without" >&2
   fi
 fi
 

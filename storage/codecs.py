@@ -185,11 +185,14 @@ def read_splat(store: ArtifactStore, ref: ArtifactRef) -> tuple[dict[str, np.nda
 # ---------------------------------------------------------------------- render
 def encode_render(
     view_ids: np.ndarray, rgb: np.ndarray, depth: np.ndarray, valid: np.ndarray | None, metrics: pd.DataFrame,
-    alpha: np.ndarray | None = None, seen: np.ndarray | None = None,
+    K: np.ndarray, alpha: np.ndarray | None = None, seen: np.ndarray | None = None,
     shown: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, bytes]:
-    """Payload of the ``render`` stage: render.npz (view_ids, rgb, depth[, valid, alpha, seen][, gt_view_ids,
+    """Payload of the ``render`` stage: render.npz (view_ids, rgb, depth, K[, valid, alpha, seen][, gt_view_ids,
     gt_rgb, gt_depth]) + metrics.parquet.
+
+    ``K``: (3, 3) intrinsics of the rendered (and stored dataset) images, which are at
+    ``splat.image_scale`` of the dataset's size (load's K is the full-size one).
 
     ``shown``: (view ids, (S, H, W, 3) uint8 colour, (S, H, W) float32 depth in m) of the dataset
     images the report shows (nvsgrasp.report.shown_views), stored so that it reads none itself.
@@ -202,7 +205,10 @@ def encode_render(
         raise ValueError(f"render rgb: expected ({v}, H, W, 3) uint8, got {rgb.dtype} {rgb.shape}")
     if depth.shape != rgb.shape[:3]:
         raise ValueError(f"render depth: expected shape {rgb.shape[:3]}, got {depth.shape}")
-    arrays = {"view_ids": view_ids, "rgb": rgb, "depth": depth}
+    K = np.asarray(K, np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"render K: expected (3, 3) intrinsics, got shape {K.shape}")
+    arrays = {"view_ids": view_ids, "rgb": rgb, "depth": depth, "K": K}
     if valid is not None:
         arrays["valid"] = np.asarray(valid, bool).reshape(rgb.shape[:3])
     if alpha is not None:
@@ -223,8 +229,8 @@ def encode_render(
 
 
 def read_render(store: ArtifactStore, ref: ArtifactRef) -> dict[str, np.ndarray]:
-    """render.npz arrays of a ``render`` artifact (view_ids, rgb, depth; valid, alpha, seen and the shown
-    dataset images gt_view_ids, gt_rgb, gt_depth if stored)."""
+    """render.npz arrays of a ``render`` artifact (view_ids, rgb, depth; K, valid, alpha, seen and the shown
+    dataset images gt_view_ids, gt_rgb, gt_depth if stored: render stage version 6 on stores K)."""
     return read_arrays(store, ref, RENDER_NPZ, ["view_ids", "rgb", "depth"])
 
 

@@ -10,7 +10,11 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import platform
+import socket
+import sys
+import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import lru_cache
@@ -85,12 +89,60 @@ def code_versions() -> dict[str, str]:
     return out
 
 
+def _dask_worker() -> Any:
+    """The Dask worker running this code, or None (distributed is imported only where one runs)."""
+    dist = sys.modules.get("distributed")
+    if dist is None:
+        return None
+    try:
+        return dist.get_worker()
+    except ValueError:  # not inside a worker's task
+        return None
+
+
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def torch_threads_for(n: int) -> int:
+    """The intra-op threads a torch stage uses for ``run.torch_threads = n`` (docs/flow.md, Task runners).
+
+    In the flow's own process (the threads runner): ``n``. Inside a Dask worker, at most the
+    worker's share of the cores per task: ``min(n, max(1, usable cores // worker nthreads))`` —
+    a worker runs ``nthreads`` tasks at once in one process, and torch's thread count is
+    process-global, so ``nthreads × threads`` never exceeds the cores the process may use
+    (``os.sched_getaffinity``: a CPU set given with taskset or a cgroup counts).
+    """
+    worker = _dask_worker()
+    if worker is None:
+        return n
+    return min(n, max(1, _usable_cores() // max(1, int(worker.state.nthreads))))
+
+
+_threads_used = threading.local()
+
+
 def set_torch_threads(n: int) -> None:
-    """torch intra-op threads for this stage (process-global; every task sets the same value)."""
+    """torch intra-op threads for this stage: :func:`torch_threads_for` ``(n)`` (process-global; every
+    task of one process computes the same value). Recorded in the artifact's manifest (``computed_by``)."""
     import torch
 
+    n = torch_threads_for(n)
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
+    _threads_used.value = n
+
+
+def computed_by() -> dict[str, Any]:
+    """Where this task runs, for the manifest: host, process id, the Dask worker's address (when in one)."""
+    worker = _dask_worker()
+    out: dict[str, Any] = {"host": socket.gethostname(), "pid": os.getpid()}
+    if worker is not None:
+        out["dask_worker"] = str(worker.address)
+    return out
 
 
 def _plain(value: Any) -> Any:
@@ -137,8 +189,12 @@ def run_stage(
         return store.ref(stage, scene, key)
     if status.state == "corrupt":
         log.warning("%s/%s: corrupt artifact ignored and recomputed: %s", scene, stage, status.problem)
+    _threads_used.value = None
     with timed() as t:
         files, summary = compute()
+    where = computed_by()
+    if getattr(_threads_used, "value", None) is not None:  # a torch stage: the threads it used
+        where["torch_threads"] = _threads_used.value
     manifest = {
         "stage_version": version,
         "inputs": {"upstream": up_keys, **({"fingerprint": fingerprint} if fingerprint else {}), **dict(inputs or {})},
@@ -146,6 +202,7 @@ def run_stage(
         "code_version": code_versions(),
         "duration_s": round(t.seconds, 4),
         "summary": _plain(summary),
+        "computed_by": where,
     }
     ref = store.save(stage, scene, key, files, manifest)
     log.info("%s/%s: computed artifact %s in %.2f s", scene, stage, key, t.seconds)

@@ -58,8 +58,8 @@ STAGES: tuple[Stage, ...] = (
     Stage("load", 1, "load_task", (), "dataset", reads_dataset=True),
     Stage("views", 2, "views_task", ("load",), "views"),
     Stage("splat", 2, "splat_task", ("load", "views"), "splat", torch=True),
-    Stage("render", 5, "render_task", ("load", "views", "splat"), "splat", torch=True),
-    Stage("detect", 2, "detect_task", ("load", "views", "render"), "detect", torch=True),
+    Stage("render", 6, "render_task", ("load", "views", "splat"), "splat", torch=True),
+    Stage("detect", 3, "detect_task", ("views", "render"), "detect", torch=True),
     Stage("post", 2, "post_task", ("detect",), "postprocess", per_branch=True),
     Stage("eval", 3, "eval_task", ("load", "post"), "evaluate", per_branch=True),
 )

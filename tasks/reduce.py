@@ -47,6 +47,11 @@ def _dataset_images(store: ArtifactStore, scene: str, refs: Mapping[str, Artifac
         return None
 
 
+def _render_K(store: ArtifactStore, refs: Mapping[str, ArtifactRef], r: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Intrinsics of the render artifact's images (splat.image_scale); an older one without K is full size."""
+    return r["K"] if "K" in r else codecs.read_scene(store, refs["load"])[0]["K"]
+
+
 def scene_glb(store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef], branch: str,
               grasp_set: str, max_points: int, render: Mapping[str, np.ndarray] | None = None
               ) -> tuple[bytes, dict[str, Any]]:
@@ -73,7 +78,8 @@ def scene_glb(store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef],
     if images is None:
         raise ArtifactError(f"{scene}: the real views' images are neither in its render artifact nor readable "
                             f"from the dataset at {sc.root}")
-    points, colors = fuse_views(list(images[1]), list(images[0]), sc.K, codecs.column_to_poses(real["pose"]),
+    points, colors = fuse_views(list(images[1]), list(images[0]), _render_K(store, refs, r),
+                                codecs.column_to_poses(real["pose"]),
                                 max_points=max_points)
     keep = np.asarray(grasps.extra["set"]).astype(str) == grasp_set
     fc = table["fc"].to_numpy(bool)[keep]
@@ -104,7 +110,7 @@ def _scene_visuals(store: ArtifactStore, scene: str, refs: Mapping[str, Artifact
     vid = int(real["view_id"])
     first = _dataset_images(store, scene, refs, r, [vid])
     image = first[0][0] if first is not None else r["rgb"][int(np.flatnonzero(r["view_ids"] == vid)[0])]
-    K = codecs.read_scene(store, refs["load"])[0]["K"]
+    K = _render_K(store, refs, r)
     T = codecs.column_to_poses(views.loc[[real.name], "pose"])[0]
     for branch in branches:
         post, ev = refs.get(f"post-{branch}"), refs.get(f"eval-{branch}")

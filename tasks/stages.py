@@ -90,6 +90,15 @@ def views_task(artifacts: str, scene: str, load_ref: ArtifactRef, cfg: ViewsConf
     return run_stage(store, "views", scene, config_to_dict(cfg), {"load": load_ref}, compute)
 
 
+def rasterizer_key(cfg: SplatConfig) -> dict[str, Any]:
+    """The rasterizer ``splat.backend`` resolves to on this machine (``auto``: gsplat on CUDA, the compiled
+    one on a CPU, nvsgrasp.splat.render.resolve_backend), for the splat's and the render's keys: the
+    backends agree to float precision, not bit for bit, so a fit from one is not reused as the other's."""
+    from nvsgrasp.splat.render import resolve_backend, resolve_device
+
+    return {"rasterizer": resolve_backend(cfg, resolve_device(cfg))}
+
+
 # ---------------------------------------------------------------------- splat
 @task(name="splat", task_run_name="splat-{scene}", **_OPTS)
 def splat_task(
@@ -101,20 +110,24 @@ def splat_task(
 
     def compute():
         from nvsgrasp.splat import fit_splat
+        from nvsgrasp.splat.scale import ScaledCamera
 
         set_torch_threads(torch_threads)
         sc = codecs.read_loaded_scene(store, load_ref)
+        cam = ScaledCamera.of(cfg.image_scale, sc.K, sc.width, sc.height)
         real = codecs.read_views(store, views_ref).query("kind == 'real'")
         ids = real["view_id"].to_numpy(np.int64)
-        rgbs = np.stack([sc.rgb(int(i)) for i in ids])
-        depths = np.stack([sc.depth(int(i)) for i in ids])
-        fit = fit_splat(rgbs, depths, codecs.column_to_poses(real["pose"]), sc.K, cfg)
-        summary: dict[str, Any] = {"n_gaussians": len(fit.params["means"]), "real_view_ids": ids.tolist()}
+        rgbs = np.stack([cam.rgb(sc.rgb(int(i))) for i in ids])
+        depths = np.stack([cam.depth(sc.depth(int(i))) for i in ids])
+        fit = fit_splat(rgbs, depths, codecs.column_to_poses(real["pose"]), cam.K, cfg)
+        summary: dict[str, Any] = {"n_gaussians": len(fit.params["means"]), "real_view_ids": ids.tolist(),
+                                   "image_size": [cam.width, cam.height]}
         if len(fit.history.get("loss", ())):
             summary["final_loss"] = float(fit.history["loss"][-1])
         return codecs.encode_splat(fit.params, fit.history), summary
 
-    return run_stage(store, "splat", scene, cfg.fit_key(), {"load": load_ref, "views": views_ref}, compute)
+    return run_stage(store, "splat", scene, {**cfg.fit_key(), **rasterizer_key(cfg)},
+                     {"load": load_ref, "views": views_ref}, compute)
 
 
 # ---------------------------------------------------------------------- render
@@ -131,19 +144,22 @@ def render_task(
     def compute():
         from nvsgrasp.report import shown_views
         from nvsgrasp.splat import render_splat, score_renders
+        from nvsgrasp.splat.scale import ScaledCamera
 
         set_torch_threads(torch_threads)
         sc = codecs.read_loaded_scene(store, load_ref)
+        cam = ScaledCamera.of(cfg.image_scale, sc.K, sc.width, sc.height)
         views = codecs.read_views(store, views_ref)
         params, _ = codecs.read_splat(store, splat_ref)
         poses = codecs.column_to_poses(views["pose"])
-        out = render_splat(params, poses, sc.K, sc.width, sc.height, cfg)
-        # Every dataset image is read here once: scored, and those the report shows stored with the renders.
+        out = render_splat(params, poses, cam.K, cam.width, cam.height, cfg)
+        # Every dataset image is read here once (at splat.image_scale): scored, and those the report
+        # shows stored with the renders.
         with_gt = views.loc[views["has_gt"] | (views["kind"] == "real"), "view_id"].astype(int)
-        rgb = {v: sc.rgb(v) for v in with_gt}
-        depth = {v: sc.depth(v) for v in with_gt}
+        rgb = {v: cam.rgb(sc.rgb(v)) for v in with_gt}
+        depth = {v: cam.depth(sc.depth(v)) for v in with_gt}
         net = load_lpips(cfg.render.lpips_backbone)  # tasks/lpips_weights.py: the files, read once per process
-        scores = score_renders(out.rgb, out.depth, poses, sc.K, views, rgb.__getitem__, depth.__getitem__,
+        scores = score_renders(out.rgb, out.depth, poses, cam.K, views, rgb.__getitem__, depth.__getitem__,
                                valid=out.valid, nvs_max_hole_fraction=cfg.render.nvs_max_hole_fraction,
                                lpips=None if net.model is None else net.model.distance, lpips_note=net.note,
                                depth_acc=out.depth_acc)
@@ -151,18 +167,19 @@ def render_task(
         ids = list(dict.fromkeys(check + real))
         shown = (np.array(ids, np.int64), np.stack([rgb[v] for v in ids]), np.stack([depth[v] for v in ids]))
         files = codecs.encode_render(views["view_id"].to_numpy(np.int64), out.rgb, out.depth, out.valid,
-                                     scores.metrics, alpha=out.alpha, seen=scores.seen, shown=shown)
-        return files, {**scores.summary, "n_views": len(views)}
+                                     scores.metrics, cam.K, alpha=out.alpha, seen=scores.seen, shown=shown)
+        return files, {**scores.summary, "n_views": len(views), "image_size": [cam.width, cam.height]}
 
     # Whether LPIPS can be computed decides the metrics: a backbone put in place later re-scores.
-    key = {**cfg.render_key(), "lpips_backbone_found": find_backbone(cfg.render.lpips_backbone) is not None}
+    key = {**cfg.render_key(), **rasterizer_key(cfg),
+           "lpips_backbone_found": find_backbone(cfg.render.lpips_backbone) is not None}
     return run_stage(store, "render", scene, key, {"load": load_ref, "views": views_ref, "splat": splat_ref}, compute)
 
 
 # ---------------------------------------------------------------------- detect
 @task(name="detect", task_run_name="detect-{scene}", **_OPTS)
 def detect_task(
-    artifacts: str, scene: str, load_ref: ArtifactRef, views_ref: ArtifactRef, render_ref: ArtifactRef,
+    artifacts: str, scene: str, views_ref: ArtifactRef, render_ref: ArtifactRef,
     cfg: DetectConfig, torch_threads: int = 1,
 ) -> ArtifactRef:
     """Detect grasps on every rendered RGB-D view, in the scene frame, with view provenance."""
@@ -172,12 +189,12 @@ def detect_task(
         from nvsgrasp.detect import detect_views
 
         set_torch_threads(torch_threads)
-        arrays, _ = codecs.read_scene(store, load_ref)
         views = codecs.read_views(store, views_ref)
         r = codecs.read_render(store, render_ref)
         if not np.array_equal(r["view_ids"], views["view_id"].to_numpy(np.int64)):
             raise ValueError(f"{render_ref.uri}: render view ids do not match the views table {views_ref.uri}")
-        grasps = detect_views(r["rgb"], r["depth"], arrays["K"], codecs.column_to_poses(views["pose"]),
+        # The renders' own intrinsics (splat.image_scale); load's K is the dataset images'.
+        grasps = detect_views(r["rgb"], r["depth"], r["K"], codecs.column_to_poses(views["pose"]),
                               views["view_id"].to_numpy(np.int64), views["kind"].to_numpy(object), cfg,
                               valids=r.get("valid"))
         kinds = pd.Series(grasps.view_kind).value_counts().to_dict()
@@ -185,7 +202,7 @@ def detect_task(
         return codecs.encode_grasps(grasps), summary
 
     return run_stage(store, "detect", scene, cfg.key_config(),  # the shared settings and the active detector's
-                     {"load": load_ref, "views": views_ref, "render": render_ref}, compute)
+                     {"views": views_ref, "render": render_ref}, compute)
 
 
 # ---------------------------------------------------------------------- post-<branch>

@@ -1,4 +1,5 @@
-"""Gaussian splatting on a CPU: model, pure-PyTorch rasterizer, optional gsplat backend, fit, render, metrics.
+"""Gaussian splatting on a CPU: model, rasterizers (pure PyTorch, compiled numba), optional gsplat backend, fit,
+render, metrics.
 
 Public entry points (numpy in, numpy out):
 
@@ -7,6 +8,8 @@ Public entry points (numpy in, numpy out):
 * :func:`image_metrics` (PSNR, MS-SSIM, LPIPS when given the network, depth L1, holes; SplaTAM's definitions)
 * :func:`score_renders` -> :class:`RenderScores` (a scene's renders against the dataset: metrics, seen masks)
 * :func:`rasterize` (differentiable torch rasterizer, one view)
+* :func:`rasterize_numba` (the same, compiled for the CPU; imported on first use, so importing this
+  package does not load numba)
 
 See docs/splat.md.
 """
@@ -27,7 +30,17 @@ __all__ = [
     "image_metrics",
     "init_gaussians",
     "rasterize",
+    "rasterize_numba",
     "render_splat",
     "score_renders",
     "seen_mask",
 ]
+
+
+def __getattr__(name: str):
+    # rasterize_numba imports numba (and compiles or loads its kernels) only when first asked for.
+    if name == "rasterize_numba":
+        from nvsgrasp.splat.rasterize_numba import rasterize_numba
+
+        return rasterize_numba
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

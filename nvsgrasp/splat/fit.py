@@ -85,7 +85,8 @@ def _check_inputs(rgbs, depths, poses, K) -> tuple[np.ndarray, np.ndarray, np.nd
     return rgbs, np.nan_to_num(depths.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0), poses, K
 
 
-def _iteration_shares(cfg: SplatFitConfig, M: int) -> list[int]:
+def iteration_shares(cfg: SplatFitConfig, M: int) -> list[int]:
+    """Iterations mapped after each of the M views is densified in (``mapping``, ``iterations_first_view``)."""
     total = cfg.iterations
     if M == 1:
         return [total]
@@ -247,7 +248,7 @@ def fit_splat(
     strategy = SplaTAMStrategy(cfg.fit, depths[0])
     params = {k: torch.nn.Parameter(v) for k, v in views.gaussians(0).items()}
     optimizer = make_optimizer(params, cfg.fit)
-    shares = _iteration_shares(cfg.fit, M)
+    shares = iteration_shares(cfg.fit, M)
     hist = _History(sum(shares), M, t_start, callback, callback_every)
     hist.num_added[0] = params["means"].shape[0]
     init_time = time.perf_counter() - t_start

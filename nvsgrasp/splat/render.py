@@ -49,11 +49,24 @@ def resolve_device(cfg: SplatConfig) -> torch.device:
     return torch.device(_resolve_device(cfg.device, "splat.device"))
 
 
+def numba_available() -> bool:
+    """True when the compiled CPU rasterizer imports (numba installed and loadable)."""
+    try:
+        import nvsgrasp.splat.rasterize_numba  # noqa: F401
+    except Exception:  # noqa: BLE001 - a missing or binary-incompatible numba/llvmlite fails in several ways
+        return False
+    return True
+
+
 def resolve_backend(cfg: SplatConfig, device: torch.device) -> str:
-    """``torch`` or ``gsplat`` for this config and device (``auto`` = gsplat on CUDA when it imports).
+    """``torch``, ``numba`` or ``gsplat`` for this config and device.
+
+    ``auto``: on CUDA gsplat when it imports, else torch; on the CPU the compiled numba rasterizer when
+    it imports (≥ 5× the torch rasterizer's speed there, docs/splat.md), else torch.
 
     Raises:
-        ValueError: ``backend = gsplat`` where gsplat cannot run (no CUDA device or not installed).
+        ValueError: ``backend = gsplat`` where gsplat cannot run (no CUDA device or not installed), or
+            ``backend = numba`` where numba cannot run (not the CPU, or numba does not import).
     """
     from nvsgrasp.splat.gsplat_backend import gsplat_available
 
@@ -64,8 +77,18 @@ def resolve_backend(cfg: SplatConfig, device: torch.device) -> str:
                 f"device is {device.type}, gsplat available: {gsplat_available()}"
             )
         return "gsplat"
-    if cfg.backend == "auto" and device.type == "cuda" and gsplat_available():
-        return "gsplat"
+    if cfg.backend == "numba":
+        if device.type != "cpu" or not numba_available():
+            raise ValueError(
+                "splat.backend = 'numba' needs the CPU device (splat.device = cpu) and numba importable; "
+                f"device is {device.type}, numba available: {numba_available()}"
+            )
+        return "numba"
+    if cfg.backend == "auto":
+        if device.type == "cuda":
+            return "gsplat" if gsplat_available() else "torch"
+        if device.type == "cpu" and numba_available():
+            return "numba"
     return "torch"
 
 
@@ -78,12 +101,22 @@ def render_view(
     cfg: SplatConfig,
     backend: str = "torch",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One view with the chosen backend: rgb (H, W, 3), accumulated depth Σwz (H, W) m, alpha (H, W)."""
+    """One view with the chosen backend (``torch``, ``numba`` or ``gsplat``, see :func:`resolve_backend`):
+    rgb (H, W, 3), accumulated depth Σwz (H, W) m, alpha (H, W).
+
+    The numba rasterizer uses its own tile (``rasterize_numba.DEFAULT_TILE``) and keeps no per-element
+    state for its backward, so ``cfg.tile_size`` and ``cfg.fit.backward_memory_mib`` apply to ``torch`` only.
+    """
     args = [tensors[k] for k in PARAM_KEYS]
     if backend == "gsplat":
         from nvsgrasp.splat.gsplat_backend import rasterize_gsplat
 
         return rasterize_gsplat(*args, T_cam_scene, K, width, height, near=cfg.near_m)
+    if backend == "numba":
+        from nvsgrasp.splat.rasterize_numba import rasterize_numba
+
+        out = rasterize_numba(*args, T_cam_scene, K, width, height, near=cfg.near_m)
+        return out.rgb, out.depth, out.alpha
     out = rasterize(*args, T_cam_scene, K, width, height, near=cfg.near_m, tile=cfg.tile_size,
                     max_saved_elements=saved_elements(cfg))
     return out.rgb, out.depth, out.alpha

@@ -63,13 +63,17 @@ def test_inline_figures():
 
 
 def test_flow_parameters_are_typed():
+    from typing import get_args
+
     from flows.nvs_grasp import nvs_grasp
+    from nvsgrasp.config import PROFILES, ProfileName
 
     schema = nvs_grasp.parameters.model_dump()
     props = schema["properties"]
     assert list(props) == ["dataset", "scenes", "num_scenes", "profile", "config", "artifacts"]
     assert props["dataset"]["default"] == "synthetic" and props["artifacts"]["default"] == "./artifacts"
-    assert props["profile"]["enum"] == ["paper", "demo", "smoke"] and props["profile"]["default"] == "demo"
+    assert props["profile"]["enum"] == list(PROFILES) and props["profile"]["default"] == "demo"
+    assert list(get_args(ProfileName)) == list(PROFILES)
     assert {"type": "integer"} == props["scenes"]["anyOf"][0]["items"]
     assert props["config"]["anyOf"][0]["type"] == "object" and props["num_scenes"]["default"] is None
 
@@ -84,3 +88,26 @@ def test_scene_selection_errors(smoke_dataset):
         _select_scenes(str(smoke_dataset), [0, 7], None)
     with pytest.raises(ValueError, match="num_scenes must be >= 1"):
         _select_scenes(str(smoke_dataset), None, 0)
+
+
+def test_a_file_path_entrypoint_gives_the_package_flow():
+    """Prefect loads `flows/nvs_grasp.py:nvs_grasp` as a module named `nvs_grasp`; a flow from it would
+    travel to Dask workers (in every task's context) under a name they cannot import."""
+    from prefect.utilities.importtools import import_object
+
+    import flows.nvs_grasp
+
+    assert import_object("flows/nvs_grasp.py:nvs_grasp") is flows.nvs_grasp.nvs_grasp
+    assert import_object("flows.nvs_grasp:nvs_grasp") is flows.nvs_grasp.nvs_grasp
+
+
+def test_the_splat_and_render_keys_name_the_rasterizer_auto_resolves_to():
+    """``auto`` on a CPU is the compiled rasterizer: its fits are keyed as such, apart from the torch one's."""
+    from nvsgrasp.config import build_config
+    from tasks.stages import rasterizer_key
+
+    def key(backend):
+        return rasterizer_key(build_config("smoke", sets=[f"splat.backend={backend}", "splat.device=cpu"]).splat)
+
+    assert key("auto") == key("numba") == {"rasterizer": "numba"}
+    assert key("torch") == {"rasterizer": "torch"}

@@ -17,7 +17,7 @@ from nvsgrasp.config import (
 from nvsgrasp.data.graspnet import load_scene
 from nvsgrasp.data.synthetic import generate_dataset
 from nvsgrasp.splat import fit_splat, image_metrics, init_gaussians, render_splat
-from nvsgrasp.splat.fit import _iteration_shares
+from nvsgrasp.splat.fit import iteration_shares
 from nvsgrasp.splat.strategy import SplaTAMStrategy, append_gaussians, densify_mask, remove_gaussians
 
 torch.set_num_threads(2)
@@ -156,10 +156,10 @@ def test_bad_inputs_name_the_argument(scene):
 
 
 def test_iteration_shares():
-    assert _iteration_shares(_cfg(iterations=100).fit, 3) == [33, 33, 34]
-    assert _iteration_shares(_cfg(iterations=100, iterations_first_view=10).fit, 3) == [10, 45, 45]
-    assert _iteration_shares(_cfg(iterations=100, mapping="joint").fit, 3) == [0, 0, 100]
-    assert _iteration_shares(_cfg(iterations=7).fit, 1) == [7]
+    assert iteration_shares(_cfg(iterations=100).fit, 3) == [33, 33, 34]
+    assert iteration_shares(_cfg(iterations=100, iterations_first_view=10).fit, 3) == [10, 45, 45]
+    assert iteration_shares(_cfg(iterations=100, mapping="joint").fit, 3) == [0, 0, 100]
+    assert iteration_shares(_cfg(iterations=7).fit, 1) == [7]
 
 
 def test_joint_mapping_adds_every_view_before_optimising(scene):

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from splat_helpers import CASES, camera, image, random_scene
 
 from nvsgrasp.splat._dense import rasterize_dense
 from nvsgrasp.splat.rasterize import ALPHA_MAX, EPS2D, project_gaussians, rasterize
@@ -14,50 +15,13 @@ from nvsgrasp.splat.rasterize import ALPHA_MAX, EPS2D, project_gaussians, raster
 torch.set_num_threads(2)
 
 
-def _camera(W: int, H: int, f: float) -> torch.Tensor:
-    return torch.tensor([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]], dtype=torch.float64)
-
-
-def _random_scene(N, W, H, aniso, dtype, seed, stack=False):
-    """Random Gaussians in the view frustum; ``stack`` adds opaque layers so pixels stop early."""
-    g = torch.Generator().manual_seed(seed)
-    f = 0.8 * W
-    z = 1 + torch.rand(N, generator=g)
-    x = (torch.rand(N, generator=g) - 0.5) * 1.3 * z * W / f
-    y = (torch.rand(N, generator=g) - 0.5) * 1.3 * z * H / f
-    means = torch.stack([x, y, z], 1)
-    log_scales = torch.log(0.005 + 0.04 * torch.rand(N, 3 if aniso else 1, generator=g))
-    quats = torch.randn(N, 4, generator=g)
-    logits = torch.randn(N, generator=g) * 2
-    if stack:
-        logits = logits.abs() + 3.0  # opacities 0.95..1: many pixels reach T < 1e-4 and the 0.99 clamp
-    colors = torch.rand(N, 3, generator=g)
-    params = [t.to(dtype).requires_grad_() for t in (means, log_scales, quats, logits, colors)]
-    # Camera slightly rotated and moved so the scene -> camera transform is exercised.
-    c, s = math.cos(0.05), math.sin(0.05)
-    T = torch.tensor([[c, 0, s, 0.02], [0, 1, 0, -0.01], [-s, 0, c, 0.03], [0, 0, 0, 1]], dtype=torch.float64)
-    return params, T, _camera(W, H, f)
-
-
-def _image(out):
-    return torch.cat([out.rgb, out.depth[..., None], out.alpha[..., None]], dim=-1)
-
-
-CASES = [
-    pytest.param(False, False, id="isotropic"),
-    pytest.param(True, False, id="anisotropic"),
-    pytest.param(False, True, id="isotropic-opaque-stack"),
-    pytest.param(True, True, id="anisotropic-opaque-stack"),
-]
-
-
 @pytest.mark.parametrize("aniso,stack", CASES)
 @pytest.mark.parametrize("tile", [8, 4])
 def test_images_match_dense_reference(aniso, stack, tile):
     W, H = 48, 32
-    params, T, K = _random_scene(400, W, H, aniso, torch.float32, seed=1, stack=stack)
+    params, T, K = random_scene(400, W, H, aniso, torch.float32, seed=1, stack=stack, spread=1.3)
     with torch.no_grad():
-        ours = _image(rasterize(*params, T, K, W, H, tile=tile, chunk_elements=1 << 14))
+        ours = image(rasterize(*params, T, K, W, H, tile=tile, chunk_elements=1 << 14))
         ref = rasterize_dense(*[p.double() for p in params], T, K, W, H)
     assert ref[..., 4].max() > 0.9  # the scene covers the image
     if stack:
@@ -69,8 +33,8 @@ def test_images_match_dense_reference(aniso, stack, tile):
 @pytest.mark.parametrize("aniso,stack", CASES)
 def test_handwritten_backward_matches_autograd_on_dense(aniso, stack):
     W, H = 40, 30
-    params, T, K = _random_scene(250, W, H, aniso, torch.float64, seed=2, stack=stack)
-    ours = _image(rasterize(*params, T, K, W, H, chunk_elements=1 << 13))
+    params, T, K = random_scene(250, W, H, aniso, torch.float64, seed=2, stack=stack, spread=1.3)
+    ours = image(rasterize(*params, T, K, W, H, chunk_elements=1 << 13))
     weights = torch.randn(ours.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
     g_ours = torch.autograd.grad((ours * weights).sum(), params, allow_unused=True, materialize_grads=True)
     ref = rasterize_dense(*params, T, K, W, H)
@@ -88,7 +52,7 @@ def test_handwritten_backward_matches_autograd_on_dense(aniso, stack):
 def test_single_gaussian_known_answer():
     """An isotropic Gaussian at camera point (X, Y, Z) renders o·exp(−½ d²/σ₂²) around (fX/Z + cx, fY/Z + cy)."""
     W, H, f = 64, 48, 50.0
-    K = _camera(W, H, f)
+    K = camera(W, H, f)
     X, Y, Z, sigma, o = 0.1, -0.05, 2.0, 0.05, 0.8
     means = torch.tensor([[X, Y, Z]], dtype=torch.float64)
     log_scales = torch.tensor([[math.log(sigma)]], dtype=torch.float64)
@@ -115,7 +79,7 @@ def test_single_gaussian_known_answer():
 def test_fronto_parallel_plane_depth():
     """A dense grid of Gaussians on the plane z = 0.8 renders expected depth 0.8 wherever it is opaque."""
     W, H, f, z = 64, 48, 60.0, 0.8
-    K = _camera(W, H, f)
+    K = camera(W, H, f)
     step = z / f  # one Gaussian per pixel footprint
     xs = np.arange(-40, 41) * step
     ys = np.arange(-30, 31) * step
@@ -132,8 +96,8 @@ def test_fronto_parallel_plane_depth():
     np.testing.assert_allclose(out.depth.numpy() / alpha, z, atol=1e-9)
 
 
-def test_projection_culls_behind_and_off_image():
-    K = _camera(32, 24, 30.0)
+def test_projection_culls_behind_and_offimage():
+    K = camera(32, 24, 30.0)
     means = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [5.0, 0.0, 1.0], [0.0, 0.0, 0.005]])
     n = len(means)
     proj = project_gaussians(
@@ -144,7 +108,7 @@ def test_projection_culls_behind_and_off_image():
 
 
 def test_empty_view_renders_black():
-    K = _camera(16, 12, 10.0)
+    K = camera(16, 12, 10.0)
     means = torch.tensor([[0.0, 0.0, -1.0]], requires_grad=True)
     out = rasterize(
         means, torch.zeros(1, 1), torch.tensor([[1.0, 0, 0, 0]]), torch.zeros(1), torch.ones(1, 3),
@@ -165,14 +129,14 @@ def _saved_elements(out) -> int:
 def test_a_backward_memory_budget_gives_identical_gradients(aniso, stack):
     """Chunks past max_saved_elements are composited again in the backward: same numbers, less kept."""
     W, H = 48, 32
-    params, T, K = _random_scene(400, W, H, aniso, torch.float32, seed=4, stack=stack)
+    params, T, K = random_scene(400, W, H, aniso, torch.float32, seed=4, stack=stack, spread=1.3)
     weights = torch.randn(H, W, 5, generator=torch.Generator().manual_seed(5))
     results = {}
     for budget in (None, 20_000, 0):
         out = rasterize(*params, T, K, W, H, chunk_elements=1 << 12, max_saved_elements=budget)
         kept = _saved_elements(out)
-        grads = torch.autograd.grad((_image(out) * weights).sum(), params, allow_unused=True, materialize_grads=True)
-        results[budget] = (_image(out).detach(), grads, kept, out.elements)
+        grads = torch.autograd.grad((image(out) * weights).sum(), params, allow_unused=True, materialize_grads=True)
+        results[budget] = (image(out).detach(), grads, kept, out.elements)
     img, grads, kept_all, elements = results[None]
     assert kept_all == elements > 40_000  # no budget: every composited element is kept, as before
     assert results[0][2] == 0

@@ -37,13 +37,14 @@ def test_render_round_trip_and_open_with_numpy(tmp_path):
                             "ms_ssim": [0.9, 0.8], "lpips": [None, None], "depth_l1": [0.01, 0.02],
                             "psnr_seen": [31.0, 26.0], "depth_l1_seen": [0.01, 0.01], "seen_fraction": [1.0, 0.9]})
     ref = store.save("render", "0000", "0123456789abcdef",
-                     codecs.encode_render(np.array([3, 4]), rgb, depth, depth > 0, metrics,
+                     codecs.encode_render(np.array([3, 4]), rgb, depth, depth > 0, metrics, np.eye(3),
                                           seen=np.stack([depth[0] > 0, depth[1] < 0])))
     arr = codecs.read_render(store, ref)
     np.testing.assert_array_equal(arr["rgb"], rgb)
     assert arr["depth"].dtype == np.float32 and arr["valid"].all()
     with np.load(f"{ref.uri}/render.npz") as z:
-        assert sorted(z.files) == ["depth", "rgb", "seen", "valid", "view_ids"]
+        assert sorted(z.files) == ["K", "depth", "rgb", "seen", "valid", "view_ids"]
+    np.testing.assert_array_equal(arr["K"], np.eye(3))
     assert arr["seen"].dtype == bool and arr["seen"][0].all() and not arr["seen"][1].any()
     m = codecs.read_metrics(store, ref)
     assert m["lpips"].isna().all() and list(m["view_id"]) == [3, 4]
@@ -52,7 +53,7 @@ def test_render_round_trip_and_open_with_numpy(tmp_path):
 def test_render_shape_errors():
     with pytest.raises(ValueError, match=r"render rgb: expected \(2, H, W, 3\) uint8"):
         codecs.encode_render(np.array([1, 2]), np.zeros((2, 4, 4, 3), np.float32), np.zeros((2, 4, 4)), None,
-                             pd.DataFrame())
+                             pd.DataFrame(), np.eye(3))
 
 
 def test_splat_round_trip(tmp_path):
