@@ -24,9 +24,10 @@ Rendering", SIGGRAPH 2023, written anew for a CPU):
 4. Backward (:func:`_composite_backward`): per pixel back to front from the last contributor,
    recovering T by division (gsplat's backward) and carrying Σ_{j>k} w_j g·f_j, so
    dL/dα_k = T_k g·f_k − (Σ_{j>k} w_j g·f_j)/(1 − α_k). Each (tile, list entry) gets its own row of
-   the gradient buffer (mean2d, conic, opacity, the 5 features); :func:`_gather_pairs` then sums each
-   Gaussian's rows in a fixed order: race-free and deterministic without atomics. As in the Inria
-   rasterizer the 0.99 clamp is not differentiated.
+   gradients (mean2d, conic, opacity, the 5 features), written over its row of the pair table
+   (:func:`_pair_table`, the Gaussians in list order, built by the forward when gradients are
+   needed); :func:`_gather_pairs` then sums each Gaussian's rows in a fixed order: race-free and
+   deterministic without atomics. As in the Inria rasterizer the 0.99 clamp is not differentiated.
 
 Numerics: float32 throughout (float64 inputs are converted; images and gradients come back in the
 input dtype). The exponent is evaluated in log₂ units and 2^x by :func:`_exp2_neg` (degree-6
@@ -463,14 +464,14 @@ def _bin_offsets(counts):
 # Compositing
 
 
-# Vectorisation. A tile's pixels are visited in blocks of _BLOCK consecutive pixels (2 rows of an
-# 8-px tile): a loop with a compile-time trip count that LLVM turns into _BLOCK / 8 independent AVX2
-# vectors per step (one vector per step would leave the long exp dependency chain latency-bound).
+# Vectorisation (each choice measured, docs/splat.md). A tile's pixels are visited in blocks of
+# _BLOCK consecutive pixels (2 rows of an 8-px tile): a loop with a compile-time trip count that LLVM
+# turns into two independent AVX2 vectors per step (8-pixel steps were 1.7× slower, 32 slower too).
 # The loops index with unsigned integers (numba wraps negative signed indices around, which hides
-# the affine addresses from LLVM's loop vectorizer), and every per-pixel value of a tile lives in ONE
-# scratch array of rows of _PX_MAX pixels, so LLVM sees constant distances between the rows instead
-# of needing a runtime alias check per pair of arrays (it refuses those for short loops). Rows:
-_LANES = 8  # float32 lanes of an AVX2 vector
+# the affine addresses from LLVM's loop vectorizer: "cannot identify array bounds"), and every
+# per-pixel value of a tile lives in ONE scratch array of rows of _PX_MAX pixels, so LLVM sees
+# constant distances between the rows instead of needing a runtime alias check per pair of arrays
+# (it refuses those for short loops, and the loop stays scalar). Rows of the scratch array:
 _BLOCK = 16
 _PX_MAX = 256 + _BLOCK  # a 16 × 16 tile, plus one block of slack (pixels past the tile stay dead)
 _S_T, _S_LAST, _S_X, _S_Y = 0, 1, 2, 3  # T (forward: −T once stopped), last contributor (a float), x, y
@@ -532,8 +533,8 @@ def _tile_origin(t, tiles_x, tile, width, height):
 
 
 @njit(inline="always", cache=True, error_model="numpy")
-def _tile_pixels(st, x0, y0, rows, cols, tile):
-    """Pixel coordinates in st[_S_X], st[_S_Y]; the number of blocks of the tile."""
+def _tile_pixels(st, x0, y0, tile):
+    """Pixel coordinates in st[_S_X], st[_S_Y]; returns the number of blocks of the tile."""
     for q in range(_PX_MAX):
         r = q // tile
         st[_S_X, q] = _F(x0 + q - r * tile)
@@ -543,7 +544,13 @@ def _tile_pixels(st, x0, y0, rows, cols, tile):
 
 @njit(cache=True, error_model="numpy", fastmath={"reassoc"})
 def _sum_terms(st, b0, b1, S):
-    """S[q] = Σ of st[_S_PIX + q, p] over the pixels of blocks b0..b1, q < 11 (reassociated: vector lanes)."""
+    """S[q] = Σ of st[_S_PIX + q, p] over the pixels of blocks b0..b1, q < 11.
+
+    The only kernel compiled with a fast-math flag: ``reassoc`` lets LLVM sum in vector lanes and
+    reduce them at the end (the sequential sum took 20 of 48 ms of the backward at 50 k Gaussians,
+    single thread; this one 9). The order is fixed in the compiled code, so results are the same on
+    every run and for every thread count; no α is computed here.
+    """
     lo, hi = np.uint64(b0 * _BLOCK), np.uint64((b1 + 1) * _BLOCK)
     for q in range(_GRAD_COLS):
         r = np.uint64(_S_PIX + q)
@@ -567,7 +574,7 @@ def _composite_forward(table, lists, paired, tile_start, order, tile, tiles_x, w
         t = order[it]
         x0, y0, rows, cols = _tile_origin(t, tiles_x, tile, width, height)
         st = np.zeros((_S_ROWS_FWD, _PX_MAX), np.float32)
-        n_blocks = _tile_pixels(st, x0, y0, rows, cols, tile)
+        n_blocks = _tile_pixels(st, x0, y0, tile)
         block_live = np.zeros(n_blocks, np.int64)  # pixels of each block still compositing
         for q in range(_PX_MAX):
             # T > 0 while the pixel composites; −T once it has stopped (pixels outside the image or the
@@ -648,7 +655,7 @@ def _composite_backward(geo, tile_start, order, tile, tiles_x, width, height, g_
         t = order[it]
         x0, y0, rows, cols = _tile_origin(t, tiles_x, tile, width, height)
         st = np.zeros((_S_ROWS_BWD, _PX_MAX), np.float32)
-        n_blocks = _tile_pixels(st, x0, y0, rows, cols, tile)
+        n_blocks = _tile_pixels(st, x0, y0, tile)
         for q in range(_PX_MAX):
             st[_S_LAST, q] = -_ONE
         block_last = np.full(n_blocks, -1, np.int64)  # per block, the largest last contributor
