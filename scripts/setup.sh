@@ -70,7 +70,7 @@ PIP=("$VENV/bin/python" -m pip --disable-pip-version-check -q)
 want="$(cat pyproject.toml constraints.txt | sha256sum | cut -c1-16)"
 installed=0
 if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$want" ]; then
-  echo "setup: installing torch==2.13.0 and the project (editable, with the dev extra) at the locked versions"
+  echo "setup: installing torch==2.13.0 and the project (editable, with the dev and dask extras) at the locked versions"
   "${PIP[@]}" install --upgrade pip wheel >/dev/null
   "${PIP[@]}" install -c constraints.txt "torch==2.13.0"
   # compat: the editable install is a plain path entry for the repository, so its packages are regular
