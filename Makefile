@@ -6,7 +6,7 @@ ARTIFACTS ?= ./artifacts
 PORT ?= 4200
 POOL ?= local
 
-.PHONY: setup demo test test-all bench lock serve pool deploy worker trigger clean
+.PHONY: setup demo sweep trigger-sweep test test-all bench lock serve pool deploy worker trigger clean
 
 setup:
 	@bash scripts/setup.sh
@@ -14,6 +14,10 @@ setup:
 ## The main job on the built-in synthetic dataset (demo profile).
 demo: setup
 	$(BIN)/nvsgrasp run --dataset synthetic --profile demo --artifacts $(ARTIFACTS)
+
+## The demo sweep (docs/sweep.md): 2 synthetic scenes, M in {1, 3}, N in {0, 4, 16}, all four view strategies.
+sweep: setup
+	$(BIN)/nvsgrasp sweep --dataset synthetic --profile demo --num-scenes 2 --grid demo --artifacts $(ARTIFACTS)
 
 ## The default test suite (what CI runs), after the linter.
 test: setup
@@ -48,6 +52,9 @@ worker: setup
 
 trigger: setup
 	PREFECT_API_URL=http://127.0.0.1:$(PORT)/api $(BIN)/prefect deployment run 'nvs-grasp/local' --watch
+
+trigger-sweep: setup
+	PREFECT_API_URL=http://127.0.0.1:$(PORT)/api $(BIN)/prefect deployment run 'nvs-grasp-sweep/local' --watch
 
 clean:
 	rm -rf $(ARTIFACTS) .pytest_cache

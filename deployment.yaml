@@ -32,3 +32,21 @@ deployments:
       work_queue_name: default
       job_variables: {}
     schedules: []
+  - name: local
+    description: >-
+      A sweep over M real views, N novel views and view strategies (docs/sweep.md), the demo grid on
+      2 synthetic scenes by default. Override with -p, e.g. -p 'grid={"num_real": [3], "num_novel": [0, 8], "strategies": ["coverage"]}'.
+    entrypoint: flows.sweep:nvs_grasp_sweep
+    parameters:
+      dataset: synthetic
+      profile: demo
+      num_scenes: 2
+      grid: demo
+      camera_move_s: 2.0
+      branch: nms
+      artifacts: ./artifacts
+    work_pool:
+      name: local
+      work_queue_name: default
+      job_variables: {}
+    schedules: []

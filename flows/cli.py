@@ -83,6 +83,70 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0 if not failed else 1
 
 
+def _parse_grid(text: str) -> dict[str, list] | str:
+    """``--grid``: ``demo``, ``full``, JSON, or ``M=1,3 N=0,4,16 strategies=dataset,coverage``."""
+    import json
+
+    text = text.strip()
+    if text.startswith("{"):
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise CLIError(f"--grid {text!r}: not valid JSON ({exc})") from None
+    if "=" not in text:
+        return text
+    out: dict[str, list] = {}
+    for part in text.replace(";", " ").split():
+        key, sep, values = part.partition("=")
+        if not sep or not values:
+            raise CLIError(f"--grid {text!r}: expected KEY=V1,V2 ... (e.g. M=1,3 N=0,4,16 strategies=dataset)")
+        items = [v for v in values.split(",") if v]
+        out[key] = [int(v) if v.lstrip("-").isdigit() else v for v in items]
+    return out
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from nvsgrasp.config import build_config, read_overrides
+
+    overrides = read_overrides(args.config, args.set or [])
+    build_config(args.profile, overrides, source=args.config or "config")
+    from flows.progress import RunObserver, TerminalProgress
+    from flows.sweep import run_sweep
+
+    observer = RunObserver() if args.quiet else TerminalProgress(sys.stderr)
+    result = run_sweep(dataset=args.dataset, scenes=_parse_scene_ids(args.scenes), num_scenes=args.num_scenes,
+                       profile=args.profile, config=overrides, grid=_parse_grid(args.grid),
+                       camera_move_s=args.camera_move_s, branch=args.branch, artifacts=args.artifacts,
+                       observer=observer, say=_progress)
+    failed = [(p["label"], s, e["error"]) for p in result.get("points", []) for s, e in p["scenes"].items()
+              if e["status"] != "completed"]
+    _print_upper_bound(result.get("report_dir"), args.branch)
+    for label, sid, err in failed:
+        print(f"grid point {label}, scene {sid} failed: {err}")
+    print("computed now: " + ", ".join(f"{v} {k}" for k, v in result.get("computed", {}).items()))
+    print(f"sweep.json: {result.get('sweep_json')}")
+    print(f"report:     {result.get('report_md')}")
+    return 0 if not failed else 1
+
+
+def _print_upper_bound(report_dir: str | None, branch: str) -> None:
+    """The sweep's upper-bound table for ``branch`` (median over scenes), from its Parquet."""
+    if not report_dir:
+        return
+    import pandas as pd
+
+    try:
+        ub = pd.read_parquet(f"{report_dir.rstrip('/')}/upper_bound.parquet")
+    except (FileNotFoundError, OSError):
+        return
+    if "branch" in ub.columns:
+        ub = ub[ub["branch"] == branch]
+    if ub.empty:
+        return
+    print(f"\nbranch {branch}, median over scenes (the report has every branch):")
+    print(ub.drop(columns=["branch"], errors="ignore").to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+
+
 def _parse_scene_ids(text: str | None) -> list[int] | None:
     if not text:
         return None
@@ -107,12 +171,13 @@ def _print_run_table(report_dir: str | None) -> None:
         return
     n = counts["scene"].nunique()
     print(f"\nmean over {n} scene(s): FC grasps, FC collision-free, covered objects / objects")
-    print(f"{'branch':<8} {'set':<9} {'grasps':>8} {'FC':>8} {'FC-cf':>8} {'covered':>8} {'coverage':>9}")
-    order = {"raw": 0, "nms": 1, "cluster": 2, "real": 0, "nvs": 1, "real+nvs": 2}
+    print(f"{'branch':<8} {'set':<11} {'grasps':>8} {'FC':>8} {'FC-cf':>8} {'covered':>8} {'coverage':>9}")
+    order = {"raw": 0, "nms": 1, "nms30": 2, "cluster": 3, "real": 0, "nvs": 1, "real+nvs": 2, "oracle": 3,
+             "real+oracle": 4}
     g = counts.groupby(["branch", "set"], sort=False).mean(numeric_only=True).reset_index()
     g = g.sort_values(["branch", "set"], key=lambda c: c.map(order).fillna(9))
     for r in g.itertuples():
-        print(f"{r.branch:<8} {r.set:<9} {r.n_grasps:>8.1f} {r.n_fc:>8.1f} {r.n_fc_collision_free:>8.1f} "
+        print(f"{r.branch:<8} {r.set:<11} {r.n_grasps:>8.1f} {r.n_fc:>8.1f} {r.n_fc_collision_free:>8.1f} "
               f"{r.n_covered:>4.1f}/{r.n_objects:<3.0f} {r.coverage:>9.1%}")
 
 
@@ -260,6 +325,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no progress display (Prefect's log lines and the final table stay)")
     r.set_defaults(func=cmd_run)
 
+    w = sub.add_parser("sweep", help="run the sweep over M, N and view strategies in-process (docs/sweep.md)",
+                       description="Run the nvs-grasp-sweep flow in this process: the stage graph at every grid "
+                                   "point on each scene, sharing the artifact store; then the sweep's report.")
+    w.add_argument("--dataset", default="synthetic", help="GraspNet-layout dataset root, or 'synthetic' (default)")
+    g = w.add_mutually_exclusive_group()
+    g.add_argument("--scenes", default=None, help="comma-separated scene ids")
+    g.add_argument("--num-scenes", type=int, default=None, help="the first N scenes (default: the profile's)")
+    w.add_argument("--grid", default="demo",
+                   help="demo (M=1,3 N=0,4,16, all strategies; default), full (M=1,2,3,5 N=0,2,4,8,16,32), JSON, "
+                        "or e.g. 'M=1,3 N=0,4,16 strategies=dataset,synthesized,random,coverage'")
+    w.add_argument("--camera-move-s", type=float, default=2.0, help="seconds one real camera move takes (default 2)")
+    w.add_argument("--branch", default="nms", help="branch the report's curves show (default nms)")
+    w.add_argument("--artifacts", default="./artifacts", help="artifact root, path or fsspec URL (default ./artifacts)")
+    w.add_argument("--profile", default="demo", choices=list(PROFILES), help="settings profile (default demo)")
+    w.add_argument("--config", default=None, help="YAML file of overrides (sections as in PipelineConfig)")
+    w.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="override one field (repeatable)")
+    w.add_argument("--quiet", action="store_true", help="no progress display")
+    w.set_defaults(func=cmd_sweep)
+
     d = sub.add_parser("detect", help="detect grasps on one point cloud",
                        description="Detect 6-DoF grasps on an (N,3) cloud in metres; grasps out in the same frame.")
     d.add_argument("--cloud", required=True, help=".npy (N,3) float, metres, z-up frame (or camera frame with --cam-pose)")
@@ -317,7 +401,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # are warnings (a corrupt artifact, an unreadable run.json that gc went past).
         expected += (ArtifactError, OSError)
         restore_warnings = _one_line_warnings()
-    if args.command == "run":
+    if args.command in ("run", "sweep"):
         from flows.prefect_server import PrefectServerError
         from flows.runners import ClusterError
         from storage.store import ArtifactError

@@ -72,6 +72,35 @@ def _select_scenes(dataset_root: str, scenes: list[int] | None, num_scenes: int 
     return present
 
 
+def prepare_scenes(dataset: str, scenes: list[int] | None, num_scenes: int | None, cfg: PipelineConfig,
+                   artifacts: str) -> tuple[ArtifactStore, str, dict[str, SceneInput]]:
+    """(store, dataset root, scene dir name -> SceneInput) of a flow's scenes: the synthetic dataset is
+    generated first (the dataset task) when ``dataset == "synthetic"``; the flows' shared start."""
+    store = ArtifactStore(artifacts)
+    n_synth = num_scenes or (max(scenes) + 1 if scenes else cfg.dataset.synthetic_scenes)
+    dataset_root = dataset_task(store.root, dataset, cfg.dataset, n_synth)
+    if dataset == "synthetic" and not scenes and num_scenes is None:
+        num_scenes = cfg.dataset.synthetic_scenes
+    ids = _select_scenes(dataset_root, scenes, num_scenes)
+    if not ids:
+        raise ValueError(f"dataset {dataset_root}: no scenes to run")
+    return store, dataset_root, {scene_dir_name(i): SceneInput(dataset_root, i, cfg.dataset.camera) for i in ids}
+
+
+def run_in_process(flow_fn: Callable[..., Any], failed_type: type, observer: progress.RunObserver | None,
+                   say: Callable[[str], None], **params: Any) -> dict:
+    """Run a flow in this process against the Prefect API of :func:`flows.prefect_server.prefect_api`;
+    its result, also when it failed with ``failed_type`` (which carries it); other failures raise."""
+    with prefect_api(say=say), progress.observing(observer or progress.RunObserver()):
+        state = flow_fn(**params, return_state=True)
+    value = state.result(raise_on_failure=False)
+    if isinstance(value, failed_type) and getattr(value, "result", None) is not None:
+        return value.result
+    if isinstance(value, BaseException):
+        raise value
+    return value
+
+
 class _Scheduler:
     """Submits each work item's next stage when the previous one finishes; bounded items in flight.
 
@@ -210,17 +239,10 @@ def nvs_grasp(
         run.json's content plus ``run_json`` and ``report_dir`` (paths).
     """
     cfg = build_config(profile, config or {}, source="flow parameter 'config'")
-    store = ArtifactStore(artifacts)
+    store, dataset_root, inputs = prepare_scenes(dataset, scenes, num_scenes, cfg, artifacts)
     artifacts = store.root  # absolute, so worker processes and threads agree
+    ids = [si.scene_id for si in inputs.values()]
     log = logger()
-    n_synth = num_scenes or (max(scenes) + 1 if scenes else cfg.dataset.synthetic_scenes)
-    dataset_root = dataset_task(artifacts, dataset, cfg.dataset, n_synth)
-    if dataset == "synthetic" and not scenes and num_scenes is None:
-        num_scenes = cfg.dataset.synthetic_scenes
-    ids = _select_scenes(dataset_root, scenes, num_scenes)
-    if not ids:
-        raise ValueError(f"dataset {dataset_root}: no scenes to run")
-    inputs = {scene_dir_name(i): SceneInput(dataset_root, i, cfg.dataset.camera) for i in ids}
     run_key = make_run_key(dataset_root, list(inputs), profile, config_to_dict(cfg))
     branches = _branches()
     log.info("run %s: %d scene(s) of %s, profile %s, artifacts %s", run_key, len(ids), dataset_root, profile,
@@ -333,15 +355,8 @@ def run_pipeline(
     """
     check_inputs(dataset, scenes, num_scenes, artifacts)
     check_cluster(build_config(profile, config or {}, source="config").run)  # dask: scheduler and a worker
-    with prefect_api(say=say), progress.observing(observer or progress.RunObserver()):
-        state = nvs_grasp(dataset=dataset, scenes=scenes, num_scenes=num_scenes, profile=profile, config=config,
-                          artifacts=os.fspath(artifacts), return_state=True)
-    value = state.result(raise_on_failure=False)
-    if isinstance(value, ScenesFailed) and value.result is not None:
-        return value.result
-    if isinstance(value, BaseException):
-        raise value
-    return value
+    return run_in_process(nvs_grasp, ScenesFailed, observer, say, dataset=dataset, scenes=scenes,
+                          num_scenes=num_scenes, profile=profile, config=config, artifacts=os.fspath(artifacts))
 
 
 def check_inputs(dataset: str, scenes: list[int] | None, num_scenes: int | None, artifacts: str = "./artifacts") -> None:

@@ -21,7 +21,9 @@ from typing import TextIO
 class RunObserver:
     """What the flow reports; every method is a no-op here (the default observer)."""
 
-    def run_started(self, run_key: str, scenes: list[str]) -> None: ...
+    def run_started(self, run_key: str, scenes: list[str], title: str | None = None) -> None:
+        """``scenes``: the work items (``"<scene> · <reading or grid point>"`` beside plain scenes);
+        ``title``: the first line to show instead of the default one."""
 
     def stage_started(self, scene: str, stage: str) -> None: ...
 
@@ -31,6 +33,9 @@ class RunObserver:
         """``failed``: None when the scene completed, else the error (``"<stage>: <message>"``)."""
 
     def run_finished(self) -> None: ...
+
+    def note(self, text: str) -> None:
+        """A message for the person watching (e.g. the sweep's plan before it starts)."""
 
 
 _current: RunObserver = RunObserver()
@@ -109,7 +114,7 @@ class TerminalProgress(RunObserver):
         self._shown: dict[str, str] = {}  # plain lines: the last stage group printed per scene
 
     # -- observer
-    def run_started(self, run_key: str, scenes: list[str]) -> None:
+    def run_started(self, run_key: str, scenes: list[str], title: str | None = None) -> None:
         st = self.state
         n_read = sum(" · " in s for s in scenes)  # "<scene> · <reading>": a scene under another reading
         with st.lock:
@@ -119,7 +124,7 @@ class TerminalProgress(RunObserver):
             self._start_live()
         else:
             more = f", and {n_read} run(s) of them under other readings" if n_read else ""
-            self._line(f"run {run_key}: {len(scenes) - n_read} scene(s){more}")
+            self._line(title or f"run {run_key}: {len(scenes) - n_read} scene(s){more}")
 
     def stage_started(self, scene: str, stage: str) -> None:
         st = self.state
@@ -159,6 +164,10 @@ class TerminalProgress(RunObserver):
             with self.state.lock:
                 head = self.state.headline()
             self._line(f"done — {head}")
+
+    def note(self, text: str) -> None:
+        for line in text.splitlines():
+            self._line(line)
 
     # -- plain lines
     def _line(self, text: str) -> None:

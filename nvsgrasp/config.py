@@ -52,15 +52,58 @@ class ViewsConfig(_Stage):
     """Dataset view id of the middle real view on the 256-view sweep."""
     real_spacing: int = Field(2, ge=1, le=64)
     """Sweep steps between consecutive real views (small: an eye-in-hand camera that moves little)."""
-    novel_strategy: Literal["dataset", "synthesized"] = "dataset"
-    """``dataset``: the N dataset viewpoints nearest the real ones (each has a ground-truth image);
-    ``synthesized``: new poses between and around the real views (no ground truth)."""
+    novel_strategy: Literal["dataset", "synthesized", "random", "coverage"] = "dataset"
+    """How the N novel viewpoints are chosen (docs/views.md): ``dataset``: the N dataset viewpoints
+    nearest the real ones (each has a dataset image); ``synthesized``: new poses between and around
+    the real views (no dataset image); ``random``: N dataset viewpoints drawn at random (``seed``)
+    among those within ``novel_max_angle_deg``; ``coverage``: greedy next-best-view over candidates
+    (``coverage_candidates``), each showing the most object surface no real and no chosen view shows,
+    estimated from the splat's own rendered depth."""
     novel_max_angle_deg: float = Field(30.0, gt=0, le=180)
     """Novel views must look within this angle of the nearest real view's optical axis, degrees."""
     synth_spread_deg: float = Field(10.0, gt=0, le=90)
-    """``synthesized`` strategy: how far around the real views new viewpoints go, degrees of arc."""
+    """``synthesized`` strategy (and synthesized coverage candidates): how far around the real views
+    new viewpoints go, degrees of arc."""
     seed: int = 0
     """Seed for any random choice in view selection."""
+    coverage_candidates: Literal["dataset", "synthesized"] = "dataset"
+    """``coverage`` strategy: choose among the dataset views within ``novel_max_angle_deg`` (they have
+    dataset images, so G_oracle exists) or among ``coverage_num_candidates`` synthesized poses."""
+    coverage_num_candidates: int = Field(64, ge=1, le=4096)
+    """``coverage`` with synthesized candidates: how many candidate poses are drawn."""
+    coverage_voxel_m: float = Field(0.005, gt=0, le=0.1)
+    """``coverage``: surface is counted in voxels of this edge, m."""
+    coverage_max_incidence_deg: float = Field(60.0, gt=0, le=90)
+    """``coverage``: a view shows a surface voxel only where the angle between the surface normal
+    (from the rendered depth) and the ray back to the camera is at most this, degrees."""
+    coverage_min_height_m: float = Field(0.005, ge=0)
+    """``coverage``: object surface is what lies above the table plane (z = 0 in the scene frame,
+    docs/dataset.md) by more than this, m."""
+    coverage_image_scale: float = Field(0.5, gt=0, le=1)
+    """``coverage``: depth maps for choosing are rendered at this fraction of the splat's render size."""
+
+    def real_key(self) -> dict[str, Any]:
+        """What decides the M real views, as plain data (the ``real`` stage's key, and so the splat's)."""
+        return self.model_dump(mode="json", include={"num_real", "real_center", "real_spacing"})
+
+    def key_config(self) -> dict[str, Any]:
+        """What decides the novel views, as plain data (the ``views`` stage's key): only the fields the
+        strategy reads, so N = 0 is one artifact whatever the strategy, and tuning one strategy leaves
+        the others' cached results valid."""
+        used = {"num_real", "real_center", "real_spacing", "num_novel"}
+        if self.num_novel > 0:
+            used |= {"novel_strategy", "novel_max_angle_deg"}
+            if self.novel_strategy in ("synthesized", "random"):
+                used |= {"seed"} | ({"synth_spread_deg"} if self.novel_strategy == "synthesized" else set())
+            if self.novel_strategy == "coverage":
+                used |= {f for f in type(self).model_fields if f.startswith("coverage_")}
+                if self.coverage_candidates == "synthesized":
+                    used |= {"seed", "synth_spread_deg"}
+                else:
+                    used -= {"coverage_num_candidates"}
+            if self.novel_strategy == "synthesized":
+                used -= {"novel_max_angle_deg"}
+        return self.model_dump(mode="json", include=used)
 
 
 class SplatFitConfig(_Stage):
@@ -320,6 +363,10 @@ class DetectConfig(_Stage):
     """Settings of the ``antipodal`` detector."""
     graspnet_baseline: GraspNetBaselineConfig = GraspNetBaselineConfig()
     """Settings of the ``graspnet_baseline`` detector."""
+    oracle: bool = True
+    """Also detect on the dataset's own images at the novel viewpoints that have one (``dataset``,
+    ``random`` and dataset-candidate ``coverage`` strategies): the set G_oracle, what a real camera at
+    those poses would have given (docs/evaluate.md, The real-view upper bound)."""
 
     def key_config(self) -> dict[str, Any]:
         """The settings that decide this detector's output, as plain data: the shared ones and the

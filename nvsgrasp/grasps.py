@@ -6,7 +6,8 @@ x = approach, y = jaw closing (width) direction, z = x × y (height). Translatio
 centre; the finger tips reach ``translation + depth * approach``. All lengths in metres.
 
 Besides the 17 columns, every grasp carries its provenance: the view it was detected in
-(``view_id``), that view's kind (``real`` or ``novel``) and the detector's name. Column access
+(``view_id``), that view's kind (``real``, ``novel`` or ``oracle``: a dataset image at a novel
+viewpoint, docs/evaluate.md, The real-view upper bound) and the detector's name. Column access
 anywhere in nvsgrasp goes through this module, by name; the positional 17-column array exists
 only at the graspnetAPI boundary (:meth:`GraspSet.to_graspnet_array`).
 """
@@ -27,10 +28,33 @@ TRANSLATION_COLUMNS = ["tx", "ty", "tz"]
 GRASPNET_COLUMNS = ["score", "width", "height", "depth", *ROTATION_COLUMNS, *TRANSLATION_COLUMNS, "object_id"]
 #: Provenance columns that follow the 17 in every grasps table.
 PROVENANCE_COLUMNS = ["view_id", "view_kind", "detector"]
-VIEW_KINDS = ("real", "novel")
+#: What a grasp's view is: ``real`` (a render at a real viewpoint), ``novel`` (a render at a novel
+#: viewpoint) or ``oracle`` (the dataset's own image at a novel viewpoint, where it has one).
+VIEW_KINDS = ("real", "novel", "oracle")
 #: The three grasp sets of the experiment, in report order: the real views' grasps, the novel views'
 #: grasps, and both together (post-processing, evaluation and the report keep this order).
 SETS: tuple[str, ...] = ("real", "nvs", "real+nvs")
+#: The real-view upper bound's sets (docs/evaluate.md), after :data:`SETS` in report order: the
+#: grasps detected on the dataset's images at the novel viewpoints, and those with the real views'.
+ORACLE_SETS: tuple[str, ...] = ("oracle", "real+oracle")
+#: The view kinds each set is made of (every set, oracle ones included; a set holds exactly these).
+SET_VIEW_KINDS: dict[str, tuple[str, ...]] = {
+    "real": ("real",),
+    "nvs": ("novel",),
+    "real+nvs": ("real", "novel"),
+    "oracle": ("oracle",),
+    "real+oracle": ("real", "oracle"),
+}
+
+
+def sets_for(oracle: bool) -> tuple[str, ...]:
+    """The grasp sets of a run in report order: :data:`SETS`, followed by :data:`ORACLE_SETS` when ``oracle``.
+
+    Example:
+        >>> sets_for(False), sets_for(True)[3:]
+        (('real', 'nvs', 'real+nvs'), ('oracle', 'real+oracle'))
+    """
+    return SETS + ORACLE_SETS if oracle else SETS
 
 
 @dataclass(frozen=True, eq=False)
@@ -46,7 +70,7 @@ class GraspSet:
         translation: (N, 3) float64 grasp centre, m.
         object_id: (N,) int64, 0-based object id or -1 if unknown.
         view_id: (N,) int64 view the grasp came from (-1 if none).
-        view_kind: (N,) object array of "real" / "novel" (or "" if none).
+        view_kind: (N,) object array of "real" / "novel" / "oracle" (or "" if none).
         detector: (N,) object array of detector names.
     """
 

@@ -3,6 +3,8 @@
 Every branch is a pure function ``GraspSet -> GraspSet`` with the same signature, registered in
 :data:`BRANCHES`; :func:`postprocess` applies one branch to each of the three sets separately and
 concatenates the results with a ``set`` column (so a grasp can appear once per set it belongs to).
+With ``oracle=True`` it does the same for the real-view upper bound's sets G_oracle and
+G_real+oracle (docs/evaluate.md, The real-view upper bound).
 
 Definitions (docs/evaluate.md has the long form):
 
@@ -36,7 +38,7 @@ from scipy.spatial.transform import Rotation
 
 from nvsgrasp.config import PostprocessConfig
 from nvsgrasp.geometry import is_rotation
-from nvsgrasp.grasps import SETS, GraspSet, concat
+from nvsgrasp.grasps import SET_VIEW_KINDS, VIEW_KINDS, GraspSet, concat, sets_for
 
 __all__ = [
     "BRANCHES",
@@ -54,22 +56,25 @@ __all__ = [
     "split_sets",
 ]
 
-# view_kind of the grasps that make up each set (None = every grasp), in SETS order.
-_SET_KINDS: dict[str, str | None] = dict(zip(SETS, ("real", "novel", None), strict=True))
+def split_sets(grasps: GraspSet, oracle: bool = False) -> dict[str, GraspSet]:
+    """The grasp sets, each in input order, keyed in :func:`nvsgrasp.grasps.sets_for` order.
 
-
-def split_sets(grasps: GraspSet) -> dict[str, GraspSet]:
-    """G_real (view_kind 'real'), G_nvs (view_kind 'novel') and G_real+nvs (all grasps), in input order.
+    G_real = view_kind 'real', G_nvs = 'novel', G_real+nvs = 'real' or 'novel'; with ``oracle``
+    also G_oracle = 'oracle' and G_real+oracle = 'real' or 'oracle'
+    (:data:`nvsgrasp.grasps.SET_VIEW_KINDS`). Without ``oracle``, grasps of kind 'oracle' are
+    accepted and left out of every set. A set may be empty.
 
     Raises:
-        ValueError: if a grasp's view_kind is neither 'real' nor 'novel'.
+        ValueError: if a grasp's view_kind is not one of :data:`nvsgrasp.grasps.VIEW_KINDS`.
     """
     kinds = grasps.view_kind.astype(str)
-    bad = ~np.isin(kinds, ["real", "novel"])
+    bad = ~np.isin(kinds, VIEW_KINDS)
     if np.any(bad):
         found = sorted(set(kinds[bad].tolist()))
-        raise ValueError(f"grasps.view_kind: expected 'real' or 'novel', found {found} in {int(bad.sum())} grasp(s)")
-    return {name: grasps if kind is None else grasps.subset(kinds == kind) for name, kind in _SET_KINDS.items()}
+        raise ValueError(
+            f"grasps.view_kind: expected one of {list(VIEW_KINDS)}, found {found} in {int(bad.sum())} grasp(s)"
+        )
+    return {name: grasps.subset(np.isin(kinds, SET_VIEW_KINDS[name])) for name in sets_for(oracle)}
 
 
 # ---------------------------------------------------------------------------------------- core
@@ -368,19 +373,22 @@ BRANCHES: dict[str, Callable[[GraspSet, PostprocessConfig], GraspSet]] = {
 }
 
 
-def postprocess(grasps: GraspSet, branch: str, cfg: PostprocessConfig) -> GraspSet:
-    """Apply ``branch`` to each of G_real, G_nvs, G_real+nvs separately; concatenate with a ``set`` column.
+def postprocess(grasps: GraspSet, branch: str, cfg: PostprocessConfig, oracle: bool = False) -> GraspSet:
+    """Apply ``branch`` to each set of :func:`split_sets` separately; concatenate with a ``set`` column.
 
     Note that nms(real+nvs) is in general *not* nms(real) ∪ nms(nvs): a novel-view grasp can
-    suppress a real one (and vice versa) only when both are in the same set.
+    suppress a real one (and vice versa) only when both are in the same set (the same holds for
+    real+oracle).
 
     Args:
-        grasps: detected grasps (scene frame) with view_kind 'real' or 'novel'.
+        grasps: detected grasps (scene frame) with view_kind 'real', 'novel' or 'oracle'.
         branch: a key of :data:`BRANCHES`.
         cfg: post-processing settings.
+        oracle: also the sets G_oracle and G_real+oracle; without it 'oracle' grasps are not used.
 
     Returns:
-        The three results, in :data:`nvsgrasp.grasps.SETS` order, with ``extra['set']`` naming each row's set.
+        The results, in :func:`nvsgrasp.grasps.sets_for` order, with ``extra['set']`` naming each
+        row's set (an empty set contributes no rows).
 
     Raises:
         ValueError: unknown branch, bad view_kind, or the input already has a ``set`` column.
@@ -398,7 +406,7 @@ def postprocess(grasps: GraspSet, branch: str, cfg: PostprocessConfig) -> GraspS
         raise ValueError("grasps: already has a 'set' column (post-processed grasps cannot be post-processed again)")
     fn = BRANCHES[branch]
     parts: list[GraspSet] = []
-    for name, subset in split_sets(grasps).items():
+    for name, subset in split_sets(grasps, oracle).items():
         out = fn(subset, cfg)
         parts.append(out.with_extra(set=np.full(len(out), name, dtype=object)))
     return concat(parts)

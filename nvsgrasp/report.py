@@ -3,13 +3,18 @@
 Pure functions on in-memory tables and arrays; the reduce task reads artifacts and writes what
 these return (storage owns the paths). Definitions, per scene and post-processing branch:
 
-* counts per set (``real``, ``nvs``, ``real+nvs``): grasps, force-closure (FC) grasps, FC and
-  collision-free grasps, objects, covered objects (≥ 1 FC grasp), coverage = covered / objects;
-  straight from each eval artifact's summary.parquet.
+* counts per set (``real``, ``nvs``, ``real+nvs``, and ``oracle``, ``real+oracle`` where the run
+  has them): grasps, force-closure (FC) grasps, FC and collision-free grasps, objects, covered
+  objects (≥ 1 FC grasp), coverage = covered / objects; straight from each eval artifact's
+  summary.parquet.
 * contribution of the novel views: ``fc_gain = n_fc(real+nvs) − n_fc(real)`` and
   ``covered_gain = n_covered(real+nvs) − n_covered(real)`` (also the collision-free FC gain).
   The paper's Fig. 3 is the histogram over scenes of the FC gain, Fig. 4 that of the covered-object
   gain, one per branch.
+* the real-view upper bound (:func:`upper_bound_table`, where the oracle sets exist): what a real
+  camera at the novel poses adds, ``fc_gain_oracle = n_fc(real+oracle) − n_fc(real)``, beside what
+  the novel views add, and the share of it they recover, ``fc_recovered = fc_gain_nvs /
+  fc_gain_oracle`` (NaN when ``fc_gain_oracle ≤ 0``); the same for covered objects.
 * reconstruction (paper Sec. IV-A): PSNR, MS-SSIM, LPIPS (when its weights are there) and depth L1
   averaged over every scored view, per view kind, over all, and over the novel views SplaTAM's
   ``eval_nvs`` hole rule keeps; report.md leads with the real views in SplaTAM's units beside the
@@ -36,7 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from nvsgrasp.grasps import SETS, GraspSet
+from nvsgrasp.grasps import SETS, GraspSet, sets_for
 
 COUNT_COLUMNS = ["n_grasps", "n_fc", "n_fc_collision_free", "n_objects", "n_covered", "coverage",
                  "n_covered_collision_free", "n_fc_novel", "n_covered_novel_only", "n_fc_collision_free_novel",
@@ -94,7 +99,8 @@ def _empty(columns: list[str]) -> pd.DataFrame:
 
 
 def counts_table(results: Sequence[SceneResult]) -> pd.DataFrame:
-    """One row per (scene, branch, set) with the COUNT_COLUMNS, sorted."""
+    """One row per (scene, branch, set) with the COUNT_COLUMNS, sorted by scene, branch and set in
+    :func:`nvsgrasp.grasps.sets_for` order (real, nvs, real+nvs, oracle, real+oracle; others last)."""
     frames = []
     for r in results:
         for branch, s in r.summaries.items():
@@ -113,7 +119,7 @@ def counts_table(results: Sequence[SceneResult]) -> pd.DataFrame:
         if c != "coverage":
             out[c] = out[c].astype("int64")
     out["coverage"] = out["coverage"].astype("float64")
-    order = {s: i for i, s in enumerate(SETS)}
+    order = {s: i for i, s in enumerate(sets_for(True))}  # the paper's three, then the oracle sets
     return out.sort_values(["scene", "branch", "set"], key=lambda c: c.map(order) if c.name == "set" else c,
                            ignore_index=True)
 
@@ -150,6 +156,94 @@ def contributions_table(counts: pd.DataFrame) -> pd.DataFrame:
     for c in cols[2:]:
         out[c] = out[c].astype("int64")
     return out[cols].sort_values(["scene", "branch"], ignore_index=True)
+
+
+#: Columns of :func:`upper_bound_table` (``upper_bound.parquet``); the ``*_recovered`` ones are float64.
+UPPER_BOUND_COLUMNS = [
+    "scene", "branch", "n_fc_real", "n_fc_real_nvs", "n_fc_real_oracle", "fc_gain_nvs", "fc_gain_oracle",
+    "fc_recovered", "n_covered_real", "n_covered_real_nvs", "n_covered_real_oracle", "covered_gain_nvs",
+    "covered_gain_oracle", "covered_recovered", "n_objects",
+]
+#: Columns of :func:`upper_bound_means`.
+UPPER_BOUND_MEAN_COLUMNS = ["branch", "n_scenes", "fc_gain_nvs", "fc_gain_oracle", "fc_recovered",
+                            "covered_gain_nvs", "covered_gain_oracle", "covered_recovered"]
+
+
+def recovered_fraction(gain_nvs, gain_oracle):
+    """``gain_nvs / gain_oracle`` where ``gain_oracle > 0``, else NaN (scalars or arrays, float64).
+
+    Not clipped: below 0 the novel views cost what a real camera there adds (NMS can displace
+    grasps), above 1 they add more than it does.
+    """
+    nvs = np.asarray(gain_nvs, dtype=np.float64)
+    ora = np.asarray(gain_oracle, dtype=np.float64)
+    out = np.divide(nvs, ora, out=np.full(np.broadcast(nvs, ora).shape, np.nan), where=ora > 0)
+    return float(out) if out.ndim == 0 else out
+
+
+def upper_bound_table(counts: pd.DataFrame) -> pd.DataFrame:
+    """Per (scene, branch) with a ``real+oracle`` set: the novel views' gain beside the real-view upper bound's.
+
+    ``fc_gain_nvs = n_fc(real+nvs) − n_fc(real)``, ``fc_gain_oracle = n_fc(real+oracle) − n_fc(real)``
+    (a real camera at the novel poses: the dataset's images there), ``fc_recovered = fc_gain_nvs /
+    fc_gain_oracle``, NaN when ``fc_gain_oracle ≤ 0`` (:func:`recovered_fraction`); the same for
+    covered objects. (scene, branch) pairs without a ``real+oracle`` row are left out, so a run
+    without the oracle sets gives an empty table (docs/evaluate.md, The real-view upper bound).
+
+    Raises:
+        ValueError: a (scene, branch) has ``real+oracle`` but no ``real`` or ``real+nvs`` row.
+    """
+    if counts.empty or not (counts["set"] == "real+oracle").any():
+        return _empty(UPPER_BOUND_COLUMNS).astype({"fc_recovered": "float64", "covered_recovered": "float64"})
+    keys = counts.loc[counts["set"] == "real+oracle", ["scene", "branch"]].drop_duplicates()
+    sub = counts.merge(keys, on=["scene", "branch"])
+    sub = sub[sub["set"].isin(["real", "real+nvs", "real+oracle"])]
+    wide = sub.pivot(index=["scene", "branch"], columns="set", values=["n_fc", "n_covered", "n_objects"])
+    for s in ("real", "real+nvs"):
+        lacking = wide.index[wide[("n_fc", s)].isna()] if ("n_fc", s) in wide.columns else wide.index
+        if len(lacking):
+            scene, branch = lacking[0]
+            raise ValueError(f"scene {scene}, branch {branch}: counts have set 'real+oracle' but no {s!r}; "
+                             "the upper bound needs sets real, real+nvs and real+oracle")
+
+    def col(c: str, s: str) -> np.ndarray:
+        return wide[(c, s)].to_numpy(np.int64)
+
+    out = pd.DataFrame({"n_fc_real": col("n_fc", "real"), "n_fc_real_nvs": col("n_fc", "real+nvs"),
+                        "n_fc_real_oracle": col("n_fc", "real+oracle")}, index=wide.index)
+    out["fc_gain_nvs"] = out["n_fc_real_nvs"] - out["n_fc_real"]
+    out["fc_gain_oracle"] = out["n_fc_real_oracle"] - out["n_fc_real"]
+    out["fc_recovered"] = recovered_fraction(out["fc_gain_nvs"], out["fc_gain_oracle"])
+    out["n_covered_real"] = col("n_covered", "real")
+    out["n_covered_real_nvs"] = col("n_covered", "real+nvs")
+    out["n_covered_real_oracle"] = col("n_covered", "real+oracle")
+    out["covered_gain_nvs"] = out["n_covered_real_nvs"] - out["n_covered_real"]
+    out["covered_gain_oracle"] = out["n_covered_real_oracle"] - out["n_covered_real"]
+    out["covered_recovered"] = recovered_fraction(out["covered_gain_nvs"], out["covered_gain_oracle"])
+    out["n_objects"] = col("n_objects", "real")
+    return out.reset_index()[UPPER_BOUND_COLUMNS].sort_values(["scene", "branch"], ignore_index=True)
+
+
+def upper_bound_means(upper: pd.DataFrame, branches: Sequence[str] | None = None) -> pd.DataFrame:
+    """Dataset means of :func:`upper_bound_table` per branch (in ``branches`` order when given).
+
+    ``fc_gain_nvs``, ``fc_gain_oracle`` (and the covered twins) are means over the scenes;
+    ``fc_recovered`` is the ratio of those means, ``mean fc_gain_nvs / mean fc_gain_oracle``, NaN
+    when the mean oracle gain is ≤ 0 (a ratio of means, so scenes where a real camera adds little
+    do not dominate it; the per-scene fractions are in the per-scene table).
+    """
+    if upper.empty:
+        return _empty(UPPER_BOUND_MEAN_COLUMNS).astype(
+            {c: "float64" for c in UPPER_BOUND_MEAN_COLUMNS if c not in ("branch", "n_scenes")})
+    gains = ["fc_gain_nvs", "fc_gain_oracle", "covered_gain_nvs", "covered_gain_oracle"]
+    g = upper.groupby("branch", sort=True)
+    out = g[gains].mean().astype("float64")
+    out.insert(0, "n_scenes", g.size().astype("int64"))
+    out["fc_recovered"] = recovered_fraction(out["fc_gain_nvs"], out["fc_gain_oracle"])
+    out["covered_recovered"] = recovered_fraction(out["covered_gain_nvs"], out["covered_gain_oracle"])
+    if branches is not None:
+        out = out.reindex([b for b in branches if b in out.index] + [b for b in out.index if b not in branches])
+    return out.reset_index()[UPPER_BOUND_MEAN_COLUMNS]
 
 
 def reconstruction_table(results: Sequence[SceneResult]) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -670,6 +764,45 @@ def _cell(row: pd.Series) -> str:
             f"({row.objects_added_positive:.0%}) {'✓' if row.holds else '✗'}")
 
 
+UPPER_BOUND_LEGEND = (
+    "G_oracle: the grasps detected on the dataset's own images at the novel viewpoints (only where the "
+    "novel viewpoints are dataset views), the same detector one view at a time; G_real is detected on the "
+    "splat's renders of the real views, so real+oracle is the real views' renders plus real images at the "
+    "novel poses. `fc_gain_oracle = FC(real+oracle) − FC(real)` is what a real camera at those poses adds, "
+    "`fc_gain_nvs = FC(real+nvs) − FC(real)` what the novel views add, and `fc_recovered = fc_gain_nvs / "
+    "fc_gain_oracle` (– when `fc_gain_oracle ≤ 0`); the same for covered objects. In the means per branch, "
+    "`*_recovered` is the ratio of the mean gains. An upper bound only in a loose sense: a real camera at "
+    "those poses sees real surface the splat may lack, but the detector still sees one view at a time, so "
+    "the novel views can add more than it (a share above 100 %) or, after NMS, less than nothing (below 0) "
+    "(docs/evaluate.md, The real-view upper bound).")
+
+
+def _recovered_clause(what: str, recovered: float, nvs: str, oracle: str) -> str:
+    """'<X %> of the <what> a real camera at the same poses adds (<nvs> against <oracle> ...)'."""
+    if np.isfinite(recovered):
+        return (f"{100 * recovered:.0f} % of the {what} a real camera at the same poses adds "
+                f"({nvs} against {oracle} per scene on average)")
+    return (f"an undefined share of the {what} a real camera at the same poses adds, as on average it adds "
+            f"none ({nvs} against {oracle})")
+
+
+def upper_bound_markdown(upper: pd.DataFrame, branches: Sequence[str]) -> list[str]:
+    """report.md's section "The real-view upper bound": one sentence per branch, then the means and the
+    per-scene table; nothing when ``upper`` is empty (no oracle sets in the run)."""
+    if upper.empty:
+        return []
+    means = upper_bound_means(upper, branches)
+    lines = ["## The real-view upper bound", "", UPPER_BOUND_LEGEND, ""]
+    for r in means.itertuples(index=False):
+        fc = _recovered_clause("FC grasps", r.fc_recovered, f"{r.fc_gain_nvs:+.1f}", f"{r.fc_gain_oracle:+.1f}")
+        cov = _recovered_clause("covered objects", r.covered_recovered, f"{r.covered_gain_nvs:+.2f}",
+                                f"{r.covered_gain_oracle:+.2f}")
+        where = f"With the {r.branch} branch, over {_n_scenes(int(r.n_scenes))}"
+        lines += [f"{where}, the novel views recover {fc}, and {cov}.", ""]
+    lines += [markdown_table(means), "Per scene (`upper_bound.parquet`):", "", markdown_table(upper)]
+    return lines
+
+
 def sensitivity_markdown(sens: pd.DataFrame, branches: Sequence[str]) -> list[str]:
     """report.md's sensitivity section: the verdict over every reading, then one row per reading of the
     FC mode, widths, collisions and contribution, one column per branch (the NMS angle is a branch)."""
@@ -729,6 +862,7 @@ def build_report(
 
     counts = counts_table(results)
     contrib = contributions_table(counts)
+    upper = upper_bound_table(counts)
     recon_scene, recon = reconstruction_table(results)
     sens = sensitivity_table({k: contributions_table(counts_table(v)) for k, v in
                               (readings or {("strict", "reestimated"): results}).items()}, branches)
@@ -754,6 +888,7 @@ def build_report(
         lines.append(markdown_table(mean))
     else:
         lines.append("_(no finished scenes)_\n")
+    lines += upper_bound_markdown(upper, branches)
     lines += sensitivity_markdown(sens, branches)
     lines += ["## Histograms (paper Figs. 3 and 4), by difference and by provenance", ""]
     for b in branches:
@@ -772,5 +907,5 @@ def build_report(
                 else:
                     lines += [f"![{_picture_title(n)}]({n})", ""]
     tables = {"counts": counts, "contributions": contrib, "reconstruction": recon,
-              "reconstruction_per_scene": recon_scene, "sensitivity": sens}
+              "reconstruction_per_scene": recon_scene, "sensitivity": sens, "upper_bound": upper}
     return Report(tables=tables, figures=figures, markdown="\n".join(lines))

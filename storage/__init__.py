@@ -215,11 +215,24 @@ def gc(
     horizon = max(run_created(d) for d in runs)
     kept = runs[len(runs) - keep_runs:] if keep_runs else []
     keep: set[tuple[str, str, str]] = set()
+    # Every sweep is kept (storage.sweeps): its points' artifacts with those of the kept runs.
+    from storage.sweeps import scan_sweeps
+
+    sweeps = scan_sweeps(store)[0]
     for doc in kept:  # the scenes' artifacts and those of the run's other readings
         for scenes in [doc["scenes"], *(r["scenes"] for r in doc.get("readings", []))]:
             for sid, entry in scenes.items():
                 for st, art in entry["artifacts"].items():
                     keep.add((sid, st, art["key"]))
+    for doc in sweeps:
+        for point in doc["points"]:
+            for sid, entry in point["scenes"].items():
+                for st, art in entry["artifacts"].items():
+                    keep.add((sid, st, art["key"]))
+    for sid, st, key in list(keep):  # a kept detect artifact's per-view detections (tasks.stages.DETECT_VIEW)
+        if st == "detect" and store.check(st, sid, key, verify_hash=False).state == "valid":
+            for vkey in store.manifest(store.ref(st, sid, key)).get("summary", {}).get("view_keys", []):
+                keep.add((sid, "detect-view", vkey))
     doomed = [run_dir(store, d["run_key"]) for d in runs if d not in kept]
 
     def older(t: datetime | None) -> bool:

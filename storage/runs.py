@@ -144,7 +144,12 @@ def write_report_files(
     Returns:
         relative name -> path (or URL) written.
     """
-    base = report_dir(store, run_key)
+    return write_files_in(store, report_dir(store, run_key), files, report_key)
+
+
+def write_files_in(store: ArtifactStore, base: str, files: Mapping[str, bytes], report_key: str | None = None
+                   ) -> dict[str, str]:
+    """:func:`write_report_files` into any report folder ``base`` (a sweep's too, storage.sweeps)."""
     if REPORT_MANIFEST in files:
         raise ValueError(f"report file name {REPORT_MANIFEST!r} is reserved")
     out = {}

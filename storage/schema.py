@@ -149,6 +149,34 @@ class RunDoc(_Strict):
     report: str | None
 
 
+class SweepPoint(_Strict):
+    """One grid point of a sweep: its M, N and strategy (``none`` for N = 0), the overrides that made its
+    config from the sweep's, and its scenes' artifacts."""
+
+    label: str
+    num_real: int
+    num_novel: int
+    strategy: str
+    overrides: dict[str, Any]
+    scenes: dict[SceneId, RunScene]
+
+
+class SweepDoc(_Strict):
+    """sweep.json (storage.sweeps)."""
+
+    sweep_key: Key
+    created: Timestamp
+    dataset: str
+    profile: str
+    config: dict[str, Any]
+    grid: dict[str, list[Any]]
+    camera_move_s: float
+    branch: str
+    plan: dict[str, dict[str, int]]
+    points: list[SweepPoint]
+    report: str | None
+
+
 class ReportManifest(_Strict):
     """A run report's manifest.json, written after every report file; names are '/'-separated safe parts."""
 

@@ -2,7 +2,11 @@
 
 Per scene the stages form a small graph (docs/architecture.md shows it):
 
-    load → views → splat → render → detect → post-<branch> → eval-<branch>   (one pair per branch)
+    load → real → splat → views → render → detect → post-<branch> → eval-<branch>   (one pair per branch)
+
+``real`` picks the M real views, the splat is fitted from them alone, and ``views`` adds the N
+novel viewpoints after the fit (the ``coverage`` strategy chooses them from the splat's rendered
+depth): so one fit serves every N and strategy with the same real views (the sweep flow relies on it).
 
 A :class:`Stage` names its task, the stages it reads (``upstream``), the section of
 :class:`~nvsgrasp.config.PipelineConfig` it is configured by, whether it runs once per
@@ -37,6 +41,7 @@ class Stage:
             others take the scene's facts from load's artifact (and read images or meshes by the
             paths recorded there).
         torch: it runs torch code (gets ``run.torch_threads``).
+        extra_config: further PipelineConfig sections it reads, passed as ``<section>_cfg``.
     """
 
     name: str
@@ -47,6 +52,7 @@ class Stage:
     per_branch: bool = False
     reads_dataset: bool = False
     torch: bool = False
+    extra_config: tuple[str, ...] = ()
 
     @property
     def task(self) -> Any:
@@ -56,12 +62,13 @@ class Stage:
 
 STAGES: tuple[Stage, ...] = (
     Stage("load", 1, "load_task", (), "dataset", reads_dataset=True),
-    Stage("views", 2, "views_task", ("load",), "views"),
-    Stage("splat", 2, "splat_task", ("load", "views"), "splat", torch=True),
-    Stage("render", 6, "render_task", ("load", "views", "splat"), "splat", torch=True),
-    Stage("detect", 3, "detect_task", ("views", "render"), "detect", torch=True),
-    Stage("post", 2, "post_task", ("detect",), "postprocess", per_branch=True),
-    Stage("eval", 3, "eval_task", ("load", "post"), "evaluate", per_branch=True),
+    Stage("real", 1, "real_task", ("load",), "views"),
+    Stage("splat", 3, "splat_task", ("load", "real"), "splat", torch=True),
+    Stage("views", 3, "views_task", ("load", "real", "splat"), "views", torch=True, extra_config=("splat",)),
+    Stage("render", 7, "render_task", ("load", "views", "splat"), "splat", torch=True),
+    Stage("detect", 4, "detect_task", ("load", "views", "render"), "detect", torch=True),
+    Stage("post", 3, "post_task", ("detect",), "postprocess", per_branch=True),
+    Stage("eval", 4, "eval_task", ("load", "post"), "evaluate", per_branch=True),
 )
 BY_NAME: dict[str, Stage] = {s.name: s for s in STAGES}
 
@@ -89,7 +96,7 @@ def nodes(branches: Sequence[str]) -> list[Node]:
 
 
 def artifact_names(branches: Sequence[str]) -> list[str]:
-    """``load, views, splat, render, detect, post-raw, post-nms, ..., eval-cluster`` for these branches."""
+    """``load, real, splat, views, render, detect, post-raw, ..., eval-cluster`` for these branches."""
     return [n.name for n in nodes(branches)]
 
 
@@ -115,6 +122,8 @@ def task_parameters(node: Node, refs: dict[str, Any], cfg: Any, si: Any, torch_t
     params: dict[str, Any] = {"cfg": getattr(cfg, node.stage.config)}
     for up_stage, up_name in zip(node.stage.upstream, node.upstream()):
         params[f"{up_stage}_ref"] = refs[up_name]
+    for section in node.stage.extra_config:
+        params[f"{section}_cfg"] = getattr(cfg, section)
     if node.stage.reads_dataset:
         params["si"] = si
     if node.branch is not None:

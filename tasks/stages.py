@@ -1,4 +1,4 @@
-"""One Prefect task per stage: load, views, splat, render, detect, post (per branch), eval (per branch).
+"""One Prefect task per stage: load, real, splat, views, render, detect, post (per branch), eval (per branch).
 
 Every task takes the artifact root, the refs of its upstream artifacts (as declared in
 :mod:`tasks.graph`) and its own stage config, and returns an :class:`~storage.ArtifactRef`; only
@@ -20,6 +20,7 @@ from nvsgrasp.config import (
     DatasetConfig,
     DetectConfig,
     EvaluateConfig,
+    PipelineConfig,
     PostprocessConfig,
     SplatConfig,
     ViewsConfig,
@@ -68,26 +69,23 @@ def load_task(artifacts: str, scene: str, si: SceneInput, cfg: DatasetConfig) ->
         return files, {"n_objects": len(sc.objects), "num_views": sc.num_views, "width": sc.width,
                        "height": sc.height}
 
-    # Only the camera decides what is read from a given dataset; the synthetic_* fields decide
-    # which dataset exists, and that is already in the fingerprint.
-    return run_stage(store, "load", scene, {"camera": cfg.camera}, {}, compute, fingerprint=fp,
+    return run_stage(store, "load", scene, load_key(cfg), {}, compute, fingerprint=fp,
                      inputs={"dataset_root": si.dataset_root, "scene_id": si.scene_id})
 
 
-# ---------------------------------------------------------------------- views
-@task(name="views", task_run_name="views-{scene}", **_OPTS)
-def views_task(artifacts: str, scene: str, load_ref: ArtifactRef, cfg: ViewsConfig) -> ArtifactRef:
-    """Select the M real and N novel viewpoints (nvsgrasp.views.select_views) from load's poses."""
-    from nvsgrasp.views import select_views
+# ---------------------------------------------------------------------- real
+@task(name="real", task_run_name="real-{scene}", **_OPTS)
+def real_task(artifacts: str, scene: str, load_ref: ArtifactRef, cfg: ViewsConfig) -> ArtifactRef:
+    """The M real views (nvsgrasp.views.real_views) from load's poses: what the splat is fitted from."""
+    from nvsgrasp.views import real_views
 
     store = ArtifactStore(artifacts)
 
     def compute():
-        views = select_views(codecs.read_scene(store, load_ref)[0]["poses"], cfg)
-        kinds = views["kind"].value_counts().to_dict()
-        return codecs.encode_views(views), {"n_real": int(kinds.get("real", 0)), "n_novel": int(kinds.get("novel", 0))}
+        views = real_views(codecs.read_scene(store, load_ref)[0]["poses"], cfg)
+        return codecs.encode_views(views), {"n_real": len(views), "view_ids": views["view_id"].tolist()}
 
-    return run_stage(store, "views", scene, config_to_dict(cfg), {"load": load_ref}, compute)
+    return run_stage(store, "real", scene, real_key(cfg), {"load": load_ref}, compute)
 
 
 def rasterizer_key(cfg: SplatConfig) -> dict[str, Any]:
@@ -99,10 +97,64 @@ def rasterizer_key(cfg: SplatConfig) -> dict[str, Any]:
     return {"rasterizer": resolve_backend(cfg, resolve_device(cfg))}
 
 
+# ---------------------------------------------------------------------- artifact keys
+# What each stage's artifact key hashes besides its upstream keys (tasks.common.run_stage). The tasks
+# call these, and so does the sweep's plan (tasks.plan), which counts cached artifacts before a start.
+def load_key(cfg: DatasetConfig) -> dict[str, Any]:
+    # Only the camera decides what is read from a given dataset; the synthetic_* fields decide
+    # which dataset exists, and that is already in the fingerprint.
+    return {"camera": cfg.camera}
+
+
+def real_key(cfg: ViewsConfig) -> dict[str, Any]:
+    return cfg.real_key()
+
+
+def splat_key(cfg: SplatConfig) -> dict[str, Any]:
+    return {**cfg.fit_key(), **rasterizer_key(cfg)}
+
+
+def views_key(cfg: ViewsConfig, splat_cfg: SplatConfig) -> dict[str, Any]:
+    key = cfg.key_config()
+    if cfg.novel_strategy == "coverage" and cfg.num_novel > 0:  # it renders the splat's depth to choose
+        key["splat_render"] = {**splat_cfg.render_key(), **rasterizer_key(splat_cfg)}
+    return key
+
+
+def render_key(cfg: SplatConfig) -> dict[str, Any]:
+    from tasks.lpips_weights import find_backbone
+
+    # Whether LPIPS can be computed decides the metrics: a backbone put in place later re-scores.
+    return {**cfg.render_key(), **rasterizer_key(cfg),
+            "lpips_backbone_found": find_backbone(cfg.render.lpips_backbone) is not None}
+
+
+def stage_key(stage: str, cfg: PipelineConfig, branch: str | None = None) -> dict[str, Any]:
+    """The key config of ``stage`` (a tasks.graph stage name) under the whole pipeline config."""
+    match stage:
+        case "load":
+            return load_key(cfg.dataset)
+        case "real":
+            return real_key(cfg.views)
+        case "splat":
+            return splat_key(cfg.splat)
+        case "views":
+            return views_key(cfg.views, cfg.splat)
+        case "render":
+            return render_key(cfg.splat)
+        case "detect":
+            return cfg.detect.key_config()  # the shared settings and the active detector's
+        case "post":
+            return cfg.postprocess.key_config(branch)
+        case "eval":
+            return config_to_dict(cfg.evaluate)
+    raise ValueError(f"stage {stage!r}: no key config declared")
+
+
 # ---------------------------------------------------------------------- splat
 @task(name="splat", task_run_name="splat-{scene}", **_OPTS)
 def splat_task(
-    artifacts: str, scene: str, load_ref: ArtifactRef, views_ref: ArtifactRef, cfg: SplatConfig,
+    artifacts: str, scene: str, load_ref: ArtifactRef, real_ref: ArtifactRef, cfg: SplatConfig,
     torch_threads: int = 1,
 ) -> ArtifactRef:
     """Fit the Gaussian splat to the real views' RGB-D images (nvsgrasp.splat.fit_splat)."""
@@ -115,7 +167,7 @@ def splat_task(
         set_torch_threads(torch_threads)
         sc = codecs.read_loaded_scene(store, load_ref)
         cam = ScaledCamera.of(cfg.image_scale, sc.K, sc.width, sc.height)
-        real = codecs.read_views(store, views_ref).query("kind == 'real'")
+        real = codecs.read_views(store, real_ref)
         ids = real["view_id"].to_numpy(np.int64)
         rgbs = np.stack([cam.rgb(sc.rgb(int(i))) for i in ids])
         depths = np.stack([cam.depth(sc.depth(int(i))) for i in ids])
@@ -126,8 +178,69 @@ def splat_task(
             summary["final_loss"] = float(fit.history["loss"][-1])
         return codecs.encode_splat(fit.params, fit.history), summary
 
-    return run_stage(store, "splat", scene, {**cfg.fit_key(), **rasterizer_key(cfg)},
-                     {"load": load_ref, "views": views_ref}, compute)
+    return run_stage(store, "splat", scene, splat_key(cfg), {"load": load_ref, "real": real_ref}, compute)
+
+
+# ---------------------------------------------------------------------- views
+class _SplatDepth:
+    """The splat's own depth at given poses (nvsgrasp.coverage.DepthRenderer), for the coverage strategy:
+    rendered at splat.image_scale × views.coverage_image_scale of the dataset image size."""
+
+    def __init__(self, params: dict[str, np.ndarray], K: np.ndarray, width: int, height: int,
+                 cfg: SplatConfig, scale: float) -> None:
+        from nvsgrasp.splat.scale import scaled_camera
+
+        self.params, self.cfg = params, cfg
+        k = max(1, round(1.0 / scale))
+        self.K, self.width, self.height = scaled_camera(K, width, height, k)
+
+    def __call__(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        from nvsgrasp.splat import render_splat
+
+        out = render_splat(self.params, poses, self.K, self.width, self.height, self.cfg)
+        return out.depth, out.valid
+
+
+@task(name="views", task_run_name="views-{scene}", **_OPTS)
+def views_task(
+    artifacts: str, scene: str, load_ref: ArtifactRef, real_ref: ArtifactRef, splat_ref: ArtifactRef,
+    cfg: ViewsConfig, splat_cfg: SplatConfig, torch_threads: int = 1,
+) -> ArtifactRef:
+    """The real views and the N novel viewpoints (nvsgrasp.views.select_views); the ``coverage``
+    strategy chooses them from the splat's rendered depth, the others from the poses alone."""
+    from nvsgrasp.views import coverage_views, real_views, select_views
+
+    store = ArtifactStore(artifacts)
+
+    def compute():
+        from nvsgrasp.splat.scale import ScaledCamera
+
+        poses = codecs.read_scene(store, load_ref)[0]["poses"]
+        extra: dict[str, Any] = {}
+        if cfg.novel_strategy == "coverage" and cfg.num_novel > 0:
+            set_torch_threads(torch_threads)
+            sc = codecs.read_loaded_scene(store, load_ref)
+            cam = ScaledCamera.of(splat_cfg.image_scale, sc.K, sc.width, sc.height)
+            renderer = _SplatDepth(codecs.read_splat(store, splat_ref)[0], cam.K, cam.width, cam.height,
+                                   splat_cfg, cfg.coverage_image_scale)
+            novel, choice = coverage_views(poses, cfg, renderer)
+            views = pd.concat([real_views(poses, cfg), novel], ignore_index=True)
+            extra = {"coverage_seen_real_voxels": int(choice.seen_real),
+                     "coverage_gains_voxels": choice.gains.astype(int).tolist(),
+                     "coverage_candidates": len(choice.candidate_voxels)}
+        else:
+            views = select_views(poses, cfg)
+        real = codecs.read_views(store, real_ref)
+        if not np.array_equal(views.loc[views["kind"] == "real", "view_id"].to_numpy(np.int64),
+                              real["view_id"].to_numpy(np.int64)):
+            raise ValueError(f"{real_ref.uri}: the real views differ from the views config's")
+        kinds = views["kind"].value_counts().to_dict()
+        summary = {"n_real": int(kinds.get("real", 0)), "n_novel": int(kinds.get("novel", 0)),
+                   "novel_view_ids": views.loc[views["kind"] == "novel", "view_id"].astype(int).tolist(), **extra}
+        return codecs.encode_views(views), summary
+
+    return run_stage(store, "views", scene, views_key(cfg, splat_cfg),
+                     {"load": load_ref, "real": real_ref, "splat": splat_ref}, compute)
 
 
 # ---------------------------------------------------------------------- render
@@ -137,7 +250,7 @@ def render_task(
     cfg: SplatConfig, torch_threads: int = 1,
 ) -> ArtifactRef:
     """Render every selected view from the splat; score renders that have a dataset image."""
-    from tasks.lpips_weights import find_backbone, load_lpips
+    from tasks.lpips_weights import load_lpips
 
     store = ArtifactStore(artifacts)
 
@@ -170,39 +283,107 @@ def render_task(
                                      scores.metrics, cam.K, alpha=out.alpha, seen=scores.seen, shown=shown)
         return files, {**scores.summary, "n_views": len(views), "image_size": [cam.width, cam.height]}
 
-    # Whether LPIPS can be computed decides the metrics: a backbone put in place later re-scores.
-    key = {**cfg.render_key(), **rasterizer_key(cfg),
-           "lpips_backbone_found": find_backbone(cfg.render.lpips_backbone) is not None}
-    return run_stage(store, "render", scene, key, {"load": load_ref, "views": views_ref, "splat": splat_ref}, compute)
+    return run_stage(store, "render", scene, render_key(cfg), {"load": load_ref, "views": views_ref, "splat": splat_ref},
+                     compute)
 
 
 # ---------------------------------------------------------------------- detect
+#: Per-view detections, cached one artifact per view under this stage name (its version is detect's):
+#: a view that recurs (the same image from the same source) is detected once, across N, strategies
+#: and runs (docs/flow.md, Per-view detections).
+DETECT_VIEW = "detect-view"
+
+
+def _detect_jobs(store: ArtifactStore, load_ref: ArtifactRef, views: pd.DataFrame, render_ref: ArtifactRef,
+                 r: dict[str, np.ndarray], oracle: bool) -> list[dict[str, Any]]:
+    """One entry per image the detector sees: every rendered view (kind real / novel) and, with
+    ``detect.oracle``, the dataset image of every novel view that has one (kind ``oracle``). Each
+    names its image's source (``source``, part of the per-view key) and how to get it (``image``)."""
+    rmani = store.manifest(render_ref)
+    render_src = {"image": "render", "splat": rmani["inputs"]["upstream"]["splat"], "render": rmani["config"],
+                  "K": np.asarray(r["K"]).round(9).tolist(), "size": list(r["depth"].shape[1:])}
+    poses = codecs.column_to_poses(views["pose"])
+    jobs = []
+    for i, row in enumerate(views.itertuples(index=False)):
+        jobs.append({"view_id": int(row.view_id), "kind": row.kind, "pose": poses[i], "source": render_src,
+                     "image": lambda i=i: (r["rgb"][i], r["depth"][i], None if r.get("valid") is None else r["valid"][i])})
+    if oracle:
+        sc = None
+        scale = rmani["config"].get("image_scale", 1.0)
+        for i, row in enumerate(views.itertuples(index=False)):
+            if row.kind != "novel" or not row.has_gt:
+                continue
+
+            def image(v=int(row.view_id)):
+                nonlocal sc
+                from nvsgrasp.splat.scale import ScaledCamera
+
+                sc = sc or codecs.read_loaded_scene(store, load_ref)
+                cam = ScaledCamera.of(scale, sc.K, sc.width, sc.height)
+                return cam.rgb(sc.rgb(v)), cam.depth(sc.depth(v)), None
+
+            jobs.append({"view_id": int(row.view_id), "kind": "oracle", "pose": poses[i],
+                         "source": {"image": "dataset", "load": load_ref.key, "image_scale": scale}, "image": image})
+    return jobs
+
+
 @task(name="detect", task_run_name="detect-{scene}", **_OPTS)
 def detect_task(
-    artifacts: str, scene: str, views_ref: ArtifactRef, render_ref: ArtifactRef,
+    artifacts: str, scene: str, load_ref: ArtifactRef, views_ref: ArtifactRef, render_ref: ArtifactRef,
     cfg: DetectConfig, torch_threads: int = 1,
 ) -> ArtifactRef:
-    """Detect grasps on every rendered RGB-D view, in the scene frame, with view provenance."""
+    """Detect grasps on every rendered RGB-D view (and, with ``detect.oracle``, on the dataset images at
+    the novel viewpoints: G_oracle), in the scene frame, with view provenance. Each view's grasps are
+    their own cached artifact (:data:`DETECT_VIEW`), reused wherever the same image recurs."""
+    from nvsgrasp.grasps import concat
+
     store = ArtifactStore(artifacts)
 
     def compute():
         from nvsgrasp.detect import detect_views
 
-        set_torch_threads(torch_threads)
         views = codecs.read_views(store, views_ref)
         r = codecs.read_render(store, render_ref)
         if not np.array_equal(r["view_ids"], views["view_id"].to_numpy(np.int64)):
             raise ValueError(f"{render_ref.uri}: render view ids do not match the views table {views_ref.uri}")
-        # The renders' own intrinsics (splat.image_scale); load's K is the dataset images'.
-        grasps = detect_views(r["rgb"], r["depth"], r["K"], codecs.column_to_poses(views["pose"]),
-                              views["view_id"].to_numpy(np.int64), views["kind"].to_numpy(object), cfg,
-                              valids=r.get("valid"))
+        parts, seconds, reused, view_keys = [], {"real": 0.0, "novel": 0.0, "oracle": 0.0}, 0, []
+        for job in _detect_jobs(store, load_ref, views, render_ref, r, cfg.oracle):
+            def one(job=job):
+                set_torch_threads(torch_threads)
+                rgb, depth, valid = job["image"]()
+                # The renders' own intrinsics (splat.image_scale); load's K is the dataset images'.
+                g = detect_views(rgb[None], depth[None], r["K"], job["pose"][None], np.array([job["view_id"]]),
+                                 [job["kind"]], cfg, valids=None if valid is None else valid[None])
+                return codecs.encode_grasps(g), {"n_grasps": len(g)}
+
+            key = {"detect": cfg.key_config(), "source": job["source"], "view_id": job["view_id"],
+                   "kind": job["kind"], "pose": job["pose"].reshape(16).tolist()}
+            status = store.check(DETECT_VIEW, scene, _view_key(key))
+            ref = run_stage(store, DETECT_VIEW, scene, key, {}, one)
+            view_keys.append(ref.key)
+            reused += status.state == "valid"
+            parts.append(codecs.read_grasps(store, ref))
+            seconds[job["kind"]] += float(store.manifest(ref).get("duration_s") or 0.0)
+        set_torch_threads(torch_threads)
+        grasps = concat(parts)
         kinds = pd.Series(grasps.view_kind).value_counts().to_dict()
-        summary = {"n_grasps": len(grasps), "n_real": int(kinds.get("real", 0)), "n_novel": int(kinds.get("novel", 0))}
+        n_oracle_views = int(((views["kind"] == "novel") & views["has_gt"]).sum()) if cfg.oracle else 0
+        summary = {"n_grasps": len(grasps), **{f"n_{k}": int(kinds.get(k, 0)) for k in ("real", "novel", "oracle")},
+                   "n_oracle_views": n_oracle_views, "views_detected": len(parts) - reused, "views_reused": reused,
+                   "view_seconds": {k: round(v, 4) for k, v in seconds.items()},
+                   "view_keys": view_keys}  # nvsgrasp gc keeps these with the detect artifact
         return codecs.encode_grasps(grasps), summary
 
     return run_stage(store, "detect", scene, cfg.key_config(),  # the shared settings and the active detector's
-                     {"views": views_ref, "render": render_ref}, compute)
+                     {"load": load_ref, "views": views_ref, "render": render_ref}, compute)
+
+
+def _view_key(config: dict[str, Any]) -> str:
+    """The artifact key run_stage gives a per-view detection with this config (no upstream)."""
+    from storage import artifact_key
+    from tasks.graph import version_of
+
+    return artifact_key(DETECT_VIEW, version_of(DETECT_VIEW), config, {}, None)
 
 
 # ---------------------------------------------------------------------- post-<branch>
@@ -218,9 +399,14 @@ def post_task(
     store = ArtifactStore(artifacts)
 
     def compute():
-        out = postprocess(codecs.read_grasps(store, detect_ref), branch, cfg)
+        from nvsgrasp.grasps import sets_for
+
+        # G_oracle and G_real+oracle exist when the detect stage saw dataset images at novel viewpoints.
+        oracle = int(store.manifest(detect_ref)["summary"].get("n_oracle_views", 0)) > 0
+        out = postprocess(codecs.read_grasps(store, detect_ref), branch, cfg, oracle=oracle)
         sets = pd.Series(out.extra["set"]).value_counts().to_dict() if "set" in out.extra else {}
-        return codecs.encode_grasps(out), {"n_grasps": len(out), **{f"n_{k}": int(v) for k, v in sets.items()}}
+        return codecs.encode_grasps(out), {"n_grasps": len(out), "sets": list(sets_for(oracle)),
+                                           **{f"n_{k}": int(v) for k, v in sets.items()}}
 
     return run_stage(store, f"post-{branch}", scene, cfg.key_config(branch), {"detect": detect_ref}, compute)
 
@@ -235,9 +421,11 @@ def eval_task(
 
     def compute():
         from nvsgrasp.evaluate import evaluate_grasps, scene_meshes
+        from nvsgrasp.grasps import SETS
 
         objects = scene_meshes(codecs.read_loaded_scene(store, load_ref).objects)
-        result = evaluate_grasps(codecs.read_grasps(store, post_ref), objects, cfg)
+        sets = tuple(store.manifest(post_ref)["summary"].get("sets", SETS))  # every set, even an empty one
+        result = evaluate_grasps(codecs.read_grasps(store, post_ref), objects, cfg, sets=sets)
         summary = {str(r["set"]): {k: (float(v) if isinstance(v, (float, np.floating)) else int(v))
                                    for k, v in r.items() if k != "set"}
                    for r in result.summary.to_dict("records")}

@@ -90,3 +90,23 @@ def test_validate_messages():
     wide = GraspSet.create(rotation=[np.eye(3)], translation=[[0, 0, 0]], width=0.2)
     with pytest.raises(ValueError, match="width"):
         wide.validate()
+
+
+def test_oracle_sets_follow_the_papers_three():
+    from nvsgrasp.grasps import ORACLE_SETS, SET_VIEW_KINDS, SETS, VIEW_KINDS, sets_for
+
+    assert SETS == ("real", "nvs", "real+nvs")  # the paper's three stay as they are
+    assert ORACLE_SETS == ("oracle", "real+oracle") and "oracle" in VIEW_KINDS
+    assert sets_for(False) == SETS and sets_for(True) == SETS + ORACLE_SETS
+    assert set(SET_VIEW_KINDS) == set(sets_for(True))
+    assert SET_VIEW_KINDS["real+nvs"] == ("real", "novel") and SET_VIEW_KINDS["real+oracle"] == ("real", "oracle")
+    # no paper set is made of oracle grasps, every kind a set names is a view kind
+    assert all("oracle" not in SET_VIEW_KINDS[s] for s in SETS)
+    assert {k for kinds in SET_VIEW_KINDS.values() for k in kinds} == set(VIEW_KINDS)
+
+
+def test_oracle_view_kind_round_trips_through_the_table():
+    g = GraspSet.create(rotation=np.stack([np.eye(3)] * 2), translation=np.zeros((2, 3)),
+                        view_kind=np.array(["oracle", "real"], dtype=object), view_id=[9, 1])
+    back = GraspSet.from_frame(g.to_frame())
+    assert back.view_kind.tolist() == ["oracle", "real"] and back.view_id.tolist() == [9, 1]

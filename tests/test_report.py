@@ -238,3 +238,114 @@ def test_alternative_readings_and_their_order():
         "graspnetapi"]
     # a run.json's config as plain data, older than the readings fields, reads as the default reading
     assert base_reading({"detect": {"detector": "contact_graspnet"}, "evaluate": {}}).name == ""
+
+
+# ---------------------------------------------------------------------- the real-view upper bound
+def _oracle_summary(fc, cov, n_obj=4):
+    """An eval summary with the five sets real, nvs, real+nvs, oracle, real+oracle: ``fc`` and ``cov``
+    their FC grasps and covered objects, in that order (collision-free = the same; no novel provenance
+    beyond nvs and real+nvs)."""
+    sets = ["real", "nvs", "real+nvs", "oracle", "real+oracle"]
+    novel = [0, fc[1], fc[2] - fc[0], 0, 0]
+    return pd.DataFrame({
+        "set": sets, "n_grasps": [10] * 5, "n_fc": fc, "n_fc_collision_free": fc, "n_objects": [n_obj] * 5,
+        "n_covered": cov, "coverage": [c / n_obj for c in cov], "n_covered_collision_free": cov,
+        "n_fc_novel": novel, "n_covered_novel_only": [0] * 5, "n_fc_collision_free_novel": novel,
+        "n_covered_collision_free_novel_only": [0] * 5,
+    })
+
+
+def _oracle_results():
+    # 0000 raw: nvs adds 4 FC / 1 object, a real camera there 8 / 2 -> 50 %, 50 %
+    # 0000 nms: the oracle adds nothing -> NaN; 0001 raw: nvs adds more than the oracle (7 vs 3, 3 vs 1)
+    # 0001 nms: nvs costs 1 FC grasp (NMS), the oracle adds 2 -> -50 %
+    return [
+        rp.SceneResult("0000", {"raw": _oracle_summary([5, 4, 9, 6, 13], [2, 1, 3, 2, 4]),
+                                "nms": _oracle_summary([3, 2, 4, 1, 3], [2, 1, 2, 1, 2])}),
+        rp.SceneResult("0001", {"raw": _oracle_summary([1, 7, 8, 3, 4], [1, 3, 4, 1, 2]),
+                                "nms": _oracle_summary([3, 1, 2, 2, 5], [1, 1, 1, 1, 1])}),
+    ]
+
+
+def test_counts_order_the_oracle_sets_after_the_papers_three():
+    shuffled = [rp.SceneResult(r.scene, {b: s.iloc[::-1] for b, s in r.summaries.items()})
+                for r in reversed(_oracle_results())]  # every summary's rows in reverse: real+oracle first
+    counts = rp.counts_table(shuffled)
+    assert list(counts["set"][:5]) == ["real", "nvs", "real+nvs", "oracle", "real+oracle"]
+    assert list(counts["scene"][:5]) == ["0000"] * 5 and list(counts["branch"][:5]) == ["nms"] * 5
+
+
+def test_contributions_ignore_the_oracle_sets():
+    with_oracle = rp.contributions_table(rp.counts_table(_oracle_results()))
+    plain = [rp.SceneResult(r.scene, {b: s[s["set"].isin(["real", "nvs", "real+nvs"])].reset_index(drop=True)
+                                      for b, s in r.summaries.items()}) for r in _oracle_results()]
+    pd.testing.assert_frame_equal(with_oracle, rp.contributions_table(rp.counts_table(plain)))
+
+
+def test_upper_bound_table_known_answers_and_nan_rule():
+    u = rp.upper_bound_table(rp.counts_table(_oracle_results()))
+    assert list(u.columns) == rp.UPPER_BOUND_COLUMNS and len(u) == 4
+    u = u.set_index(["scene", "branch"])
+    r = u.loc[("0000", "raw")]
+    assert (r.fc_gain_nvs, r.fc_gain_oracle, r.fc_recovered) == (4, 8, 0.5)
+    assert (r.n_fc_real, r.n_fc_real_nvs, r.n_fc_real_oracle) == (5, 9, 13)
+    assert (r.covered_gain_nvs, r.covered_gain_oracle, r.covered_recovered) == (1, 2, 0.5)
+    n = u.loc[("0000", "nms")]
+    assert n.fc_gain_oracle == 0 and np.isnan(n.fc_recovered) and np.isnan(n.covered_recovered)
+    assert u.loc[("0001", "raw"), "fc_recovered"] == pytest.approx(7 / 3)  # not clipped at 1
+    assert u.loc[("0001", "raw"), "covered_recovered"] == pytest.approx(3.0)
+    assert u.loc[("0001", "nms"), "fc_recovered"] == pytest.approx(-0.5)  # gain -1 against +2
+    assert np.isnan(u.loc[("0001", "nms"), "covered_recovered"])  # oracle adds no object
+    assert u["fc_gain_oracle"].dtype == np.int64 and u["fc_recovered"].dtype == np.float64
+    assert rp.recovered_fraction(3, -1) != rp.recovered_fraction(3, -1)  # NaN below 0 too
+
+
+def test_upper_bound_means_are_ratios_of_mean_gains():
+    u = rp.upper_bound_table(rp.counts_table(_oracle_results()))
+    m = rp.upper_bound_means(u, ["raw", "nms"]).set_index("branch")
+    assert list(m.index) == ["raw", "nms"] and list(m.columns) == rp.UPPER_BOUND_MEAN_COLUMNS[1:]
+    assert (m.loc["raw", "fc_gain_nvs"], m.loc["raw", "fc_gain_oracle"]) == (5.5, 5.5)
+    assert m.loc["raw", "fc_recovered"] == 1.0 and m.loc["raw", "covered_recovered"] == pytest.approx(2.0 / 1.5)
+    assert m.loc["nms", "fc_recovered"] == pytest.approx(0.0 / 1.0)  # gains (1, -1) against (0, 2)
+    assert np.isnan(m.loc["nms", "covered_recovered"]) and m.loc["nms", "n_scenes"] == 2
+
+
+def test_upper_bound_needs_the_papers_sets_and_is_empty_without_oracle():
+    assert rp.upper_bound_table(rp.counts_table(_results())).empty
+    assert list(rp.upper_bound_table(rp.counts_table([])).columns) == rp.UPPER_BOUND_COLUMNS
+    s = _oracle_summary([1, 1, 1, 1, 1], [1, 1, 1, 1, 1])
+    bad = rp.counts_table([rp.SceneResult("0007", {"raw": s[s["set"] != "real+nvs"]})])
+    with pytest.raises(ValueError, match=r"scene 0007, branch raw: counts have set 'real\+oracle' but no 'real\+nvs'"):
+        rp.upper_bound_table(bad)
+
+
+def test_report_has_the_upper_bound_section_only_with_oracle_sets():
+    rep = rp.build_report(_oracle_results(), {}, ["raw", "nms"])
+    md = rep.markdown
+    assert "## The real-view upper bound" in md
+    assert md.index("## Novel-view contributions") < md.index("## The real-view upper bound") < md.index(
+        "## How much the answer depends")
+    assert ("With the raw branch, over 2 scenes, the novel views recover 100 % of the FC grasps a real camera at "
+            "the same poses adds (+5.5 against +5.5 per scene on average), and 133 % of the covered objects") in md
+    assert ("With the nms branch, over 2 scenes, the novel views recover 0 % of the FC grasps a real camera at the "
+            "same poses adds (+0.0 against +1.0 per scene on average), and an undefined share of the covered "
+            "objects a real camera at the same poses adds, as on average it adds none (+0.00 against +0.00).") in md
+    pd.testing.assert_frame_equal(rep.tables["upper_bound"], rp.upper_bound_table(rp.counts_table(_oracle_results())))
+    assert rep.markdown.split("\n")[2] == rp.headline(rp.counts_table(_oracle_results()), ["raw", "nms"])
+    plain = rp.build_report(_results(), {}, ["raw", "nms"])
+    assert "upper bound" not in plain.markdown and plain.tables["upper_bound"].empty
+    assert set(plain.tables) == {"counts", "contributions", "reconstruction", "reconstruction_per_scene",
+                                 "sensitivity", "upper_bound"}
+
+
+def test_grasp_panels_show_the_papers_sets_when_oracle_sets_exist():
+    sets = np.array(["real", "nvs", "real+nvs", "real+nvs", "oracle", "real+oracle", "real+oracle"], dtype=object)
+    g = GraspSet.create(np.stack([np.eye(3)] * 7), np.zeros((7, 3)), extra={"set": sets})
+    table = pd.DataFrame({"fc": [True, False, True, False, True, True, True], "owner_object_id": [0, -1, 0, -1, 1, 0, 1],
+                          "collision": pd.array([False] * 7, dtype="boolean")})
+    panels = rp.grasp_panels(g, table, _oracle_summary([1, 0, 1, 1, 2], [1, 0, 1, 1, 2]))
+    assert [p.label for p in panels] == ["real views", "novel views", "real + novel views"]
+    assert [len(p.grasps) for p in panels] == [1, 1, 2] and panels[2].n_covered == 1
+    png = rp.grasp_sets_png(np.zeros((48, 64, 3), np.uint8), np.array([[50.0, 0, 32], [0, 50, 24], [0, 0, 1]]),
+                            np.array([[1.0, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 0.5], [0, 0, 0, 1]]), panels)
+    assert png.startswith(PNG)

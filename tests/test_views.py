@@ -7,7 +7,14 @@ import pytest
 
 from nvsgrasp.config import ViewsConfig
 from nvsgrasp.geometry import is_rotation, look_at
-from nvsgrasp.views import poses_from_column, real_view_ids, select_views
+from nvsgrasp.views import (
+    eligible_novel_view_ids,
+    novel_random_view_ids,
+    poses_from_column,
+    real_view_ids,
+    real_views,
+    select_views,
+)
 
 
 def sweep_poses(n_rows: int = 8, per_row: int = 32, radius: float = 0.5) -> np.ndarray:
@@ -91,3 +98,37 @@ def test_synthesized_strategy():
 def test_bad_poses():
     with pytest.raises(ValueError, match=r"poses: expected shape \(V, 4, 4\)"):
         select_views(np.zeros((5, 3, 3)), ViewsConfig())
+
+
+def _eligible_by_hand(cfg: ViewsConfig) -> set[int]:
+    real = real_view_ids(len(POSES), cfg)
+    axes = POSES[:, :3, 2]
+    ang = np.degrees(np.arccos(np.clip(axes @ axes[real].T, -1, 1))).min(1)
+    return {i for i in range(len(POSES)) if i not in set(real) and ang[i] <= cfg.novel_max_angle_deg}
+
+
+def test_random_strategy_nested_seeded_within_limit():
+    cfg = ViewsConfig(novel_strategy="random", num_novel=16, novel_max_angle_deg=20, seed=3)
+    df = select_views(POSES, cfg)
+    real, novel = df[df.kind == "real"], df[df.kind == "novel"]
+    assert df.iloc[: len(real)].equals(real_views(POSES, cfg))
+    assert len(novel) == 16 and novel.view_id.is_unique
+    assert novel.has_gt.all() and (novel.source == "dataset").all()
+    ids = novel.view_id.to_numpy()
+    eligible = _eligible_by_hand(cfg)
+    assert set(ids) <= eligible and not set(ids) & set(real.view_id)  # within the limit, never real
+    np.testing.assert_allclose(poses_from_column(novel["pose"]), POSES[ids])
+    # Nested: N = 4 is a prefix of N = 16 (the same permutation of the sorted eligible ids).
+    four = select_views(POSES, cfg.model_copy(update={"num_novel": 4}))
+    assert list(four.view_id[len(real):]) == list(ids[:4])
+    # Seeded: the same seed gives the same draw, another seed another one; neither is the nearest N.
+    assert select_views(POSES, cfg).equals(df)
+    other = select_views(POSES, cfg.model_copy(update={"seed": 4})).view_id[len(real):]
+    assert list(other) != list(ids)
+    nearest = select_views(POSES, cfg.model_copy(update={"novel_strategy": "dataset"})).view_id[len(real):]
+    assert set(nearest) != set(ids)
+    # Asking for more than exist gives every eligible view once.
+    rids = real_view_ids(len(POSES), cfg)
+    every = novel_random_view_ids(POSES, rids, cfg.model_copy(update={"num_novel": 255}))
+    assert sorted(every) == sorted(eligible) == list(eligible_novel_view_ids(POSES, rids, cfg))
+    assert list(every[:16]) == list(ids)

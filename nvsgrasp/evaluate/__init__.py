@@ -36,7 +36,7 @@ from nvsgrasp.evaluate.coverage import SUMMARY_COLUMNS, summarize
 from nvsgrasp.evaluate.force_closure import FCResult, contact_angles, force_closure
 from nvsgrasp.evaluate.scene import MeshIndex, SceneMesh, scene_meshes
 from nvsgrasp.geometry import is_rotation
-from nvsgrasp.grasps import SETS, GraspSet
+from nvsgrasp.grasps import SETS, GraspSet, sets_for
 
 __all__ = [
     "SUMMARY_COLUMNS",
@@ -76,7 +76,8 @@ class EvalResult:
 
     Attributes:
         table: one row per input grasp, same order, columns :data:`TABLE_COLUMNS`.
-        summary: one row per set (``real``, ``nvs``, ``real+nvs`` first), columns
+        summary: one row per set of the ``sets`` evaluated (``real``, ``nvs``, ``real+nvs`` first, then
+            ``oracle``, ``real+oracle`` when asked for), empty ones included, columns
             :data:`~nvsgrasp.evaluate.coverage.SUMMARY_COLUMNS`.
     """
 
@@ -131,7 +132,9 @@ def _strict_poses(g: GraspSet, width: np.ndarray, index: MeshIndex, cfg: Evaluat
     return data
 
 
-def evaluate_grasps(grasps: GraspSet, objects: Sequence[SceneMesh], cfg: EvaluateConfig) -> EvalResult:
+def evaluate_grasps(
+    grasps: GraspSet, objects: Sequence[SceneMesh], cfg: EvaluateConfig, sets: Sequence[str] | None = None
+) -> EvalResult:
     """Evaluate every grasp of a scene: contacts, force closure, owner, collision; then per-set coverage.
 
     ``cfg.mode`` picks the reading: ``strict`` (the steps of docs/evaluate.md §3) or ``graspnetapi``
@@ -141,17 +144,25 @@ def evaluate_grasps(grasps: GraspSet, objects: Sequence[SceneMesh], cfg: Evaluat
         grasps: N grasps in the scene frame with an ``extra['set']`` column (post-processing output).
         objects: every object of the scene at its true pose (at least one).
         cfg: mode, μ lists, width clip, gripper and table dimensions.
+        sets: the sets the summary has a row for, in order, each even when it has no grasps (zeros);
+            None = :data:`~nvsgrasp.grasps.SETS`. Pass ``sets_for(True)`` for grasps post-processed
+            with ``oracle=True``, so that an empty G_oracle still gets its row. A set found in the
+            grasps but not listed gets a row after them.
 
     Returns:
         :class:`EvalResult` with the per-grasp table (same order as ``grasps``) and the summary.
 
     Raises:
         ValueError: no ``set`` column, bad rotations or non-finite values, no objects, duplicate ids,
-            unknown mode.
+            unknown mode, an unknown or repeated set name in ``sets``.
     """
     if cfg.mode not in ("strict", "graspnetapi"):
         raise ValueError(f"evaluate.mode: expected 'strict' or 'graspnetapi', got {cfg.mode!r}")
-    sets = _check_grasps(grasps)
+    sets = SETS if sets is None else tuple(sets)
+    unknown = [s for s in sets if s not in sets_for(True)]
+    if unknown or len(set(sets)) != len(sets):
+        raise ValueError(f"sets: expected distinct names among {list(sets_for(True))}, got {list(sets)}")
+    set_col = _check_grasps(grasps)
     index = MeshIndex(objects)
     # The same grasp appears once per set it belongs to (real+nvs repeats real and nvs): evaluate
     # each distinct gripper pose (rotation, translation, clipped width, depth) once, then expand.
@@ -165,9 +176,9 @@ def evaluate_grasps(grasps: GraspSet, objects: Sequence[SceneMesh], cfg: Evaluat
     width = width_all[first]
     poses = _strict_poses if cfg.mode == "strict" else graspnetapi.evaluate_poses
     cols = poses(g, width, index, cfg)
-    data: dict[str, object] = {"set": sets}
+    data: dict[str, object] = {"set": set_col}
     for name in TABLE_COLUMNS[1:]:
         data[name] = cols[name][inverse]
     table = pd.DataFrame(data, columns=TABLE_COLUMNS)
-    summary = summarize(table, index.object_ids.tolist(), SETS, view_kind=grasps.view_kind)
+    summary = summarize(table, index.object_ids.tolist(), sets, view_kind=grasps.view_kind)
     return EvalResult(table=table, summary=summary)

@@ -35,7 +35,9 @@ def summarize(table: pd.DataFrame, object_ids: Sequence[int], sets: Sequence[str
     novel, ``view_kind``): ``n_fc_novel`` = FC grasps of the set detected in a novel view,
     ``n_covered_novel_only`` = objects whose FC grasps in the set all come from novel views (covered
     only thanks to them); the same ``*_collision_free*``. In ``real+nvs`` these are what the novel
-    views contribute *by provenance* (docs/evaluate.md, Contributions). Sets listed in ``sets``
+    views contribute *by provenance* (docs/evaluate.md, Contributions). Only ``novel`` is novel:
+    grasps of kind ``oracle`` (the dataset's images at the novel viewpoints) count as not novel, so
+    in ``oracle`` and ``real+oracle`` the provenance figures are 0. Sets listed in ``sets``
     come first (with zero counts when empty), then any other set found in the table. When collision
     was not checked (``collision`` is <NA>), the collision-free figures are <NA>; without
     ``view_kind`` the provenance figures are.
@@ -44,7 +46,7 @@ def summarize(table: pd.DataFrame, object_ids: Sequence[int], sets: Sequence[str
         table: evaluation table with columns set, owner_object_id, fc, fc_collision_free.
         object_ids: ids of every object in the scene.
         sets: set names in report order.
-        view_kind: per table row, ``real`` or ``novel`` (the post-processed grasps' ``view_kind``).
+        view_kind: per table row, ``real``, ``novel`` or ``oracle`` (the post-processed grasps' ``view_kind``).
     """
     n_obj = len(object_ids)
     names = list(sets) + [s for s in pd.unique(table["set"]) if s not in sets]

@@ -130,7 +130,7 @@ def test_deployment_run_completes(prefect_stack):
     assert list(doc["scenes"]) == ["0000"] and doc["scenes"]["0000"]["status"] == "completed"
     store = ArtifactStore(artifacts)
     arts = doc["scenes"]["0000"]["artifacts"]
-    assert len(arts) == 5 + 2 * len(BRANCHES)
+    assert len(arts) == 6 + 2 * len(BRANCHES)
     for stage, a in arts.items():
         assert store.check(stage, "0000", a["key"]).state == "valid", stage
         manifest = json.loads((Path(a["path"]) / "manifest.json").read_text())
@@ -139,7 +139,8 @@ def test_deployment_run_completes(prefect_stack):
     # the report: Parquet tables and PNGs
     rdir = Path(doc["report"]).parent
     counts = pd.read_parquet(rdir / "counts.parquet")
-    assert set(counts["branch"]) == set(BRANCHES) and set(counts["set"]) == {"real", "nvs", "real+nvs"}
+    assert set(counts["branch"]) == set(BRANCHES)
+    assert set(counts["set"]) == {"real", "nvs", "real+nvs", "oracle", "real+oracle"}  # dataset views: G_oracle
     assert (counts["n_fc"] > 0).all() and (counts["n_covered"] > 0).all()  # the smoke profile finds real grasps
     assert len(pd.read_parquet(rdir / "contributions.parquet")) == len(BRANCHES)
     for b in BRANCHES:
@@ -158,3 +159,25 @@ def test_deployment_run_completes(prefect_stack):
     rows = by_key["nvs-grasp-scenes"]["data"]
     rows = json.loads(rows) if isinstance(rows, str) else rows
     assert rows[0]["scene"] == "0000" and rows[0]["status"] == "completed"
+
+    # The sweep deployment on the same store: its M = 3 fit is the run's, so only N = 2 is new work.
+    dep = _get(f"{api}/deployments/name/nvs-grasp-sweep/local")
+    assert dep["parameters"]["grid"] == "demo" and dep["parameters"]["num_scenes"] == 2
+    grid = json.dumps({"num_real": [3], "num_novel": [0, 2], "strategies": ["dataset", "random"]})
+    r = cli("deployment", "run", "nvs-grasp-sweep/local", "--watch", "--watch-timeout", "400",
+            "-p", "profile=smoke", "-p", "num_scenes=1", "-p", f"grid={grid}", "-p", f"artifacts={artifacts}",
+            timeout=460)
+    assert r.returncode == 0, r.stdout + r.stderr + st["logs"]["worker"].read_text()[-4000:]
+    sweep_id = next(line.split()[-1] for line in r.stdout.splitlines() if "UUID:" in line)
+    assert _get(f"{api}/flow_runs/{sweep_id}")["state"]["name"] == "Completed"
+    (sweep_json,) = artifacts.glob("sweeps/*/sweep.json")
+    sweep = json.loads(sweep_json.read_text())
+    assert sweep["plan"]["fits"] == {"needed": 1, "cached": 1}  # the deployment run's splat
+    assert [p["label"] for p in sweep["points"]] == ["M3-N0", "M3-N2-dataset", "M3-N2-random"]
+    assert all(e["status"] == "completed" for p in sweep["points"] for e in p["scenes"].values())
+    sdir = Path(sweep["report"]).parent
+    assert (sdir / "fc_added_vs_n.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(pd.read_parquet(sdir / "upper_bound.parquet"))
+    found = _post(f"{api}/artifacts/filter", {"artifacts": {"flow_run_id": {"any_": [sweep_id]}}})
+    report = next(a for a in found if a.get("key") == "nvs-grasp-sweep-report")
+    assert "data:image/png;base64," in report["data"]

@@ -160,3 +160,69 @@ def test_every_branch_output_evaluates_row_for_row():
         counts = res.table.groupby("set").size()
         assert res.summary.set_index("set").n_grasps.to_dict() == {s: int(counts.get(s, 0)) for s in res.summary.set}
         assert res.table.fc.all()  # every closing line crosses the cube between its ±y faces, < 18° off
+
+
+# ------------------------------------------------------------------------------ the oracle sets
+
+
+def oracle_detections():
+    """Detector output: a real grasp on object 10, a novel-view one on object 20 (hits the table), and
+    a dataset-image (oracle) grasp on object 20 at the same novel view, FC and collision-free."""
+    from nvsgrasp.grasps import GraspSet
+
+    side = frame((0, 0, -1), (1, 0, 0))
+    return GraspSet.create(
+        rotation=np.stack([TOP, frame((1, 0, 0), (0, 1, 0)), side]),
+        translation=[[0, 0, 0.05], [0.18, 0, 0.005], [0.2, 0, 0.05]], width=0.08, depth=0.02,
+        score=[0.9, 0.8, 0.7], view_id=[0, 5, 5], view_kind=np.array(["real", "novel", "oracle"], object),
+    )
+
+
+def test_summary_has_every_requested_set_and_oracle_grasps_are_never_novel():
+    from nvsgrasp.config import PostprocessConfig
+    from nvsgrasp.grasps import SETS, sets_for
+    from nvsgrasp.postprocess import postprocess
+
+    post = postprocess(oracle_detections(), "raw", PostprocessConfig(), oracle=True)
+    res = evaluate_grasps(post, two_boxes(), EvaluateConfig(), sets=sets_for(True))
+    s = res.summary.set_index("set")
+    assert list(s.index) == list(sets_for(True))
+    assert s.loc["oracle", ["n_grasps", "n_fc", "n_fc_collision_free", "n_covered"]].tolist() == [1, 1, 1, 1]
+    ro = s.loc["real+oracle"]
+    assert (ro.n_grasps, ro.n_fc, ro.n_covered, ro.n_covered_collision_free) == (2, 2, 2, 2)
+    # provenance: only view_kind 'novel' is novel; object 20 is covered only by the oracle grasp there
+    for name in ("oracle", "real+oracle"):
+        row = s.loc[name]
+        assert (row.n_fc_novel, row.n_covered_novel_only, row.n_fc_collision_free_novel,
+                row.n_covered_collision_free_novel_only) == (0, 0, 0, 0)
+    rn = s.loc["real+nvs"]
+    assert (rn.n_grasps, rn.n_fc_novel, rn.n_covered_novel_only) == (2, 1, 1)  # the oracle grasp is not in real+nvs
+    # the same grasps with the oracle one relabelled novel would count: the check above can fail
+    relabelled = type(post)(**{**post._fields(), "view_kind": np.where(post.view_kind == "oracle", "novel",
+                                                                         post.view_kind).astype(object)})
+    t = evaluate_grasps(relabelled, two_boxes(), EvaluateConfig(), sets=sets_for(True)).summary.set_index("set")
+    assert t.loc["real+oracle", "n_fc_novel"] == 1 and t.loc["real+oracle", "n_covered_novel_only"] == 1
+    # sets=None: the paper's three as before, the oracle rows (present in the grasps) after them
+    default = evaluate_grasps(post, two_boxes(), EvaluateConfig()).summary
+    assert list(default.set)[:3] == list(SETS)
+    plain = postprocess(oracle_detections(), "raw", PostprocessConfig())
+    assert list(evaluate_grasps(plain, two_boxes(), EvaluateConfig()).summary.set) == list(SETS)
+
+
+def test_empty_oracle_set_still_gets_its_zero_row():
+    from nvsgrasp.config import PostprocessConfig
+    from nvsgrasp.grasps import sets_for
+    from nvsgrasp.postprocess import postprocess
+
+    det = oracle_detections()
+    post = postprocess(det.subset(det.view_kind != "oracle"), "nms", PostprocessConfig(), oracle=True)
+    assert "oracle" not in set(post.extra["set"].tolist())
+    s = evaluate_grasps(post, two_boxes(), EvaluateConfig(), sets=sets_for(True)).summary.set_index("set")
+    assert list(s.index) == list(sets_for(True))
+    assert s.loc["oracle", ["n_grasps", "n_fc", "n_covered", "n_fc_novel"]].tolist() == [0, 0, 0, 0]
+    assert s.loc["oracle", "coverage"] == 0.0 and s.loc["oracle", "n_objects"] == 2
+    assert s.loc["real+oracle"].tolist() == s.loc["real"].tolist()
+    with pytest.raises(ValueError, match=r"sets: expected distinct names"):
+        evaluate_grasps(post, two_boxes(), EvaluateConfig(), sets=["real", "gt"])
+    with pytest.raises(ValueError, match=r"sets: expected distinct names"):
+        evaluate_grasps(post, two_boxes(), EvaluateConfig(), sets=["real", "real"])

@@ -232,3 +232,71 @@ def test_postprocess_errors():
         postprocess(g, "median", PostprocessConfig())
     with pytest.raises(ValueError, match="already has a 'set' column"):
         postprocess(postprocess(g, "raw", PostprocessConfig()), "raw", PostprocessConfig())
+
+
+# ------------------------------------------------------------------------------ the oracle sets
+
+
+def oracle_case() -> GraspSet:
+    # mixed_case plus, in between, a dataset-image grasp at novel view 7 that nearly duplicates the
+    # first real grasp with a better score, and a lone one.
+    return GraspSet.create(
+        rotation=[np.eye(3), rot_about([0, 0, 1], 5), rot_about([0, 0, 1], 3), np.eye(3), np.eye(3)],
+        translation=[[0, 0, 0], [0.01, 0, 0], [0.005, 0, 0], [0.2, 0, 0], [0.5, 0, 0]],
+        score=[0.5, 0.9, 0.8, 0.4, 0.3],
+        view_kind=np.array(["real", "novel", "oracle", "real", "oracle"], object), view_id=[0, 7, 7, 1, 8],
+    )
+
+
+def test_split_sets_with_and_without_oracle():
+    from nvsgrasp.grasps import sets_for
+
+    g = oracle_case()
+    s = split_sets(g)
+    assert tuple(s) == SETS  # oracle grasps are accepted without oracle, and used in no set
+    np.testing.assert_allclose(s["real+nvs"].score, [0.5, 0.9, 0.4])  # real ∪ novel, not every grasp
+    assert set(np.concatenate([v.view_kind for v in s.values()]).tolist()) == {"real", "novel"}
+    o = split_sets(g, oracle=True)
+    assert tuple(o) == sets_for(True)
+    for name in SETS:
+        np.testing.assert_array_equal(o[name].score, s[name].score)
+    np.testing.assert_allclose(o["oracle"].score, [0.8, 0.3])
+    np.testing.assert_allclose(o["real+oracle"].score, [0.5, 0.8, 0.4, 0.3])  # input order
+    assert o["real+oracle"].view_kind.tolist() == ["real", "oracle", "real", "oracle"]
+    none = split_sets(mixed_case(), oracle=True)  # no oracle view has grasps: the sets exist, empty
+    assert len(none["oracle"]) == 0 and len(none["real+oracle"]) == 2
+    with pytest.raises(ValueError, match=r"expected one of \['real', 'novel', 'oracle'\], found \['gt'\]"):
+        split_sets(GraspSet.create(rotation=[np.eye(3)], translation=[[0, 0, 0]], view_kind="gt"), oracle=True)
+
+
+@pytest.mark.parametrize("branch", sorted(BRANCHES))
+def test_postprocess_without_oracle_ignores_oracle_grasps(branch):
+    g = oracle_case()
+    without = g.subset(g.view_kind != "oracle")
+    a, b = postprocess(g, branch, PostprocessConfig()), postprocess(without, branch, PostprocessConfig())
+    assert list(a.extra["set"]) == list(b.extra["set"])
+    np.testing.assert_array_equal(a.score, b.score)
+    assert "oracle" not in set(a.view_kind.tolist())
+
+
+@pytest.mark.parametrize("branch", sorted(BRANCHES))
+def test_postprocess_with_oracle_orders_sets_and_allows_empty_ones(branch):
+    from nvsgrasp.grasps import sets_for
+
+    out = postprocess(oracle_case(), branch, PostprocessConfig(), oracle=True)
+    sets = list(out.extra["set"])
+    order = sets_for(True)
+    assert sets == sorted(sets, key=order.index) and set(sets) == set(order)
+    assert set(out.subset(out.extra["set"] == "real+oracle").view_kind.tolist()) <= {"real", "oracle"}
+    empty = postprocess(mixed_case(), branch, PostprocessConfig(), oracle=True)  # G_oracle empty
+    assert "oracle" not in set(empty.extra["set"].tolist())
+    np.testing.assert_array_equal(empty.subset(empty.extra["set"] == "real+oracle").score,
+                                  empty.subset(empty.extra["set"] == "real").score)
+
+
+def test_nms_of_real_plus_oracle_lets_an_oracle_grasp_suppress_a_real_one():
+    out = postprocess(oracle_case(), "nms", PostprocessConfig(), oracle=True)
+    sets = out.extra["set"]
+    np.testing.assert_allclose(out.subset(sets == "real+oracle").score, [0.8, 0.4, 0.3])  # 0.5 suppressed by 0.8
+    np.testing.assert_allclose(out.subset(sets == "real").score, [0.5, 0.4])
+    np.testing.assert_allclose(out.subset(sets == "real+nvs").score, [0.9, 0.4])  # the oracle grasp is not in it
