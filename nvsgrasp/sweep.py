@@ -62,7 +62,7 @@ NVS_COMPUTE_PARTS = ("fit_s", "views_s", "render_s", "detect_novel_s")
 QUANTITIES = ("added_fc", "added_objects", "oracle_added_fc", "oracle_added_objects", "recovered_fc",
               "recovered_objects", "n_novel_views", *SECONDS_COLUMNS, "nvs_compute_s", "s_per_added_fc",
               "s_per_added_object", "camera_s", "camera_s_per_oracle_added_fc",
-              "camera_s_per_oracle_added_object")
+              "camera_s_per_oracle_added_object", "real_s", "real_s_per_oracle_added_fc")
 #: The report's figures, by file name.
 FIGURES = ("fc_added_vs_n.png", "objects_added_vs_n.png", "recovered_vs_n.png", "added_vs_m.png",
            "cost_vs_n.png")
@@ -383,7 +383,9 @@ def derived_table(points: pd.DataFrame, costs: pd.DataFrame, camera_move_s: floa
     * ``nvs_compute_s = fit_s + views_s + render_s + detect_novel_s`` (the fit charged whole to each point);
     * ``s_per_added_fc = nvs_compute_s / added_fc`` (objects likewise), NaN where added ≤ 0;
     * ``camera_s = n_novel_views × camera_move_s``; ``camera_s_per_oracle_added_fc = camera_s /
-      oracle_added_fc`` (objects likewise), NaN where the oracle added ≤ 0.
+      oracle_added_fc`` (objects likewise), NaN where the oracle added ≤ 0;
+    * ``real_s = camera_s + detect_oracle_s`` (the moves and the detection on the images taken there),
+      ``real_s_per_oracle_added_fc = real_s / oracle_added_fc``: the real camera's whole cost.
 
     At N = 0 a missing real+nvs or real+oracle set is taken to be the real set (nothing added). The
     status comes from the costs table (a point with counts and no costs row: completed, costs NaN).
@@ -425,6 +427,8 @@ def derived_table(points: pd.DataFrame, costs: pd.DataFrame, camera_move_s: floa
     d["camera_s"] = d["n_novel_views"] * float(camera_move_s)
     d["camera_s_per_oracle_added_fc"] = _ratio(d["camera_s"], d["oracle_added_fc"])
     d["camera_s_per_oracle_added_object"] = _ratio(d["camera_s"], d["oracle_added_objects"])
+    d["real_s"] = d["camera_s"] + d["detect_oracle_s"]
+    d["real_s_per_oracle_added_fc"] = _ratio(d["real_s"], d["oracle_added_fc"])
     return _sort(d[DERIVED_COLUMNS], ["scene", *POINT_KEYS, "branch"])
 
 
@@ -492,7 +496,8 @@ COST_TABLE_COLUMNS = {"n_novel_views": "n_novel_views", "fit_s": "fit_s", "views
                       "render_s": "render_s", "detect_novel_s": "detect_novel_s", "nvs_compute_s": "nvs_compute_s",
                       "s_per_added_fc": "s_per_added_fc", "s_per_added_object": "s_per_added_object",
                       "detect_oracle_s": "detect_oracle_s", "camera_s": "camera_s",
-                      "camera_s_per_oracle_added_fc": "camera_s_per_oracle_added_fc"}
+                      "camera_s_per_oracle_added_fc": "camera_s_per_oracle_added_fc", "real_s": "real_s",
+                      "real_s_per_oracle_added_fc": "real_s_per_oracle_added_fc"}
 
 
 def upper_bound_table(curves: pd.DataFrame) -> pd.DataFrame:
@@ -677,7 +682,7 @@ def cost_vs_n_png(curves: pd.DataFrame, grid: Grid, branch: str = "nms") -> byte
     axes = fig.subplots(len(ms), 2, squeeze=False, sharey=True)
     pos, handles = _positions(grid.num_novel), {}
     panels = (("s_per_added_fc", "compute s per added FC grasp"),
-              ("camera_s_per_oracle_added_fc", "camera s per oracle-added FC grasp"))
+              ("real_s_per_oracle_added_fc", "camera moves + detection s\nper oracle-added FC grasp"))
     any_positive = False
     for row, m in enumerate(ms):
         for ax, (quantity, what) in zip(axes[row], panels):
@@ -901,11 +906,12 @@ def build_sweep_report(
     lines += [f"## Cost ({branch})", "",
               ("Medians over scenes, seconds: `nvs_compute_s` = fit + views + render + detection on the renders "
                "(the fit charged whole), per FC grasp and per object the novel views add; `camera_s` = novel "
-               f"views × {camera_move_s:g} s, per FC grasp the real images there add. Every part: `cost.parquet`."),
+               f"views × {camera_move_s:g} s (camera moves only) and `real_s` = camera_s + detection on the real "
+               "images there, per FC grasp those images add. Every part: `cost.parquet`."),
               ""]
     cs = cost[cost["branch"] == branch] if len(cost) else cost
     keep = [*show, "n_scenes", "n_novel_views", "nvs_compute_s", "s_per_added_fc", "s_per_added_object", "camera_s",
-            "camera_s_per_oracle_added_fc"]
+            "camera_s_per_oracle_added_fc", "real_s", "real_s_per_oracle_added_fc"]
     lines += [markdown_table(cs[keep] if len(cs) else cs), ""]
     lines += ["## Failed points", ""]
     lines += [markdown_table(failed[["scene", "point", "status", "error"]]) if len(failed) else "_(none)_\n", ""]

@@ -211,6 +211,8 @@ def test_derived_quantities_by_hand(derived):
     assert a["nvs_compute_s"] == 30 + 2 + 4 + 4
     assert (a["s_per_added_fc"], a["s_per_added_object"]) == (10.0, 40.0)
     assert (a["camera_s"], a["camera_s_per_oracle_added_fc"], a["camera_s_per_oracle_added_object"]) == (8, 1, 4)
+    # the real camera's whole cost: 4 moves x 2 s + detection on its 4 images (0.5 s x N = 2 s)
+    assert (a["real_s"], a["real_s_per_oracle_added_fc"]) == (10.0, 10.0 / 8)
     # b: the oracle adds no object, so nothing to recover there; no object added, no seconds per object
     assert (b["added_fc"], b["oracle_added_fc"], b["recovered_fc"]) == (1, 4, 0.25)
     assert np.isnan(b["recovered_objects"]) and np.isnan(b["s_per_added_object"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 from detect_helpers import box_on_table, object_signed_distance
 
@@ -119,3 +120,15 @@ def test_contact_graspnet_on_a_small_cloud(cgn):
     gs = get_detector("contact_graspnet").detect(pts, None, DetectConfig(device="cpu", num_points=1024))
     gs.validate()
     assert np.all(gs.tip_centers[:, 2] > 0)
+
+
+def test_each_view_alone_gives_its_grasps_of_the_batch(detected, synthetic_scene):
+    """The detect stage detects one image at a time (its per-view artifacts): each view's grasps must be
+    what it gets in a call over all views (its own seed, nothing shared between views)."""
+    from nvsgrasp.grasps import concat
+
+    _, cfg, gs = detected
+    sc = synthetic_scene
+    alone = concat([detect_views(sc.rgb(v)[None], sc.depth(v)[None], sc.K, sc.poses[[v]], np.array([v]), [kind], cfg)
+                    for v, kind in zip(VIEWS, ["real", "novel"])])
+    pd.testing.assert_frame_equal(alone.to_frame(), gs.to_frame())

@@ -74,6 +74,7 @@ def _last_flow_run_task_states(flow_name: str = "nvs-grasp") -> list[tuple[str, 
 def test_the_flow_runs_on_a_dask_cluster_and_survives_a_killed_worker(prefect_api, smoke_dataset, tmp_path):
     from tasks.common import torch_threads_for
     from tasks.graph import artifact_names
+    from tasks.stages import DETECT_VIEW
 
     root = tmp_path / "artifacts"
     with _cluster(2) as cluster, distributed.Client(cluster, set_as_default=False) as client:
@@ -99,7 +100,10 @@ def test_the_flow_runs_on_a_dask_cluster_and_survives_a_killed_worker(prefect_ap
 
     # every stage ran in a worker process, never in this one; torch stages with torch_threads_for(1) threads
     docs = [json.loads(p.read_text()) for p in root.glob("scenes/*/*/*/manifest.json")]
-    assert len(docs) == 2 * len(artifact_names(_branches()))
+    per_view = [d for d in docs if d["stage"] == DETECT_VIEW]  # written by the detect task, in its worker
+    docs = [d for d in docs if d["stage"] != DETECT_VIEW]
+    assert len(docs) == 2 * len(artifact_names(_branches())) and per_view
+    assert all(d["computed_by"]["pid"] != os.getpid() for d in per_view)
     for d in docs:
         by = d["computed_by"]
         assert by["pid"] != os.getpid() and by["pid"] in workers_before | workers_after, (d["stage"], by)

@@ -27,7 +27,7 @@ from tasks.graph import artifact_names
 
 REPO = Path(__file__).resolve().parents[2]
 BRANCHES = tuple(POST_BRANCHES)  # every declared branch: raw, nms, nms30, cluster
-STAGES = tuple(artifact_names(BRANCHES))  # load, views, splat, render, detect, post-<b>..., eval-<b>...
+STAGES = tuple(artifact_names(BRANCHES))  # load, real, splat, views, render, detect, post-<b>..., eval-<b>...
 TABLES = ("counts", "contributions", "reconstruction", "reconstruction_per_scene")
 
 
@@ -87,7 +87,9 @@ def test_base_run_outputs(base, smoke_dataset):
         assert r["rgb"].shape == (7, ds.synthetic_height, ds.synthetic_width, 3) and r["rgb"].dtype == np.uint8
         np.testing.assert_array_equal(r["view_ids"], views["view_id"].to_numpy())
         grasps = codecs.read_grasps(store, refs["detect"])
-        assert set(grasps.view_kind) <= {"real", "novel"}
+        # dataset-nearest novel views have dataset images: detected on renders (novel) and on the images (oracle)
+        assert set(grasps.view_kind) == {"real", "novel", "oracle"}
+        assert set(grasps.view_id[grasps.view_kind == "oracle"]) <= set(views.loc[views["kind"] == "novel", "view_id"])
         assert set(grasps.view_id) <= set(views["view_id"])  # provenance: every grasp names its view
         for b in BRANCHES:
             post = codecs.read_grasps(store, refs[f"post-{b}"])
@@ -178,11 +180,11 @@ def test_d_detector_change_reuses_splat_and_render(base, tmp_path):
     after = manifests(root)
     for sid, entry in result["scenes"].items():
         old = base["result"]["scenes"][sid]["artifacts"]
-        for stage in ("load", "views", "splat", "render"):
+        for stage in ("load", "real", "splat", "views", "render"):
             assert entry["artifacts"][stage]["key"] == old[stage]["key"]
             k = (sid, stage, old[stage]["key"])
             assert after[k] == before[k]
-        for stage in STAGES[4:]:
+        for stage in STAGES[STAGES.index("detect"):]:
             assert entry["artifacts"][stage]["key"] != old[stage]["key"]
             assert (sid, stage, entry["artifacts"][stage]["key"]) not in before
 
