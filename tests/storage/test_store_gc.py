@@ -180,3 +180,29 @@ def test_gc_keeps_the_artifacts_of_a_runs_other_readings(tmp_path):
     })
     assert storage.gc(tmp_path, keep_runs=1) == [str(tmp_path / "scenes/0000/views" / K3)]
     assert sorted(r["key"] for r in storage.list_artifacts(tmp_path)) == [K1, K2]
+
+
+def test_gc_keeps_what_a_sweep_names_and_the_per_view_detections_of_kept_detections(tmp_path):
+    """Artifacts named only by a sweep (storage.sweeps) stay, and so do the ``detect-view`` artifacts a
+    kept detect artifact lists in its manifest's ``view_keys``; an unnamed one goes."""
+    from storage.sweeps import write_sweep
+
+    store = _root(tmp_path)  # views K1 (the run's), K2 (the sweep's), K3 (nobody's)
+    K4, K5, K6 = "4444444444444444", "5555555555555555", "6666666666666666"
+    store.save("detect-view", "0000", K4, {"grasps.parquet": b"a"})
+    store.save("detect-view", "0000", K5, {"grasps.parquet": b"b"})
+    store.save("detect", "0000", K6, {"grasps.parquet": b"c"}, {"summary": {"view_keys": [K4]}})
+    _run(store, make_run_key("d", ["0000"], "smoke", {}), K1, FUTURE)
+    arts = {"views": {"key": K2, "path": store.ref("views", "0000", K2).uri},
+            "detect": {"key": K6, "path": store.ref("detect", "0000", K6).uri}}
+    write_sweep(store, {
+        "sweep_key": "abcabcabcabcabca", "created": PAST, "dataset": "d", "profile": "smoke", "config": {},
+        "grid": {"num_real": [3], "num_novel": [2], "strategies": ["dataset"]}, "camera_move_s": 2.0,
+        "branch": "nms", "plan": {}, "report": None,
+        "points": [{"label": "M3-N2-dataset", "num_real": 3, "num_novel": 2, "strategy": "dataset",
+                    "overrides": {}, "scenes": {"0000": {"status": "completed", "error": None, "artifacts": arts}}}],
+    })
+    removed = storage.gc(tmp_path)
+    assert sorted(removed) == sorted([str(tmp_path / "scenes" / "0000" / "views" / K3),
+                                      str(tmp_path / "scenes" / "0000" / "detect-view" / K5)])
+    assert store.check("views", "0000", K2).state == "valid" and store.check("detect-view", "0000", K4).state == "valid"
