@@ -100,7 +100,9 @@ def alternative_readings(cfg: PipelineConfig) -> list[Reading]:
             if m != base.fc_mode:
                 over["evaluate"] = {"mode": m}
             if w != base.widths:
-                over["detect"] = {"contact_graspnet": {"widths": w}}
+                # It detects again anyway; G_oracle is left out: the sensitivity table reads real and
+                # real+nvs only, and the oracle images would double its detections.
+                over["detect"] = {"contact_graspnet": {"widths": w}, "oracle": False}
             out.append(Reading(m, w, over))
     return out
 

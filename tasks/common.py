@@ -167,6 +167,7 @@ def run_stage(
     compute: Callable[[], tuple[dict[str, bytes], dict[str, Any]]],
     fingerprint: str | None = None,
     inputs: Mapping[str, Any] | None = None,
+    log_level: int = logging.INFO,
 ) -> ArtifactRef:
     """Return the valid artifact for these inputs, computing and saving it if needed.
 
@@ -178,6 +179,8 @@ def run_stage(
             (load); every later key chains to load's through ``upstream``.
         compute: called only when no valid artifact exists; returns (payload files, summary figures).
         inputs: extra facts for the manifest's ``inputs`` (not part of the key).
+        log_level: of the "reusing" / "computed" lines (the per-view detections log theirs at DEBUG:
+            dozens per scene; their stage's own line counts them).
     """
     version = version_of(stage)
     up_keys = {name: ref.key for name, ref in upstream.items()}
@@ -185,7 +188,7 @@ def run_stage(
     log = logger()
     status = store.check(stage, scene, key)
     if status.state == "valid":
-        log.info("%s/%s: reusing artifact %s", scene, stage, key)
+        log.log(log_level, "%s/%s: reusing artifact %s", scene, stage, key)
         return store.ref(stage, scene, key)
     if status.state == "corrupt":
         log.warning("%s/%s: corrupt artifact ignored and recomputed: %s", scene, stage, status.problem)
@@ -205,5 +208,5 @@ def run_stage(
         "computed_by": where,
     }
     ref = store.save(stage, scene, key, files, manifest)
-    log.info("%s/%s: computed artifact %s in %.2f s", scene, stage, key, t.seconds)
+    log.log(log_level, "%s/%s: computed artifact %s in %.2f s", scene, stage, key, t.seconds)
     return ref

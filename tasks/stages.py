@@ -10,6 +10,7 @@ through the artifact store, never through Prefect.
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 import numpy as np
@@ -31,6 +32,7 @@ from tasks.common import (
     RETRY_OPTIONS,
     STAGE_TASK_OPTIONS,
     SceneInput,
+    logger,
     run_stage,
     set_torch_threads,
 )
@@ -359,12 +361,14 @@ def detect_task(
             key = {"detect": cfg.key_config(), "source": job["source"], "view_id": job["view_id"],
                    "kind": job["kind"], "pose": job["pose"].reshape(16).tolist()}
             status = store.check(DETECT_VIEW, scene, _view_key(key))
-            ref = run_stage(store, DETECT_VIEW, scene, key, {}, one)
+            ref = run_stage(store, DETECT_VIEW, scene, key, {}, one, log_level=logging.DEBUG)
             view_keys.append(ref.key)
             reused += status.state == "valid"
             parts.append(codecs.read_grasps(store, ref))
             seconds[job["kind"]] += float(store.manifest(ref).get("duration_s") or 0.0)
         set_torch_threads(torch_threads)
+        logger().info("%s/detect: %d image(s) detected, %d per-view detection(s) reused", scene,
+                      len(parts) - reused, reused)
         grasps = concat(parts)
         kinds = pd.Series(grasps.view_kind).value_counts().to_dict()
         n_oracle_views = int(((views["kind"] == "novel") & views["has_gt"]).sum()) if cfg.oracle else 0

@@ -230,7 +230,8 @@ def test_alternative_readings_and_their_order():
     assert (base_reading(cfg).fc_mode, base_reading(cfg).widths) == ("strict", "reestimated")
     alt = alternative_readings(cfg)
     assert [r.name for r in alt] == ["graspnetapi", "network widths", "graspnetapi, network widths"]
-    assert alt[2].overrides == {"evaluate": {"mode": "graspnetapi"}, "detect": {"contact_graspnet": {"widths": "network"}}}
+    assert alt[2].overrides == {"evaluate": {"mode": "graspnetapi"},
+                                "detect": {"contact_graspnet": {"widths": "network"}, "oracle": False}}
     # the combined reading waits for both single ones, which share its evaluations' and detections' inputs
     assert prerequisites(alt[2], alt) == alt[:2] and prerequisites(alt[0], alt) == []
     # the analytic detector has no network widths: one other reading
