@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -364,8 +365,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--keep-runs", type=int, default=1,
                    help="gc: keep every artifact used by the newest N runs (default 1)")
     a.add_argument("--ignore-unreadable-runs", action="store_true",
-                   help="gc: go on past run folders whose run.json cannot be read (they are kept, but the "
-                        "artifacts they use are not protected)")
+                   help="gc: go on past run and sweep folders whose run.json or sweep.json cannot be read "
+                        "(they are kept, but the artifacts they use are not protected)")
     a.set_defaults(func=cmd_artifacts)
 
     rp = sub.add_parser("report", help="rebuild a run's dataset report",
@@ -408,8 +409,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         expected += (PrefectServerError, ArtifactError, ClusterError)
         _stop_on_sigterm()
+        _terse_run_failures()
     try:
         return func(args)
+    except BrokenPipeError:
+        if not _stdout_gone():
+            raise
+        # The reader of the output went away (`nvsgrasp artifacts gc | head`): stop quietly, as Unix
+        # tools do on SIGPIPE (status 128 + 13), and keep Python's exit-time flush from complaining.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except expected as exc:
         print(f"nvsgrasp: error: {_error_line(exc)}", file=sys.stderr)
         return 2
@@ -419,6 +428,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if restore_warnings:
             restore_warnings()
+
+
+def _stdout_gone() -> bool:
+    """Whether stdout is a pipe whose reading end is closed (poll reports an error on it)."""
+    import select
+
+    try:
+        fd = sys.stdout.fileno()
+    except (OSError, ValueError):
+        return True
+    if not hasattr(select, "poll"):
+        return True
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    return any(ev & (select.POLLERR | select.POLLHUP) for _fd, ev in poller.poll(0))
 
 
 def _error_line(exc: BaseException) -> str:
@@ -449,6 +473,30 @@ def _one_line_warnings() -> Callable[[], None]:
         storage_log.removeHandler(null)
 
     return restore
+
+
+def _terse_run_failures() -> None:
+    """Prefect logs a task's or flow's exception with its traceback; for the failures the CLI reports
+    in one line itself (a full artifact root), the console shows Prefect's line without the traceback."""
+    import logging
+
+    import prefect  # noqa: F401 (sets up Prefect's log handlers)
+
+    from storage.store import is_disk_full
+
+    class Terse(logging.Filter):
+        def filter(self, record: logging.LogRecord) -> bool:
+            exc = record.exc_info[1] if record.exc_info else None
+            if exc is not None and is_disk_full(exc):
+                record.exc_info, record.exc_text = None, None
+            return True
+
+    loggers = [logging.getLogger(), *(lg for lg in logging.Logger.manager.loggerDict.values()
+                                      if isinstance(lg, logging.Logger))]
+    for lg in loggers:
+        for h in lg.handlers:
+            if isinstance(h, logging.StreamHandler) and not any(isinstance(f, Terse) for f in h.filters):
+                h.addFilter(Terse())
 
 
 def _stop_on_sigterm() -> None:

@@ -35,6 +35,7 @@ from nvsgrasp.config import PipelineConfig, ProfileName, build_config, config_to
 from nvsgrasp.readings import Reading, alternative_readings, base_reading, prerequisites
 from storage import ArtifactRef, ArtifactStore, make_run_key, scene_dir_name, write_run
 from storage.runs import list_runs, read_run
+from storage.store import DiskFull, is_disk_full, mib
 from tasks import graph
 from tasks.common import SceneInput, logger
 from tasks.dataset import dataset_task
@@ -119,6 +120,8 @@ class _Scheduler:
         self.failed: dict[str, str] = {}
         self.completed: list[str] = []
         self.n_nodes = len(graph.nodes(branches))
+        #: The first disk-full failure (storage.store.is_disk_full): nothing more is submitted after it.
+        self.disk_full: BaseException | None = None
 
     def add(self, item: str, scene: str, cfg: PipelineConfig) -> None:
         self.items[item] = (scene, cfg)
@@ -126,6 +129,8 @@ class _Scheduler:
 
     def _submit_ready(self, item: str) -> None:
         """Submit every stage of ``item`` whose upstream artifacts are all there (tasks.graph)."""
+        if self.disk_full is not None:
+            return  # a full artifact root fails every later write too: let what runs finish, start nothing
         scene, cfg = self.items[item]
         r = self.refs[item]
         for node in graph.ready(set(r), self.submitted[item], self.branches):
@@ -149,6 +154,20 @@ class _Scheduler:
 
     def finished(self, item: str) -> bool:
         return self.inflight[item] == 0 and (item in self.failed or item in self.completed)
+
+    def idle(self) -> bool:
+        """No task of any item is in flight."""
+        return not any(self.inflight.values())
+
+    def stopped(self) -> bool:
+        """The run cannot go on (a full disk) and nothing is in flight any more."""
+        return self.disk_full is not None and self.idle()
+
+    def abandon(self, reason: str) -> None:
+        """Record every item that neither finished nor failed as failed with ``reason``."""
+        for item in self.items:
+            if item not in self.completed and item not in self.failed:
+                self.failed[item] = reason
 
     def _wait(self) -> tuple[str, str, Any]:
         """The next finished task; with a runner that can tell (flows.runners.DaskRunner), its
@@ -178,6 +197,8 @@ class _Scheduler:
                 err = value if isinstance(value, BaseException) else RuntimeError(f"unexpected result {value!r}")
                 self.failed[item] = f"{stage}: {type(err).__name__}: {err}"
                 logger().error("%s failed at %s: %s", item, stage, err)
+                if self.disk_full is None and is_disk_full(err):
+                    self.disk_full = err
         elif item not in self.failed:
             self._advance(item, stage, value)
         return item
@@ -239,7 +260,14 @@ def nvs_grasp(
         run.json's content plus ``run_json`` and ``report_dir`` (paths).
     """
     cfg = build_config(profile, config or {}, source="flow parameter 'config'")
-    store, dataset_root, inputs = prepare_scenes(dataset, scenes, num_scenes, cfg, artifacts)
+    try:
+        store, dataset_root, inputs = prepare_scenes(dataset, scenes, num_scenes, cfg, artifacts)
+    except Exception as exc:
+        if not is_disk_full(exc):
+            raise
+        free = ArtifactStore(artifacts).free_bytes()
+        raise DiskFull(f"artifacts {artifacts}: no space left on device while preparing the dataset ({mib(free)} "
+                       "free); no scene was run and no run.json written") from exc
     artifacts = store.root  # absolute, so worker processes and threads agree
     ids = [si.scene_id for si in inputs.values()]
     log = logger()
@@ -263,8 +291,8 @@ def nvs_grasp(
             sched.add(scene, scene, cfg)
         waiting = list(inputs)
         active: set[str] = set()
-        while waiting or active:
-            while waiting and len(active) < cfg.run.max_scenes_in_flight:
+        while (waiting or active) and not sched.stopped():
+            while waiting and len(active) < cfg.run.max_scenes_in_flight and sched.disk_full is None:
                 item = waiting.pop(0)
                 active.add(item)
                 sched.start(item)
@@ -289,8 +317,18 @@ def nvs_grasp(
     scene_failed = {s: e for s, e in sched.failed.items() if s in inputs}
     completed = {s: sched.refs[s] for s in sorted(sched.completed) if s in inputs}
     meta = {"run": run_key, "dataset": dataset_root, "profile": profile}
-    out = reduce_task(artifacts, run_key, completed, scene_failed, branches, meta,
-                      _reading_refs(sched, base, readings, completed))
+    if sched.disk_full is None:
+        try:
+            out = reduce_task(artifacts, run_key, completed, scene_failed, branches, meta,
+                              _reading_refs(sched, base, readings, completed))
+        except Exception as exc:
+            if not is_disk_full(exc):
+                raise
+            sched.disk_full = exc
+    if sched.disk_full is not None:
+        observer.run_finished()
+        raise out_of_space(store, sched, lambda: _run_doc(run_key, dataset_root, profile, cfg, sched, readings, None),
+                           write_run)
     doc = _run_doc(run_key, dataset_root, profile, cfg, sched, readings, out["report_md"])
     run_json = write_run(store, doc)
     _scene_table(doc, out["tables"]["counts"])
@@ -310,6 +348,41 @@ def nvs_grasp(
         return Completed(data=result, name="Partially failed", message=msg)
     # A Failed state must carry an exception (Prefect cannot resolve other data into one).
     raise ScenesFailed(msg, result)
+
+
+def out_of_space(store: ArtifactStore, sched: _Scheduler, make_doc: Callable[[], dict],
+                 write: Callable[[ArtifactStore, dict], str], record: str = "run.json") -> DiskFull:
+    """The one-line error of a run stopped by a full artifact root, after writing its record if it fits.
+
+    Every item that did not finish is recorded as failed ("not finished: no space left ...");
+    the space needed is estimated from the finished scenes' folders (their mean size times the
+    unfinished scenes, less what those already wrote), and is at least what the failed write needed.
+    """
+    sched.abandon(f"not finished: no space left on device under the artifact root {store.root}")
+    err = sched.disk_full
+    needed = getattr(err, "needed", None)
+    done = [s for s in sched.inputs if s in sched.completed]
+    left = [s for s in sched.inputs if s not in sched.completed]
+    if done and left:
+        per_scene = sum(store.size_of(store.scene_dir(s)) for s in done) / len(done)
+        written = sum(store.size_of(store.scene_dir(s)) for s in left)
+        estimate = max(int(per_scene * len(left)) - written, needed or 0)
+        needs = (f"the {len(left)} unfinished scene(s) need about {mib(estimate)} more (estimated from the "
+                 f"{len(done)} finished), and the report its own")
+    elif needed is not None:
+        what = "the report" if not left else "the run"
+        needs = f"{what} needs at least {mib(needed)} more (the write that failed)"
+    else:
+        needs = "the space needed is not known"
+    try:
+        saved = f"{record} (what finished): {write(store, make_doc())}"
+    except Exception as exc:
+        if not is_disk_full(exc):
+            raise
+        saved = f"{record} could not be written either (no space)"
+    return DiskFull(f"artifacts {store.root}: no space left on device ({mib(store.free_bytes())} free); {needs}; "
+                    f"free space there (or copy the root to a larger disk) and rerun: what finished is reused; "
+                    f"{saved}", needed=needed)
 
 
 def _scene_table(doc: dict, counts: list[dict]) -> None:

@@ -100,11 +100,39 @@ def _tail(path: Path, lines: int = 3) -> str:
     return " | ".join(t.strip() for t in text[-lines:])
 
 
+LOG_PREFIX = "nvsgrasp-server-"
+
+
+def remove_stale_logs(log_dir: Path) -> list[Path]:
+    """Remove the temporary servers' logs (``nvsgrasp-server-<pid>.log``) whose command is no longer
+    running: a run killed with ``kill -9`` cannot remove its own. A log whose PID is alive (another
+    run, or a reused PID) stays. Returns the logs removed."""
+    removed = []
+    for log in log_dir.glob(f"{LOG_PREFIX}*.log"):
+        pid = log.name[len(LOG_PREFIX):-len(".log")]
+        if not pid.isdigit() or int(pid) == os.getpid() or _alive(int(pid)):
+            continue
+        with contextlib.suppress(OSError):
+            log.unlink()
+            removed.append(log)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
 class TemporaryServer:
     """A Prefect server subprocess on a free loopback port that dies with this process."""
 
     def __init__(self, log_dir: Path, say: Callable[[str], None] = lambda _m: None) -> None:
-        self.log_path = log_dir / f"nvsgrasp-server-{os.getpid()}.log"
+        self.log_path = log_dir / f"{LOG_PREFIX}{os.getpid()}.log"
         self.say = say
         self.proc: subprocess.Popen | None = None
         self.port = 0
@@ -116,6 +144,7 @@ class TemporaryServer:
     def _spawn(self) -> None:
         self.port = _free_port()
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_logs(self.log_path.parent)
         with open(self.log_path, "wb") as log:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "flows.prefect_server", "--port", str(self.port),

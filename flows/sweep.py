@@ -94,7 +94,7 @@ def nvs_grasp_sweep(
     point_cfgs = {p.label: build_config(profile, merge_overrides(merge_overrides(config or {}, p.overrides()),
                                                                  {"run": {"readings": False}}),
                                         source=f"sweep point {p.label}") for p in points}
-    fps = {s: fingerprint_of(si) for s, si in inputs.items()}
+    fps = {s: fingerprint_of(si, cfg.dataset.follow_outside_links) for s, si in inputs.items()}
     planned = [Planned(s, name, key) for p in points for s, si in inputs.items()
                for name, key in item_keys(s, si, point_cfgs[p.label], branches, fps[s]).items()]
     plan = plan_counts(store, planned)

@@ -39,6 +39,10 @@ class DatasetConfig(_Stage):
     """Views per synthetic scene on the quarter-sphere sweep (default 256, as GraspNet-1Billion)."""
     synthetic_depth_noise: bool = False
     """RealSense-like depth noise and holes in the synthetic depth (default off: exact depth; docs/synthetic.md)."""
+    follow_outside_links: bool = False
+    """Read dataset files that are symbolic links resolving outside the dataset root (e.g. a ``models/``
+    folder linked from another disk). Default off: such a file is refused with one line naming it, so
+    a scene's result never rests on a file outside the dataset (docs/dataset.md)."""
 
 
 class ViewsConfig(_Stage):

@@ -61,7 +61,7 @@ __all__ = [
 
 
 class UnreadableRunWarning(UserWarning):
-    """gc went on past a run.json it could not read (``ignore_unreadable_runs``)."""
+    """gc went on past a run.json or sweep.json it could not read (``ignore_unreadable_runs``)."""
 
 
 def _store(root: str | os.PathLike | ArtifactStore) -> ArtifactStore:
@@ -188,37 +188,41 @@ def gc(
     With no readable run there is no horizon and no artifact or folder is removed. Anything whose
     age is unknown counts as new. A run folder whose run.json is missing, unreadable or not of the
     schema stops gc before anything is removed, since the artifacts that run uses cannot be known;
-    with ``ignore_unreadable_runs`` gc warns (:class:`UnreadableRunWarning`) and goes on as if that
-    run named no artifact, and never removes that run folder itself. Before removing anything, every
+    so does a sweep folder whose sweep.json is. With ``ignore_unreadable_runs`` gc warns
+    (:class:`UnreadableRunWarning`) and goes on as if that run or sweep named no artifact, and never
+    removes its folder. Before removing anything, every
     folder involved is checked for write permission (local roots), so that gc does not stop half-way.
 
     Returns:
         the paths (or URLs) removed, or that would be removed when ``dry_run``.
 
     Raises:
-        ArtifactError: an unreadable run (without ``ignore_unreadable_runs``), or a path that cannot be
+        ArtifactError: an unreadable run or sweep (without ``ignore_unreadable_runs``), or a path that cannot be
             removed; the message starts with the path.
     """
     if keep_runs < 0:
         raise ValueError(f"keep_runs must be >= 0, got {keep_runs}")
     store = _store(root)
-    runs, problems = scan_runs(store)
+    # Every sweep is kept (storage.sweeps): its points' artifacts with those of the kept runs. An
+    # unreadable sweep.json could name any artifact, so it stops gc exactly as an unreadable run.json.
+    from storage.sweeps import scan_sweeps
+
+    runs, run_problems = scan_runs(store)
+    sweeps, sweep_problems = scan_sweeps(store)
+    problems = [(p, "run") for p in run_problems] + [(p, "sweep") for p in sweep_problems]
     if problems and not ignore_unreadable_runs:
-        more = f" (and {len(problems) - 1} more unreadable run(s))" if len(problems) > 1 else ""
-        raise ArtifactError(f"{problems[0]}{more}; gc removed nothing: repair or delete that run folder, "
+        first, kind = problems[0]
+        more = f" (and {len(problems) - 1} more unreadable run(s) or sweep(s))" if len(problems) > 1 else ""
+        raise ArtifactError(f"{first}{more}; gc removed nothing: repair or delete that {kind} folder, "
                             "or pass --ignore-unreadable-runs")
-    for problem in problems:
-        warnings.warn(f"{problem}; gc goes on without this run (ignore_unreadable_runs): its folder is kept, the "
-                      "artifacts it uses are not protected", UnreadableRunWarning, stacklevel=2)
+    for problem, kind in problems:
+        warnings.warn(f"{problem}; gc goes on without this {kind} (ignore_unreadable_runs): its folder is kept, "
+                      "the artifacts it uses are not protected", UnreadableRunWarning, stacklevel=2)
     if not runs:
         return []
     horizon = max(run_created(d) for d in runs)
     kept = runs[len(runs) - keep_runs:] if keep_runs else []
     keep: set[tuple[str, str, str]] = set()
-    # Every sweep is kept (storage.sweeps): its points' artifacts with those of the kept runs.
-    from storage.sweeps import scan_sweeps
-
-    sweeps = scan_sweeps(store)[0]
     for doc in kept:  # the scenes' artifacts and those of the run's other readings
         for scenes in [doc["scenes"], *(r["scenes"] for r in doc.get("readings", []))]:
             for sid, entry in scenes.items():

@@ -148,7 +148,8 @@ def read_loaded_scene(store: ArtifactStore, ref: ArtifactRef):
                  for r, T in zip(objects.itertuples(index=False), poses))
     width, height = (int(v) for v in arrays["image_size"])
     return Scene(root=root, scene_id=int(manifest["inputs"]["scene_id"]), camera=str(manifest["config"]["camera"]),
-                 K=arrays["K"], width=width, height=height, poses=arrays["poses"], objects=objs)
+                 K=arrays["K"], width=width, height=height, poses=arrays["poses"], objects=objs,
+                 follow_outside_links=bool(manifest["config"].get("follow_outside_links", False)))
 
 
 # ---------------------------------------------------------------------- views

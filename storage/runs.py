@@ -13,15 +13,19 @@ config), so running the same thing again updates the same run folder instead of 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import secrets
+import shutil
+import time
 from collections.abc import Mapping
 from datetime import datetime
 from typing import Any
 
 from storage import schema
 from storage.keys import InvalidName, hash_key, validate_file_name, validate_key
-from storage.store import ArtifactError, ArtifactStore, sha256_hex
+from storage.store import ArtifactError, ArtifactStore, DiskFull, is_disk_full, mib, sha256_hex
 
 RUN_JSON = "run.json"
 REPORT_DIR = "report"
@@ -149,13 +153,91 @@ def write_report_files(
 
 def write_files_in(store: ArtifactStore, base: str, files: Mapping[str, bytes], report_key: str | None = None
                    ) -> dict[str, str]:
-    """:func:`write_report_files` into any report folder ``base`` (a sweep's too, storage.sweeps)."""
+    """:func:`write_report_files` into any report folder ``base`` (a sweep's too, storage.sweeps).
+
+    On a local root the report is written whole into a hidden sibling folder
+    (``.<name>.partial-<pid>-<random>``) and renamed onto ``base`` (the previous report moved aside
+    first and removed after), so a failed write (a full disk, an interrupt) leaves the previous
+    report, or none, never half of one; the partial folder is removed on failure, and one left by
+    a killed process is removed by the next write after an hour. On object stores each file is one
+    PUT, the manifest last.
+    """
     if REPORT_MANIFEST in files:
         raise ValueError(f"report file name {REPORT_MANIFEST!r} is reserved")
+    rels = {rel: [validate_file_name(p) for p in rel.split("/")] for rel in files}
+    manifest = json.dumps({"report_key": report_key,
+                           "files": {rel: {"size": len(b), "sha256": sha256_hex(b)} for rel, b in files.items()}},
+                          indent=2, sort_keys=True).encode()
+    try:
+        if not store.local:
+            return _write_files_remote(store, base, files, rels, manifest)
+        return _write_files_local(store, base, files, rels, manifest)
+    except OSError as exc:
+        if not is_disk_full(exc):
+            raise
+        size = sum(map(len, files.values())) + len(manifest)
+        raise DiskFull(f"{store.uri_of(base)}: no space left on device writing the report ({mib(size)} to write, "
+                       f"{mib(store.free_bytes())} free; the previous report, if any, is kept)", needed=size) from exc
+
+
+def _write_files_local(store: ArtifactStore, base: str, files: Mapping[str, bytes], rels: Mapping[str, list[str]],
+                       manifest: bytes) -> dict[str, str]:
+    base = base.rstrip(os.sep)
+    parent, name = os.path.split(base)
+    os.makedirs(parent, exist_ok=True)
+    _remove_stale_partials(parent, name)
+    token = f"{os.getpid()}-{secrets.token_hex(4)}"
+    tmp = os.path.join(parent, f".{name}{_PARTIAL}{token}")
+    old = os.path.join(parent, f".{name}{_OLD}{token}")
+    try:
+        for rel, data in files.items():
+            store.write_file(os.path.join(tmp, *rels[rel]), data)
+        store.write_file(os.path.join(tmp, REPORT_MANIFEST), manifest)  # (also when there are no files)
+        for _attempt in range(5):
+            if os.path.exists(base):
+                with contextlib.suppress(FileNotFoundError):  # (a concurrent writer moved it first)
+                    os.rename(base, old if not os.path.exists(old) else f"{old}-{secrets.token_hex(2)}")
+            try:
+                os.rename(tmp, base)
+                break
+            except OSError:
+                if not os.path.exists(base):
+                    raise
+                # a concurrent writer of the same report put its copy in place first: move it aside, retry
+        else:
+            raise ArtifactError(f"{base}: could not move the new report into place after 5 attempts")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if os.path.exists(old) and not os.path.exists(base):
+            with contextlib.suppress(OSError):
+                os.rename(old, base)  # the new report could not be put in place: keep the previous one
+        for entry in os.listdir(parent):
+            if entry.startswith(f".{name}{_OLD}{token}"):
+                shutil.rmtree(os.path.join(parent, entry), ignore_errors=True)
+    return {rel: store.uri_of(os.path.join(base, *rels[rel])) for rel in files}
+
+
+_PARTIAL, _OLD = ".partial-", ".old-"
+_STALE_PARTIAL_S = 3600.0
+
+
+def _remove_stale_partials(parent: str, name: str) -> None:
+    """Remove report folders of ``parent`` that a killed writer left (older than an hour)."""
+    now = time.time()
+    for entry in os.listdir(parent):
+        if entry.startswith((f".{name}{_PARTIAL}", f".{name}{_OLD}")):
+            path = os.path.join(parent, entry)
+            with contextlib.suppress(OSError):
+                if now - os.stat(path).st_mtime > _STALE_PARTIAL_S:
+                    shutil.rmtree(path, ignore_errors=True)
+
+
+def _write_files_remote(store: ArtifactStore, base: str, files: Mapping[str, bytes], rels: Mapping[str, list[str]],
+                        manifest: bytes) -> dict[str, str]:
+    """Object stores: each file one PUT, then the earlier report's extra files removed, the manifest last."""
     out = {}
     for rel, data in files.items():
-        parts = [validate_file_name(p) for p in rel.split("/")]
-        path = os.path.join(base, *parts) if store.local else "/".join([base, *parts])
+        path = "/".join([base, *rels[rel]])
         store.write_file(path, data)
         out[rel] = store.uri_of(path)
     prefix = base.rstrip("/") + "/"
@@ -163,10 +245,7 @@ def write_files_in(store: ArtifactStore, base: str, files: Mapping[str, bytes], 
         rel = existing[len(prefix):] if existing.startswith(prefix) else None
         if rel is not None and rel not in files and rel != REPORT_MANIFEST:
             store.fs.rm_file(existing)
-    manifest = {"report_key": report_key,
-                "files": {rel: {"size": len(b), "sha256": sha256_hex(b)} for rel, b in files.items()}}
-    mpath = os.path.join(base, REPORT_MANIFEST) if store.local else f"{base}/{REPORT_MANIFEST}"
-    store.write_file(mpath, json.dumps(manifest, indent=2, sort_keys=True).encode())
+    store.write_file(f"{base}/{REPORT_MANIFEST}", manifest)
     return out
 
 

@@ -22,6 +22,8 @@ object), payloads first and the manifest last, and the sha256 check catches any 
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
 import json
 import logging
@@ -54,6 +56,35 @@ class CorruptArtifactWarning(UserWarning):
 
 class ArtifactError(RuntimeError):
     """An artifact could not be read as its manifest describes; the message names the file."""
+
+
+class DiskFull(ArtifactError):
+    """The artifact root's filesystem has no space left (ENOSPC, or a quota's EDQUOT).
+
+    ``needed``: bytes the write that failed had to write, where known.
+    """
+
+    def __init__(self, message: str, needed: int | None = None) -> None:
+        super().__init__(message)
+        self.needed = needed
+
+    def __reduce__(self) -> tuple:  # (crosses process boundaries: Dask workers, process runners)
+        return type(self), (str(self), self.needed)
+
+
+def is_disk_full(exc: BaseException | None) -> bool:
+    """Whether ``exc`` (or an exception it was raised from) is a full disk or an exceeded quota."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if isinstance(exc, DiskFull) or (isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)):
+            return True
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return False
+
+
+def mib(n: int | None) -> str:
+    """A byte count for messages: ``12.3 MiB``."""
+    return "? MiB" if n is None else f"{n / 2**20:.1f} MiB"
 
 
 @dataclass(frozen=True)
@@ -127,6 +158,9 @@ class ArtifactStore:
     def uri_of(self, path: str) -> str:
         """A filesystem path of this store as the user sees it (plain path or URL)."""
         return path if self.local else self.fs.unstrip_protocol(path)
+
+    def scene_dir(self, scene: str) -> str:
+        return self._join("scenes", validate_scene_id(scene))
 
     def stage_dir(self, scene: str, stage: str) -> str:
         return self._join("scenes", validate_scene_id(scene), validate_stage(stage))
@@ -281,10 +315,17 @@ class ArtifactStore:
         problem = schema.check(schema.Manifest, json.loads(mbytes))
         if problem:  # what is written must read back valid, or it would be recomputed forever
             raise ValueError(f"{self.uri_of(adir)}: manifest does not match the schema ({problem})")
-        if self.local:
-            self._save_local(adir, files, mbytes, stage, scene, key)
-        else:
-            self._save_remote(adir, files, mbytes)
+        try:
+            if self.local:
+                self._save_local(adir, files, mbytes, stage, scene, key)
+            else:
+                self._save_remote(adir, files, mbytes)
+        except OSError as exc:
+            if not is_disk_full(exc):
+                raise
+            size = sum(map(len, files.values())) + len(mbytes)
+            raise DiskFull(f"artifacts {self.root}: no space left on device writing {scene}/{stage}/{key} "
+                           f"({mib(size)} to write, {mib(self.free_bytes())} free)", needed=size) from exc
         return self.ref(stage, scene, key)
 
     def _save_local(self, adir: str, files: Mapping[str, bytes], mbytes: bytes, stage: str, scene: str, key: str) -> None:
@@ -333,8 +374,13 @@ class ArtifactStore:
         if self.local:
             os.makedirs(os.path.dirname(path), exist_ok=True)
             tmp = f"{path}{_TMP_PREFIX}{secrets.token_hex(4)}"
-            _write_synced(tmp, data)
-            os.replace(tmp, path)
+            try:
+                _write_synced(tmp, data)
+                os.replace(tmp, path)
+            except BaseException:
+                with contextlib.suppress(OSError):
+                    os.remove(tmp)  # (a full disk, an interrupt): no half-written file stays behind
+                raise
         else:
             self.fs.makedirs(self.fs._parent(path), exist_ok=True)
             self.fs.pipe_file(path, data)
@@ -385,6 +431,32 @@ class ArtifactStore:
                 self.fs.rm(path, recursive=True)
         except FileNotFoundError:
             pass
+
+    def free_bytes(self) -> int | None:
+        """Free bytes on the root's filesystem (local roots; None where the filesystem does not say)."""
+        if not self.local:
+            return None
+        p = self.root_path
+        while not os.path.exists(p) and os.path.dirname(p) != p:
+            p = os.path.dirname(p)
+        try:
+            return shutil.disk_usage(p).free
+        except OSError:
+            return None
+
+    def size_of(self, path: str) -> int:
+        """Bytes of the files below ``path`` (0 if it does not exist)."""
+        if not self.local:
+            try:
+                return int(self.fs.du(path, total=True))
+            except FileNotFoundError:
+                return 0
+        total = 0
+        for dirpath, _dirs, names in os.walk(path):
+            for n in names:
+                with contextlib.suppress(OSError):
+                    total += os.stat(os.path.join(dirpath, n), follow_symlinks=False).st_size
+        return total
 
     def modified(self, path: str) -> datetime | None:
         """The latest modification time of ``path`` and everything below it (UTC), None if the

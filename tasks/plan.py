@@ -53,11 +53,11 @@ def item_keys(scene: str, si: SceneInput, cfg: PipelineConfig, branches: Sequenc
     return keys
 
 
-def fingerprint_of(si: SceneInput) -> str:
+def fingerprint_of(si: SceneInput, follow_outside_links: bool = False) -> str:
     """load's fingerprint of the scene's input files (tasks.stages.open_scene)."""
     from tasks.stages import open_scene
 
-    return open_scene(si).fingerprint
+    return open_scene(si, follow_outside_links).fingerprint
 
 
 def plan_counts(store: ArtifactStore, planned: Iterable[Planned]) -> dict[str, dict[str, int]]:

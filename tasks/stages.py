@@ -40,7 +40,7 @@ from tasks.common import (
 _OPTS = {**STAGE_TASK_OPTIONS, **RETRY_OPTIONS}
 
 
-def open_scene(si: SceneInput):
+def open_scene(si: SceneInput, follow_outside_links: bool = False):
     """The dataset scene (lazy images): reads and checks calibration, poses and the object list.
 
     Only ``load`` opens it; every later stage gets these facts from load's artifact
@@ -48,7 +48,7 @@ def open_scene(si: SceneInput):
     """
     from nvsgrasp.data.graspnet import load_scene
 
-    return load_scene(si.dataset_root, si.scene_id, si.camera)
+    return load_scene(si.dataset_root, si.scene_id, si.camera, follow_outside_links)
 
 
 # ---------------------------------------------------------------------- load
@@ -56,7 +56,7 @@ def open_scene(si: SceneInput):
 def load_task(artifacts: str, scene: str, si: SceneInput, cfg: DatasetConfig) -> ArtifactRef:
     """Open the scene, fingerprint its input files, store its calibration, poses and objects."""
     store = ArtifactStore(artifacts)
-    sc = open_scene(si)
+    sc = open_scene(si, cfg.follow_outside_links)
     fp = sc.fingerprint
 
     def compute():
@@ -104,8 +104,10 @@ def rasterizer_key(cfg: SplatConfig) -> dict[str, Any]:
 # call these, and so does the sweep's plan (tasks.plan), which counts cached artifacts before a start.
 def load_key(cfg: DatasetConfig) -> dict[str, Any]:
     # Only the camera decides what is read from a given dataset; the synthetic_* fields decide
-    # which dataset exists, and that is already in the fingerprint.
-    return {"camera": cfg.camera}
+    # which dataset exists, and that is already in the fingerprint. Following links out of the
+    # dataset root is keyed only when on (the later stages read the flag back from load's manifest),
+    # so the default keeps the keys it always had.
+    return {"camera": cfg.camera, **({"follow_outside_links": True} if cfg.follow_outside_links else {})}
 
 
 def real_key(cfg: ViewsConfig) -> dict[str, Any]:

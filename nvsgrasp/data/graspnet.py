@@ -83,6 +83,9 @@ class Scene:
     height: int
     poses: np.ndarray
     objects: tuple[ObjectPose, ...]
+    #: Read files whose real path lies outside the dataset root (symbolic links out of it); default:
+    #: refuse them with a DatasetError naming the file (docs/dataset.md, "Links out of the dataset").
+    follow_outside_links: bool = False
     #: Table plane (a, b, c, d) with a x + b y + c z + d = 0 in the table frame: z = 0.
     table_plane: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0, 0.0]))
 
@@ -112,6 +115,7 @@ class Scene:
         path = self._image_path(kind, view, "png")
         if not path.is_file():
             raise DatasetError(f"{path}: missing file")
+        check_inside(self.root, path, self.follow_outside_links)
         try:
             with Image.open(path) as im:
                 arr = np.array(im)
@@ -156,7 +160,8 @@ class Scene:
 
     def object_poses_in_view(self, view: int) -> dict[int, np.ndarray]:
         """Object poses T_cam_i←obj read from the view's annotation XML (id -> (4, 4))."""
-        return {oid: T for oid, _, T in read_annotation_xml(self.camera_dir / "annotations" / f"{view:04d}.xml")}
+        path = check_inside(self.root, self.camera_dir / "annotations" / f"{view:04d}.xml", self.follow_outside_links)
+        return {oid: T for oid, _, T in read_annotation_xml(path)}
 
     # ------------------------------------------------------------------ identity
     @cached_property
@@ -186,6 +191,27 @@ class Scene:
 
 
 # ---------------------------------------------------------------------- file readers
+def check_inside(root: Path, path: Path, follow_outside_links: bool = False) -> Path:
+    """``path``, if its real path (every symbolic link resolved) lies inside the dataset root's.
+
+    A file of the dataset reached through a link that leaves the dataset (``rgb/0130.png ->
+    /elsewhere/x.png``) would make a scene's result depend on a file nobody sees in the dataset;
+    it is refused unless ``follow_outside_links``. Links that stay inside the root, and a root
+    that is itself a link, are fine: only where a file resolves counts.
+
+    Raises:
+        DatasetError: the path resolves outside the root (naming both and the setting that allows it).
+    """
+    if follow_outside_links:
+        return path
+    base = Path(root).resolve()
+    real = Path(path).resolve()
+    if real != base and base not in real.parents:
+        raise DatasetError(f"{path}: resolves to {real}, outside the dataset root {base}; refused (set "
+                           "dataset.follow_outside_links=true to read files linked from outside the dataset)")
+    return path
+
+
 def _load_npy(path: Path, shape: tuple[int, ...] | None = None) -> np.ndarray:
     if not path.is_file():
         raise DatasetError(f"{path}: missing file")
@@ -225,12 +251,12 @@ def read_annotation_xml(path: Path) -> list[tuple[int, str, np.ndarray]]:
     return out
 
 
-def find_mesh(root: Path, object_id: int) -> Path:
-    """Mesh file of object ``object_id`` under ``root/models/%03d``."""
+def find_mesh(root: Path, object_id: int, follow_outside_links: bool = False) -> Path:
+    """Mesh file of object ``object_id`` under ``root/models/%03d`` (inside the root: :func:`check_inside`)."""
     d = Path(root) / "models" / f"{object_id:03d}"
     for name in MESH_FILES:
         if (d / name).is_file():
-            return d / name
+            return check_inside(root, d / name, follow_outside_links)
     raise DatasetError(f"{d}: object id {object_id} has no model (looked for {', '.join(MESH_FILES)})")
 
 
@@ -266,11 +292,14 @@ def list_scenes(root: str | Path) -> list[int]:
     return sorted(ids)
 
 
-def load_scene(root: str | Path, scene_id: int, camera: str = "realsense") -> Scene:
+def load_scene(root: str | Path, scene_id: int, camera: str = "realsense",
+               follow_outside_links: bool = False) -> Scene:
     """Open scene ``scene_id`` of the dataset at ``root`` (GraspNet-1Billion layout, docs/dataset.md).
 
     Reads and validates camK.npy, camera_poses.npy, cam0_wrt_table.npy, object_id_list.txt, the
     view-0 annotation XML and the first view's image sizes; images of other views are read lazily.
+    Every file is read only if it lies inside the root (:func:`check_inside`), unless
+    ``follow_outside_links``.
 
     Raises:
         DatasetError: naming the file and what is wrong with it.
@@ -282,27 +311,31 @@ def load_scene(root: str | Path, scene_id: int, camera: str = "realsense") -> Sc
     if not scene_dir.is_dir():
         raise DatasetError(f"{scene_dir}: missing scene folder")
     cam_dir = scene_dir / camera
-    K = _load_npy(cam_dir / "camK.npy", (3, 3))
+
+    def inside(path: Path) -> Path:
+        return check_inside(root, path, follow_outside_links)
+
+    K = _load_npy(inside(cam_dir / "camK.npy"), (3, 3))
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise DatasetError(f"{cam_dir / 'camK.npy'}: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
-    cam_poses = _load_npy(cam_dir / "camera_poses.npy")
+    cam_poses = _load_npy(inside(cam_dir / "camera_poses.npy"))
     if cam_poses.ndim != 3 or cam_poses.shape[1:] != (4, 4) or len(cam_poses) < 1:
         raise DatasetError(f"{cam_dir / 'camera_poses.npy'}: expected shape (V, 4, 4), got {cam_poses.shape}")
-    cam0 = _load_npy(cam_dir / "cam0_wrt_table.npy", (4, 4))
+    cam0 = _load_npy(inside(cam_dir / "cam0_wrt_table.npy"), (4, 4))
     poses = cam0[None] @ cam_poses
 
     id_file = scene_dir / "object_id_list.txt"
     if not id_file.is_file():
         raise DatasetError(f"{id_file}: missing file")
     try:
-        ids = [int(line) for line in id_file.read_text().split()]
-    except ValueError:
+        ids = [int(line) for line in inside(id_file).read_text().split()]
+    except (ValueError, UnicodeDecodeError):
         raise DatasetError(f"{id_file}: expected one integer object id per line") from None
     if not ids:
         raise DatasetError(f"{id_file}: lists no objects")
 
     ann_path = cam_dir / "annotations" / "0000.xml"
-    ann = read_annotation_xml(ann_path)
+    ann = read_annotation_xml(inside(ann_path))
     ann_by_id = {oid: (name, T) for oid, name, T in ann}
     missing = [i for i in ids if i not in ann_by_id]
     if missing:
@@ -314,14 +347,17 @@ def load_scene(root: str | Path, scene_id: int, camera: str = "realsense") -> Sc
         warnings.warn(f"{ann_path}: object id(s) {unlisted} are not in {id_file.name} and are ignored{note}",
                       DatasetWarning, stacklevel=2)
     objects = tuple(
-        ObjectPose(object_id=i, name=ann_by_id[i][0], mesh_path=find_mesh(root, i), pose=poses[0] @ ann_by_id[i][1])
+        ObjectPose(object_id=i, name=ann_by_id[i][0], mesh_path=find_mesh(root, i, follow_outside_links), pose=poses[0] @ ann_by_id[i][1])
         for i in ids
     )
 
     first = cam_dir / "rgb" / "0000.png"
     if not first.is_file():
         raise DatasetError(f"{first}: missing file")
-    with Image.open(first) as im:
-        width, height = im.size
+    try:
+        with Image.open(inside(first)) as im:
+            width, height = im.size
+    except (OSError, ValueError) as exc:  # PIL's UnidentifiedImageError is an OSError
+        raise DatasetError(f"{first}: cannot read PNG ({exc})") from None
     return Scene(root=root, scene_id=int(scene_id), camera=camera, K=K, width=width, height=height,
-                 poses=poses, objects=objects)
+                 poses=poses, objects=objects, follow_outside_links=follow_outside_links)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -205,3 +206,105 @@ def test_scene_folders_that_are_not_scene_ids_are_named(scene_root):
         assert list_scenes(root) == [0]
     text = " ".join(str(w.message) for w in rec)
     assert "notes" in text and "README.txt" not in text
+
+
+def _png_elsewhere(tmp_path: Path, name: str, like: Path) -> Path:
+    """A valid PNG outside the dataset root, of the same size and mode as ``like``."""
+    out = tmp_path / "elsewhere" / name
+    out.parent.mkdir(exist_ok=True)
+    with Image.open(like) as im:
+        im.copy().save(out)
+    return out
+
+
+@pytest.mark.parametrize("kind", ["rgb", "depth", "label"])
+def test_a_view_image_linked_out_of_the_dataset_is_refused(tmp_path, kind):
+    """A dataset file that resolves outside the dataset root is refused, naming the file and the setting;
+    ``follow_outside_links`` reads it."""
+    root = tmp_path / "ds"
+    write_scene(root)
+    link = _cam(root) / kind / "0002.png"
+    target = _png_elsewhere(tmp_path, f"{kind}.png", link)
+    link.unlink()
+    link.symlink_to(target)
+    sc = load_scene(root, 0)  # images are read lazily: the scene opens, view 2 is refused when read
+    with pytest.raises(DatasetError) as exc:
+        getattr(sc, kind)(2)
+    msg = str(exc.value)
+    assert msg.startswith(f"{link}: ") and str(target) in msg and "dataset.follow_outside_links" in msg
+    assert len(msg.splitlines()) == 1
+    sc = load_scene(root, 0, follow_outside_links=True)
+    assert getattr(sc, kind)(2).shape[:2] == (H, W)
+
+
+def test_links_inside_the_dataset_and_a_linked_root_are_followed(tmp_path):
+    """Only where a file resolves matters: a link to another file of the dataset, or a dataset root
+    that is itself a link, is read as usual."""
+    real = tmp_path / "ds"
+    truth = write_scene(real)
+    link = _cam(real) / "rgb" / "0002.png"
+    link.unlink()
+    link.symlink_to(_cam(real) / "rgb" / "0001.png")
+    alias = tmp_path / "alias"
+    alias.symlink_to(real)
+    sc = load_scene(alias, 0)
+    np.testing.assert_array_equal(sc.rgb(2), truth["rgb"][1])
+
+
+@pytest.mark.parametrize("what", ["model", "scene file", "scene folder"])
+def test_scene_files_and_models_linked_out_of_the_dataset_are_refused(tmp_path, what):
+    root = tmp_path / "ds"
+    write_scene(root)
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    if what == "model":
+        link = root / "models" / "007"
+    elif what == "scene file":
+        link = _cam(root) / "camK.npy"
+    else:
+        link = root / "scenes" / "scene_0000"
+    shutil.move(str(link), str(outside / link.name))
+    link.symlink_to(outside / link.name)
+    with pytest.raises(DatasetError, match="outside the dataset root") as exc:
+        load_scene(root, 0)
+    assert str(link) in str(exc.value)
+    assert load_scene(root, 0, follow_outside_links=True).object_ids == [3, 7]
+
+
+def test_a_first_image_that_is_not_a_png_is_a_dataset_error(scene_root):
+    root, _ = scene_root
+    first = _cam(root) / "rgb" / "0000.png"
+    first.write_text("root:x:0:0:root:/root:/bin/bash\n")
+    with pytest.raises(DatasetError, match=f"^{first}: cannot read PNG"):
+        load_scene(root, 0)
+
+
+def test_follow_outside_links_reaches_the_later_stages(tmp_path):
+    """``dataset.follow_outside_links`` keys load only when on (default keys unchanged), and the later
+    stages, which rebuild the scene from load's artifact, read images under the same rule."""
+    from nvsgrasp.data.graspnet import DatasetError
+    from storage import ArtifactStore, codecs
+    from tasks.common import SceneInput
+    from tasks.stages import load_key, load_task
+
+    from nvsgrasp.config import build_config
+
+    root = tmp_path / "ds"
+    write_scene(root)
+    link = root / "scenes/scene_0000/realsense/rgb/0001.png"
+    target = tmp_path / "elsewhere.png"
+    link.rename(target)
+    link.symlink_to(target)
+    off = build_config("smoke").dataset
+    on = build_config("smoke", {"dataset": {"follow_outside_links": True}}).dataset
+    assert load_key(off) == {"camera": "realsense"} != load_key(on)
+    store = ArtifactStore(tmp_path / "art")
+    for cfg, follows in ((off, False), (on, True)):
+        ref = load_task.fn(str(store.root), "0000", SceneInput(str(root), 0), cfg)
+        sc = codecs.read_loaded_scene(store, ref)
+        assert sc.follow_outside_links is follows
+        if follows:
+            assert sc.rgb(1).shape == (6, 8, 3)
+        else:
+            with pytest.raises(DatasetError, match="outside the dataset root"):
+                sc.rgb(1)

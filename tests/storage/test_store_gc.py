@@ -206,3 +206,45 @@ def test_gc_keeps_what_a_sweep_names_and_the_per_view_detections_of_kept_detecti
     assert sorted(removed) == sorted([str(tmp_path / "scenes" / "0000" / "views" / K3),
                                       str(tmp_path / "scenes" / "0000" / "detect-view" / K5)])
     assert store.check("views", "0000", K2).state == "valid" and store.check("detect-view", "0000", K4).state == "valid"
+
+
+def _sweep(store, sweep_key, key):
+    """A sweep.json whose only point used the views artifact ``key`` of scene 0000."""
+    from storage.sweeps import write_sweep
+
+    write_sweep(store, {
+        "sweep_key": sweep_key, "created": PAST, "dataset": "d", "profile": "smoke", "config": {},
+        "grid": {"num_real": [3], "num_novel": [2], "strategies": ["dataset"]}, "camera_move_s": 2.0,
+        "branch": "nms", "plan": {}, "report": None,
+        "points": [{"label": "M3-N2-dataset", "num_real": 3, "num_novel": 2, "strategy": "dataset",
+                    "overrides": {}, "scenes": {"0000": {"status": "completed", "error": None, "artifacts": {
+                        "views": {"key": key, "path": store.ref("views", "0000", key).uri}}}}}],
+    })
+
+
+@pytest.mark.parametrize("text", ['{"oops":', '{"a": 1}', None])
+def test_unreadable_sweep_stops_gc_and_removes_nothing(tmp_path, text):
+    """A sweep folder whose sweep.json cannot be read could name any artifact: gc stops as for a run."""
+    store = _root(tmp_path)
+    _run(store, make_run_key("d", ["0000"], "smoke", {}), K1, FUTURE)
+    sk = "abcabcabcabcabca"
+    _sweep(store, sk, K2)
+    bad = tmp_path / "sweeps" / sk / "sweep.json"
+    if text is None:
+        bad.unlink()
+    else:
+        bad.write_text(text)
+    before = _snapshot(tmp_path)
+    for dry in (True, False):
+        with pytest.raises(ArtifactError) as exc:
+            storage.gc(tmp_path, dry_run=dry)
+        msg = str(exc.value)
+        assert msg.startswith(f"{bad}: ") and "nothing" in msg and "--ignore-unreadable-runs" in msg
+        assert len(msg.splitlines()) == 1
+    assert _snapshot(tmp_path) == before
+    # the flag goes past it, with a warning naming the file, and keeps the sweep folder itself
+    with pytest.warns(UserWarning, match=re.escape(str(bad.parent))):
+        removed = storage.gc(tmp_path, ignore_unreadable_runs=True)
+    views = tmp_path / "scenes" / "0000" / "views"
+    assert sorted(removed) == sorted([str(views / K2), str(views / K3)])
+    assert (tmp_path / "sweeps" / sk).is_dir()
