@@ -491,12 +491,12 @@ def _terse_run_failures() -> None:
                 record.exc_info, record.exc_text = None, None
             return True
 
-    loggers = [logging.getLogger(), *(lg for lg in logging.Logger.manager.loggerDict.values()
-                                      if isinstance(lg, logging.Logger))]
-    for lg in loggers:
-        for h in lg.handlers:
-            if isinstance(h, logging.StreamHandler) and not any(isinstance(f, Terse) for f in h.filters):
-                h.addFilter(Terse())
+    # On the loggers that emit the records (Prefect's engines), not on handlers: Prefect may set its
+    # handlers up again during a run, and a logger's filters survive that.
+    for name in ("prefect.flow_runs", "prefect.task_runs", "prefect.flow_engine", "prefect.task_engine"):
+        lg = logging.getLogger(name)
+        if not any(isinstance(f, Terse) for f in lg.filters):
+            lg.addFilter(Terse())
 
 
 def _stop_on_sigterm() -> None:

@@ -355,14 +355,18 @@ def out_of_space(store: ArtifactStore, sched: _Scheduler, make_doc: Callable[[],
     """The one-line error of a run stopped by a full artifact root, after writing its record if it fits.
 
     Every item that did not finish is recorded as failed ("not finished: no space left ...");
-    the space needed is estimated from the finished scenes' folders (their mean size times the
-    unfinished scenes, less what those already wrote), and is at least what the failed write needed.
+    the space needed is estimated from the folders of the scenes all of whose items finished (their
+    mean size times the other scenes, less what those already wrote), and is at least what the failed
+    write needed. ``record`` names the record ``write`` writes (run.json, sweep.json).
     """
     sched.abandon(f"not finished: no space left on device under the artifact root {store.root}")
     err = sched.disk_full
     needed = getattr(err, "needed", None)
-    done = [s for s in sched.inputs if s in sched.completed]
-    left = [s for s in sched.inputs if s not in sched.completed]
+    items_of: dict[str, list[str]] = {}
+    for item, (scene, _cfg) in sched.items.items():
+        items_of.setdefault(scene, []).append(item)
+    done = [s for s, items in items_of.items() if all(i in sched.completed for i in items)]
+    left = [s for s in items_of if s not in done]
     if done and left:
         per_scene = sum(store.size_of(store.scene_dir(s)) for s in done) / len(done)
         written = sum(store.size_of(store.scene_dir(s)) for s in left)

@@ -26,9 +26,18 @@ from prefect.artifacts import create_table_artifact
 from prefect.states import Completed
 
 from flows import progress
-from flows.nvs_grasp import _branches, _scene_entry, _Scheduler, check_inputs, prepare_scenes, run_in_process
+from flows.nvs_grasp import (
+    _branches,
+    _scene_entry,
+    _Scheduler,
+    check_inputs,
+    out_of_space,
+    prepare_scenes,
+    run_in_process,
+)
 from flows.runners import check_cluster, make_task_runner
 from nvsgrasp.config import ProfileName, build_config, config_to_dict, merge_overrides
+from storage.store import is_disk_full
 from storage.sweeps import make_sweep_key, write_sweep
 from tasks.common import logger
 from tasks.plan import Planned, computed_since, fingerprint_of, item_keys, plan_counts, plan_text
@@ -122,8 +131,8 @@ def nvs_grasp_sweep(
                 sched.add(it, s, point_cfgs[it.split(" · ", 1)[1]])
         queue = list(chains.values())
         active: dict[str, list[str]] = {}  # running item -> the rest of its chain
-        while queue or active:
-            while queue and len(active) < cfg.run.max_scenes_in_flight:
+        while (queue or active) and not sched.stopped():
+            while queue and len(active) < cfg.run.max_scenes_in_flight and sched.disk_full is None:
                 chain = queue.pop(0)
                 active[chain[0]] = chain[1:]
                 sched.start(chain[0])
@@ -133,20 +142,37 @@ def nvs_grasp_sweep(
                 done = len(sched.completed) + len(sched.failed)
                 observer.scene_finished(item, sched.failed.get(item))
                 log.info("%s %s (%d/%d)", item, "failed" if item in sched.failed else "finished", done, n_items)
-                if rest:
+                if rest and sched.disk_full is None:
                     active[rest[0]] = rest[1:]
                     sched.start(rest[0])
 
-    point_docs = [{"label": p.label, "num_real": p.num_real, "num_novel": p.num_novel, "strategy": p.strategy,
-                   "overrides": p.overrides(), "scenes": {s: _scene_entry(sched, _item(s, p.label)) for s in inputs}}
-                  for p in points]
+    def points_doc() -> list[dict]:
+        return [{"label": p.label, "num_real": p.num_real, "num_novel": p.num_novel, "strategy": p.strategy,
+                 "overrides": p.overrides(), "scenes": {s: _scene_entry(sched, _item(s, p.label)) for s in inputs}}
+                for p in points]
+
+    point_docs = points_doc()
     computed = computed_since(store, planned, started)
     computed["per-view detections"] = len({(s, k) for s, _, k in store.iter_artifacts(stage=DETECT_VIEW)} - views_before)
     meta = {"sweep": sweep_key, "dataset": dataset_root, "profile": profile, "scenes": len(inputs)}
-    out = sweep_reduce_task(artifacts, sweep_key, point_docs, branches, grid_doc, camera_move_s, branch, meta)
-    doc = {"sweep_key": sweep_key, "created": datetime.now(UTC).isoformat(timespec="seconds"), "dataset": dataset_root,
-           "profile": profile, "config": config_to_dict(cfg), "grid": grid_doc, "camera_move_s": float(camera_move_s),
-           "branch": branch, "plan": plan, "points": point_docs, "report": out["report_md"]}
+
+    def make_doc(report: str | None) -> dict:
+        return {"sweep_key": sweep_key, "created": datetime.now(UTC).isoformat(timespec="seconds"),
+                "dataset": dataset_root, "profile": profile, "config": config_to_dict(cfg), "grid": grid_doc,
+                "camera_move_s": float(camera_move_s), "branch": branch, "plan": plan, "points": points_doc(),
+                "report": report}
+
+    if sched.disk_full is None:
+        try:
+            out = sweep_reduce_task(artifacts, sweep_key, point_docs, branches, grid_doc, camera_move_s, branch, meta)
+        except Exception as exc:
+            if not is_disk_full(exc):
+                raise
+            sched.disk_full = exc
+    if sched.disk_full is not None:
+        observer.run_finished()
+        raise out_of_space(store, sched, lambda: make_doc(None), write_sweep, "sweep.json")
+    doc = make_doc(out["report_md"])
     sweep_json = write_sweep(store, doc)
     observer.run_finished()
     log.info("sweep %s: computed now: %s", sweep_key, ", ".join(f"{v} {k}" for k, v in computed.items()))
