@@ -411,7 +411,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         _stop_on_sigterm()
         _terse_run_failures()
     try:
-        return func(args)
+        status = func(args)
+        sys.stdout.flush()  # here, so a reader gone before the last buffered line is seen below
+        return status
     except BrokenPipeError:
         if not _stdout_gone():
             raise
@@ -477,23 +479,33 @@ def _one_line_warnings() -> Callable[[], None]:
 
 def _terse_run_failures() -> None:
     """Prefect logs a task's or flow's exception with its traceback; for the failures the CLI reports
-    in one line itself (a full artifact root), the console shows Prefect's line without the traceback."""
+    in one line itself (a full artifact root, a Prefect server gone: flows.prefect_server.ServerWatch),
+    the console shows Prefect's line without the traceback, cut to its first 200 characters."""
     import logging
 
     import prefect  # noqa: F401 (sets up Prefect's log handlers)
 
+    from flows.prefect_server import is_connection_error
     from storage.store import is_disk_full
+
+    # Prefect's event client and its background services log each failed send with the whole event.
+    CLIENT_SERVICES = ("prefect.events.clients", "prefect._internal.concurrency")
 
     class Terse(logging.Filter):
         def filter(self, record: logging.LogRecord) -> bool:
             exc = record.exc_info[1] if record.exc_info else None
             if exc is not None and is_disk_full(exc):
                 record.exc_info, record.exc_text = None, None
+            elif (exc is not None and is_connection_error(exc)) or record.name in CLIENT_SERVICES:
+                msg = record.getMessage()
+                record.msg, record.args = (msg[:200] + " …" if len(msg) > 200 else msg), ()
+                record.exc_info, record.exc_text = None, None
             return True
 
-    # On the loggers that emit the records (Prefect's engines), not on handlers: Prefect may set its
-    # handlers up again during a run, and a logger's filters survive that.
-    for name in ("prefect.flow_runs", "prefect.task_runs", "prefect.flow_engine", "prefect.task_engine"):
+    # On the loggers that emit the records (Prefect's engines and client workers), not on handlers:
+    # Prefect may set its handlers up again during a run, and a logger's filters survive that.
+    for name in ("prefect.flow_runs", "prefect.task_runs", "prefect.flow_engine", "prefect.task_engine",
+                 *CLIENT_SERVICES):
         lg = logging.getLogger(name)
         if not any(isinstance(f, Terse) for f in lg.filters):
             lg.addFilter(Terse())

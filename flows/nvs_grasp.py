@@ -18,8 +18,10 @@ deployment in deployment.yaml (``prefect deployment run 'nvs-grasp/local'``).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
+import threading
 from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import Any
@@ -29,7 +31,7 @@ from prefect.artifacts import create_progress_artifact, create_table_artifact, u
 from prefect.states import Completed
 
 from flows import progress
-from flows.prefect_server import prefect_api
+from flows.prefect_server import on_server_lost, prefect_api
 from flows.runners import check_cluster, make_task_runner
 from nvsgrasp.config import PipelineConfig, ProfileName, build_config, config_to_dict, merge_overrides
 from nvsgrasp.readings import Reading, alternative_readings, base_reading, prerequisites
@@ -122,6 +124,9 @@ class _Scheduler:
         self.n_nodes = len(graph.nodes(branches))
         #: The first disk-full failure (storage.store.is_disk_full): nothing more is submitted after it.
         self.disk_full: BaseException | None = None
+        #: Held while an event is recorded, so a recorder on another thread (a lost Prefect server,
+        #: flows.prefect_server.ServerWatch) sees a consistent state.
+        self.lock = threading.RLock()
 
     def add(self, item: str, scene: str, cfg: PipelineConfig) -> None:
         self.items[item] = (scene, cfg)
@@ -184,23 +189,24 @@ class _Scheduler:
     def next_event(self) -> str:
         """Wait for one task to finish, record it, submit what follows; returns its item."""
         item, stage, fut = self._wait()
-        self.inflight[item] -= 1
-        progress.current().stage_finished(item, stage)
-        try:
-            value = fut.result(raise_on_failure=False)
-        except Exception as exc:  # noqa: BLE001 (the runner's own verdict: e.g. Dask's KilledWorker, a cancelled future)
-            if hasattr(self.runner, "check_alive"):
-                self.runner.check_alive()  # a lost cluster fails the run with one line, not every scene
-            value = exc
-        if isinstance(value, BaseException) or not isinstance(value, ArtifactRef):
-            if item not in self.failed:
-                err = value if isinstance(value, BaseException) else RuntimeError(f"unexpected result {value!r}")
-                self.failed[item] = f"{stage}: {type(err).__name__}: {err}"
-                logger().error("%s failed at %s: %s", item, stage, err)
-                if self.disk_full is None and is_disk_full(err):
-                    self.disk_full = err
-        elif item not in self.failed:
-            self._advance(item, stage, value)
+        with self.lock:
+            self.inflight[item] -= 1
+            progress.current().stage_finished(item, stage)
+            try:
+                value = fut.result(raise_on_failure=False)
+            except Exception as exc:  # noqa: BLE001 (the runner's own verdict: e.g. Dask's KilledWorker, a cancelled future)
+                if hasattr(self.runner, "check_alive"):
+                    self.runner.check_alive()  # a lost cluster fails the run with one line, not every scene
+                value = exc
+            if isinstance(value, BaseException) or not isinstance(value, ArtifactRef):
+                if item not in self.failed:
+                    err = value if isinstance(value, BaseException) else RuntimeError(f"unexpected result {value!r}")
+                    self.failed[item] = f"{stage}: {type(err).__name__}: {err}"
+                    logger().error("%s failed at %s: %s", item, stage, err)
+                    if self.disk_full is None and is_disk_full(err):
+                        self.disk_full = err
+            elif item not in self.failed:
+                self._advance(item, stage, value)
         return item
 
 
@@ -285,52 +291,57 @@ def nvs_grasp(
                                            description=f"scenes finished of {len(ids)} (run {run_key})")
     observer = progress.current()
     observer.run_started(run_key, [*inputs, *(_reading_item(s, r) for r in readings for s in inputs)])
-    with make_task_runner(cfg.run) as runner:
-        sched = _Scheduler(runner, artifacts, inputs, branches)
-        for scene in inputs:
-            sched.add(scene, scene, cfg)
-        waiting = list(inputs)
-        active: set[str] = set()
-        while (waiting or active) and not sched.stopped():
-            while waiting and len(active) < cfg.run.max_scenes_in_flight and sched.disk_full is None:
-                item = waiting.pop(0)
-                active.add(item)
-                sched.start(item)
-            item = sched.next_event()
-            if item in active and sched.finished(item):
-                active.discard(item)
-                done = len(sched.completed) + len(sched.failed)
-                update_progress_artifact(ui_progress, progress=100.0 * done / n_items)
-                observer.scene_finished(item, sched.failed.get(item))
-                log.info("%s %s (%d/%d)", item, "failed" if item in sched.failed else "finished", done, n_items)
-                scene = sched.items[item][0]
-                if scene in sched.failed:  # a failed scene has no readings: count them as done
-                    update_progress_artifact(ui_progress, progress=100.0 * (done + len(readings)) / n_items)
-                    continue
-                for r, rcfg in reading_cfgs:  # the scene's readings whose prerequisites are done, next
-                    it = _reading_item(scene, r)
-                    before = [_reading_item(scene, p) for p in prerequisites(r, readings)]
-                    if it not in sched.items and all(b in sched.items and sched.finished(b) for b in before):
-                        sched.add(it, scene, rcfg)
-                        waiting.insert(0, it)
+    lost = contextlib.ExitStack()  # while the scheduler runs and until run.json is written
+    with lost:
+        with make_task_runner(cfg.run) as runner:
+            sched = _Scheduler(runner, artifacts, inputs, branches)
+            lost.enter_context(on_server_lost(lambda reason: record_unfinished(
+                store, sched, reason, lambda: _run_doc(run_key, dataset_root, profile, cfg, sched, readings, None),
+                write_run)))
+            for scene in inputs:
+                sched.add(scene, scene, cfg)
+            waiting = list(inputs)
+            active: set[str] = set()
+            while (waiting or active) and not sched.stopped():
+                while waiting and len(active) < cfg.run.max_scenes_in_flight and sched.disk_full is None:
+                    item = waiting.pop(0)
+                    active.add(item)
+                    sched.start(item)
+                item = sched.next_event()
+                if item in active and sched.finished(item):
+                    active.discard(item)
+                    done = len(sched.completed) + len(sched.failed)
+                    update_progress_artifact(ui_progress, progress=100.0 * done / n_items)
+                    observer.scene_finished(item, sched.failed.get(item))
+                    log.info("%s %s (%d/%d)", item, "failed" if item in sched.failed else "finished", done, n_items)
+                    scene = sched.items[item][0]
+                    if scene in sched.failed:  # a failed scene has no readings: count them as done
+                        update_progress_artifact(ui_progress, progress=100.0 * (done + len(readings)) / n_items)
+                        continue
+                    for r, rcfg in reading_cfgs:  # the scene's readings whose prerequisites are done, next
+                        it = _reading_item(scene, r)
+                        before = [_reading_item(scene, p) for p in prerequisites(r, readings)]
+                        if it not in sched.items and all(b in sched.items and sched.finished(b) for b in before):
+                            sched.add(it, scene, rcfg)
+                            waiting.insert(0, it)
 
-    scene_failed = {s: e for s, e in sched.failed.items() if s in inputs}
-    completed = {s: sched.refs[s] for s in sorted(sched.completed) if s in inputs}
-    meta = {"run": run_key, "dataset": dataset_root, "profile": profile}
-    if sched.disk_full is None:
-        try:
-            out = reduce_task(artifacts, run_key, completed, scene_failed, branches, meta,
-                              _reading_refs(sched, base, readings, completed))
-        except Exception as exc:
-            if not is_disk_full(exc):
-                raise
-            sched.disk_full = exc
-    if sched.disk_full is not None:
-        observer.run_finished()
-        raise out_of_space(store, sched, lambda: _run_doc(run_key, dataset_root, profile, cfg, sched, readings, None),
-                           write_run)
-    doc = _run_doc(run_key, dataset_root, profile, cfg, sched, readings, out["report_md"])
-    run_json = write_run(store, doc)
+        scene_failed = {s: e for s, e in sched.failed.items() if s in inputs}
+        completed = {s: sched.refs[s] for s in sorted(sched.completed) if s in inputs}
+        meta = {"run": run_key, "dataset": dataset_root, "profile": profile}
+        if sched.disk_full is None:
+            try:
+                out = reduce_task(artifacts, run_key, completed, scene_failed, branches, meta,
+                                  _reading_refs(sched, base, readings, completed))
+            except Exception as exc:
+                if not is_disk_full(exc):
+                    raise
+                sched.disk_full = exc
+        if sched.disk_full is not None:
+            observer.run_finished()
+            raise out_of_space(store, sched, lambda: _run_doc(run_key, dataset_root, profile, cfg, sched, readings, None),
+                               write_run)
+        doc = _run_doc(run_key, dataset_root, profile, cfg, sched, readings, out["report_md"])
+        run_json = write_run(store, doc)
     _scene_table(doc, out["tables"]["counts"])
     observer.run_finished()
     result = {**doc, "run_json": run_json, "report_dir": out["report_dir"]}
@@ -350,6 +361,27 @@ def nvs_grasp(
     raise ScenesFailed(msg, result)
 
 
+def record_unfinished(store: ArtifactStore, sched: _Scheduler, reason: str, make_doc: Callable[[], dict],
+                      write: Callable[[ArtifactStore, dict], str], record: str = "run.json") -> str:
+    """Write the run's record with every item that did not finish failed as ``"not finished: <reason>"``
+    (none marked when ``reason`` is empty); returns the clause for the error line: its path, or that
+    it could not be written for want of space."""
+    locked = sched.lock.acquire(timeout=10)  # from another thread (a lost server): do not wait forever
+    try:
+        if reason:
+            sched.abandon(f"not finished: {reason}")
+        doc = make_doc()
+    finally:
+        if locked:
+            sched.lock.release()
+    try:
+        return f"{record} (what finished): {write(store, doc)}"
+    except Exception as exc:
+        if not is_disk_full(exc):
+            raise
+        return f"{record} could not be written either (no space)"
+
+
 def out_of_space(store: ArtifactStore, sched: _Scheduler, make_doc: Callable[[], dict],
                  write: Callable[[ArtifactStore, dict], str], record: str = "run.json") -> DiskFull:
     """The one-line error of a run stopped by a full artifact root, after writing its record if it fits.
@@ -359,7 +391,8 @@ def out_of_space(store: ArtifactStore, sched: _Scheduler, make_doc: Callable[[],
     mean size times the other scenes, less what those already wrote), and is at least what the failed
     write needed. ``record`` names the record ``write`` writes (run.json, sweep.json).
     """
-    sched.abandon(f"not finished: no space left on device under the artifact root {store.root}")
+    with sched.lock:
+        sched.abandon(f"not finished: no space left on device under the artifact root {store.root}")
     err = sched.disk_full
     needed = getattr(err, "needed", None)
     items_of: dict[str, list[str]] = {}
@@ -378,12 +411,7 @@ def out_of_space(store: ArtifactStore, sched: _Scheduler, make_doc: Callable[[],
         needs = f"{what} needs at least {mib(needed)} more (the write that failed)"
     else:
         needs = "the space needed is not known"
-    try:
-        saved = f"{record} (what finished): {write(store, make_doc())}"
-    except Exception as exc:
-        if not is_disk_full(exc):
-            raise
-        saved = f"{record} could not be written either (no space)"
+    saved = record_unfinished(store, sched, "", make_doc, write, record)
     return DiskFull(f"artifacts {store.root}: no space left on device ({mib(store.free_bytes())} free); {needs}; "
                     f"free space there (or copy the root to a larger disk) and rerun: what finished is reused; "
                     f"{saved}", needed=needed)

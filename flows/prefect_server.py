@@ -33,6 +33,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Self
 
 #: Seconds to wait for a temporary server when the user did not set STARTUP_TIMEOUT_ENV.
 DEFAULT_STARTUP_TIMEOUT_S = 600
@@ -222,7 +223,9 @@ def prefect_api(say: Callable[[str], None] = lambda _m: None) -> Iterator[str]:
         if not _healthy(url.rstrip("/"), timeout=10):
             raise PrefectServerError(f"PREFECT_API_URL={url}: no Prefect server answers there; start it "
                                      "(`make serve`) or unset PREFECT_API_URL to let nvsgrasp start a temporary one")
-        yield url
+        with ServerWatch(url, hint="start it again (`make serve`), or unset PREFECT_API_URL to let nvsgrasp "
+                              "start a temporary one"):
+            yield url
         return
     home = Path(get_current_settings().home).expanduser()
     server = TemporaryServer(home, say=say)
@@ -230,7 +233,8 @@ def prefect_api(say: Callable[[str], None] = lambda _m: None) -> Iterator[str]:
     try:
         api = server.start(startup_timeout())
         os.environ["PREFECT_API_URL"] = api  # for any subprocess this command starts
-        with temporary_settings(updates={PREFECT_API_URL: api}):
+        hint = f"the temporary server this command started is gone (its log: {server.log_path})"
+        with temporary_settings(updates={PREFECT_API_URL: api}), ServerWatch(api, hint=hint):
             try:
                 yield api
             finally:
@@ -241,6 +245,141 @@ def prefect_api(say: Callable[[str], None] = lambda _m: None) -> Iterator[str]:
         else:
             os.environ["PREFECT_API_URL"] = previous
         server.stop()
+
+
+# ---------------------------------------------------------------------------- a server that goes away
+#: A server counts as gone after this many seconds in which every probe was refused (nothing listens
+#: on its port any more: it was stopped or killed) ...
+LOST_REFUSED_S = 15.0
+#: ... or after this many seconds without any answer (a host or network gone; a busy server on a
+#: loaded laptop still answers its health check within seconds, so this is generous).
+LOST_SILENT_S = 60.0
+_PROBE_EVERY_S = 2.0
+_PROBE_TIMEOUT_S = 5.0
+
+
+def is_connection_error(exc: BaseException) -> bool:
+    """Whether ``exc`` (or what caused it) is a failure to reach a server (refused, unreachable, timed out)."""
+    import httpx
+
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, ConnectionError | TimeoutError | httpx.TransportError):
+            return True
+        e = e.__cause__ or e.__context__
+    return False
+
+
+def _probe(api_url: str) -> str:
+    """``ok`` (the health check answered 200), ``refused`` (nothing listens there) or ``silent``."""
+    import httpx
+
+    try:
+        return "ok" if httpx.get(f"{api_url}/health", timeout=_PROBE_TIMEOUT_S).status_code == 200 else "silent"
+    except httpx.ConnectError as exc:
+        return "refused" if "refused" in str(exc).lower() else "silent"
+    except httpx.HTTPError:
+        return "silent"
+
+
+class ServerWatch:
+    """Probes the Prefect API while a command runs; when it is gone, records what finished and exits.
+
+    Prefect's client retries every call for minutes when its server is gone, and at exit its event
+    worker waits seconds per queued event, so a run whose server died would hang (issue: >300 s).
+    The watch thread probes ``/health`` every 2 s; after :data:`LOST_REFUSED_S` of refusals (or
+    :data:`LOST_SILENT_S` of silence) it calls each recorder registered with :func:`on_server_lost`
+    (the flow's: run.json with what finished; each returns a clause for the message), prints one
+    ``nvsgrasp: error:`` line naming the server and what to do, and ends the process with status 2
+    (``os._exit``: no Prefect exit hook may wait on the dead server). Artifacts are written
+    atomically (docs/storage.md), so none is left half-written.
+    """
+
+    def __init__(self, api_url: str, hint: str, exit_status: int = 2) -> None:
+        self.api_url, self.hint, self.exit_status = api_url.rstrip("/"), hint, exit_status
+        self._recorders: list[Callable[[str], str]] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="nvsgrasp-server-watch", daemon=True)
+
+    def __enter__(self) -> Self:
+        global _WATCH
+        _WATCH = self
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        global _WATCH
+        self._stop.set()
+        self._thread.join(timeout=_PROBE_TIMEOUT_S + 1)
+        _WATCH = None
+
+    def _watch(self) -> None:
+        refused_since: float | None = None
+        silent_since: float | None = None
+        while not self._stop.wait(_PROBE_EVERY_S):
+            state = _probe(self.api_url)
+            now = time.monotonic()
+            if state == "ok":
+                refused_since = silent_since = None
+                continue
+            silent_since = silent_since if silent_since is not None else now
+            refused_since = (refused_since if refused_since is not None else now) if state == "refused" else None
+            if refused_since is not None and now - refused_since >= LOST_REFUSED_S:
+                return self._lost(f"connection refused for {now - refused_since:.0f} s")
+            if now - silent_since >= LOST_SILENT_S:
+                return self._lost(f"no answer for {now - silent_since:.0f} s")
+        return None
+
+    def _lost(self, how: str) -> None:
+        if self._stop.is_set():
+            return
+        reason = f"the Prefect server at {self.api_url} stopped answering"
+        with self._lock:
+            recorders = list(self._recorders)
+        clauses = []
+        for record in recorders:
+            try:
+                clauses.append(record(reason))
+            except Exception as exc:  # noqa: BLE001 (the line below must still come out)
+                clauses.append(f"the run's record could not be written ({type(exc).__name__}: {exc})")
+        if not clauses:
+            clauses.append("no run had started, so no run record was written")
+        line = (f"nvsgrasp: error: {reason} ({how}); {self.hint}; then rerun: what finished is reused; "
+                + "; ".join(clauses))
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+        print(line, file=sys.stderr, flush=True)
+        os._exit(self.exit_status)
+
+    def add(self, record: Callable[[str], str]) -> None:
+        with self._lock:
+            self._recorders.append(record)
+
+    def remove(self, record: Callable[[str], str]) -> None:
+        with self._lock:
+            if record in self._recorders:
+                self._recorders.remove(record)
+
+
+_WATCH: ServerWatch | None = None
+
+
+@contextlib.contextmanager
+def on_server_lost(record: Callable[[str], str]) -> Iterator[None]:
+    """Register ``record(reason) -> clause`` with the current :class:`ServerWatch` for the duration
+    (a no-op when there is none, e.g. a flow run by a worker); it runs on the watch's thread."""
+    watch = _WATCH
+    if watch is None:
+        yield
+        return
+    watch.add(record)
+    try:
+        yield
+    finally:
+        watch.remove(record)
 
 
 # ---------------------------------------------------------------------------- the supervisor

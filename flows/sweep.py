@@ -17,6 +17,7 @@ Run it in process with :func:`run_sweep` (``nvsgrasp sweep``) or through the dep
 
 from __future__ import annotations
 
+import contextlib
 import os
 from datetime import UTC, datetime
 from typing import Any
@@ -33,8 +34,10 @@ from flows.nvs_grasp import (
     check_inputs,
     out_of_space,
     prepare_scenes,
+    record_unfinished,
     run_in_process,
 )
+from flows.prefect_server import on_server_lost
 from flows.runners import check_cluster, make_task_runner
 from nvsgrasp.config import ProfileName, build_config, config_to_dict, merge_overrides
 from storage.store import is_disk_full
@@ -124,37 +127,10 @@ def nvs_grasp_sweep(
     observer = progress.current()
     observer.run_started(sweep_key, [it for c in chains.values() for it in c],
                          title=f"sweep {sweep_key}: {n_items} run(s) of the stage graph (scene · grid point)")
-    with make_task_runner(cfg.run) as runner:
-        sched = _Scheduler(runner, artifacts, inputs, branches)
-        for (s, _m), chain in chains.items():
-            for it in chain:
-                sched.add(it, s, point_cfgs[it.split(" · ", 1)[1]])
-        queue = list(chains.values())
-        active: dict[str, list[str]] = {}  # running item -> the rest of its chain
-        while (queue or active) and not sched.stopped():
-            while queue and len(active) < cfg.run.max_scenes_in_flight and sched.disk_full is None:
-                chain = queue.pop(0)
-                active[chain[0]] = chain[1:]
-                sched.start(chain[0])
-            item = sched.next_event()
-            if item in active and sched.finished(item):
-                rest = active.pop(item)
-                done = len(sched.completed) + len(sched.failed)
-                observer.scene_finished(item, sched.failed.get(item))
-                log.info("%s %s (%d/%d)", item, "failed" if item in sched.failed else "finished", done, n_items)
-                if rest and sched.disk_full is None:
-                    active[rest[0]] = rest[1:]
-                    sched.start(rest[0])
-
     def points_doc() -> list[dict]:
         return [{"label": p.label, "num_real": p.num_real, "num_novel": p.num_novel, "strategy": p.strategy,
                  "overrides": p.overrides(), "scenes": {s: _scene_entry(sched, _item(s, p.label)) for s in inputs}}
                 for p in points]
-
-    point_docs = points_doc()
-    computed = computed_since(store, planned, started)
-    computed["per-view detections"] = len({(s, k) for s, _, k in store.iter_artifacts(stage=DETECT_VIEW)} - views_before)
-    meta = {"sweep": sweep_key, "dataset": dataset_root, "profile": profile, "scenes": len(inputs)}
 
     def make_doc(report: str | None) -> dict:
         return {"sweep_key": sweep_key, "created": datetime.now(UTC).isoformat(timespec="seconds"),
@@ -162,18 +138,49 @@ def nvs_grasp_sweep(
                 "camera_move_s": float(camera_move_s), "branch": branch, "plan": plan, "points": points_doc(),
                 "report": report}
 
-    if sched.disk_full is None:
-        try:
-            out = sweep_reduce_task(artifacts, sweep_key, point_docs, branches, grid_doc, camera_move_s, branch, meta)
-        except Exception as exc:
-            if not is_disk_full(exc):
-                raise
-            sched.disk_full = exc
-    if sched.disk_full is not None:
-        observer.run_finished()
-        raise out_of_space(store, sched, lambda: make_doc(None), write_sweep, "sweep.json")
-    doc = make_doc(out["report_md"])
-    sweep_json = write_sweep(store, doc)
+    lost = contextlib.ExitStack()  # while the scheduler runs and until sweep.json is written
+    with lost:
+        with make_task_runner(cfg.run) as runner:
+            sched = _Scheduler(runner, artifacts, inputs, branches)
+            lost.enter_context(on_server_lost(lambda reason: record_unfinished(
+                store, sched, reason, lambda: make_doc(None), write_sweep, "sweep.json")))
+            for (s, _m), chain in chains.items():
+                for it in chain:
+                    sched.add(it, s, point_cfgs[it.split(" · ", 1)[1]])
+            queue = list(chains.values())
+            active: dict[str, list[str]] = {}  # running item -> the rest of its chain
+            while (queue or active) and not sched.stopped():
+                while queue and len(active) < cfg.run.max_scenes_in_flight and sched.disk_full is None:
+                    chain = queue.pop(0)
+                    active[chain[0]] = chain[1:]
+                    sched.start(chain[0])
+                item = sched.next_event()
+                if item in active and sched.finished(item):
+                    rest = active.pop(item)
+                    done = len(sched.completed) + len(sched.failed)
+                    observer.scene_finished(item, sched.failed.get(item))
+                    log.info("%s %s (%d/%d)", item, "failed" if item in sched.failed else "finished", done, n_items)
+                    if rest and sched.disk_full is None:
+                        active[rest[0]] = rest[1:]
+                        sched.start(rest[0])
+
+        point_docs = points_doc()
+        computed = computed_since(store, planned, started)
+        computed["per-view detections"] = len({(s, k) for s, _, k in store.iter_artifacts(stage=DETECT_VIEW)} - views_before)
+        meta = {"sweep": sweep_key, "dataset": dataset_root, "profile": profile, "scenes": len(inputs)}
+
+        if sched.disk_full is None:
+            try:
+                out = sweep_reduce_task(artifacts, sweep_key, point_docs, branches, grid_doc, camera_move_s, branch, meta)
+            except Exception as exc:
+                if not is_disk_full(exc):
+                    raise
+                sched.disk_full = exc
+        if sched.disk_full is not None:
+            observer.run_finished()
+            raise out_of_space(store, sched, lambda: make_doc(None), write_sweep, "sweep.json")
+        doc = make_doc(out["report_md"])
+        sweep_json = write_sweep(store, doc)
     observer.run_finished()
     log.info("sweep %s: computed now: %s", sweep_key, ", ".join(f"{v} {k}" for k, v in computed.items()))
     log.info("sweep.json: %s", sweep_json)

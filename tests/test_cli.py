@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -206,3 +207,24 @@ def test_detect_cloud_that_is_not_a_plain_array(tmp_path):
     (tmp_path / "pose.npy").write_bytes(b"junk")
     _one_line_error(nvsgrasp("detect", "--cloud", str(tmp_path / "cloud.npy"), "--cam-pose", str(tmp_path / "pose.npy"),
                              "--out", out), f"--cam-pose {tmp_path / 'pose.npy'}: ")
+
+
+@pytest.mark.parametrize("extra", [0, 400])
+def test_a_reader_that_went_away_ends_the_command_quietly(tmp_path, extra):
+    """``nvsgrasp artifacts ls | head``: the reader closes the pipe; the command stops with SIGPIPE's
+    status (141) and says nothing (it printed "nvsgrasp: error: [Errno 32] Broken pipe"). Two lines
+    (buffered, the error comes at the final flush) and 400 more (it comes while printing)."""
+    from storage import ArtifactStore
+
+    root = _artifact_root(tmp_path)
+    store = ArtifactStore(root)
+    for i in range(extra):
+        store.save("views", f"{i:04d}", K1, {"views.parquet": b"x"})
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # the reader is gone before the first line
+    try:
+        r = subprocess.run([sys.executable, "-m", "flows.cli", "artifacts", "ls", "--artifacts", str(root)],
+                           stdout=write_end, stderr=subprocess.PIPE, text=True, check=False)
+    finally:
+        os.close(write_end)
+    assert (r.returncode, r.stderr) == (141, "")

@@ -282,12 +282,11 @@ def test_a_first_image_that_is_not_a_png_is_a_dataset_error(scene_root):
 def test_follow_outside_links_reaches_the_later_stages(tmp_path):
     """``dataset.follow_outside_links`` keys load only when on (default keys unchanged), and the later
     stages, which rebuild the scene from load's artifact, read images under the same rule."""
+    from nvsgrasp.config import build_config
     from nvsgrasp.data.graspnet import DatasetError
     from storage import ArtifactStore, codecs
     from tasks.common import SceneInput
     from tasks.stages import load_key, load_task
-
-    from nvsgrasp.config import build_config
 
     root = tmp_path / "ds"
     write_scene(root)

@@ -89,6 +89,17 @@ def test_a_killed_run_leaves_no_server_behind(tmp_path, sig):
         assert not alive, f"still running after the run was killed: {[p.cmdline() for p in alive]}"
         # the server nvsgrasp started sends no telemetry (offline, it logs "Failed to send telemetry")
         assert set(analytics.values()) == {"false"}, analytics
+        if sig == signal.SIGKILL:  # a killed run cannot remove its server's log; the next start does
+            from flows.prefect_server import TemporaryServer
+
+            stale = tmp_path / "home" / f"nvsgrasp-server-{proc.pid}.log"
+            assert stale.exists(), sorted(p.name for p in (tmp_path / "home").iterdir())
+            nxt = TemporaryServer(tmp_path / "home")
+            try:
+                nxt._spawn()
+            finally:
+                nxt.stop()
+            assert not stale.exists()
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -25,7 +25,7 @@ def tmpfs_ok(tmp_path_factory) -> None:
         pytest.skip("needs unshare(1) (util-linux) to mount a small tmpfs")
     probe = tmp_path_factory.mktemp("probe")
     r = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", "sh", "-c",
-                        f"mount -t tmpfs -o size=64k tmpfs {probe}"], capture_output=True, text=True)
+                        f"mount -t tmpfs -o size=64k tmpfs {probe}"], capture_output=True, text=True, check=False)
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs in a user namespace here: {r.stderr.strip()}")
 
@@ -38,7 +38,7 @@ def on_tmpfs(tmp_path: Path, size: str, code: str, env: dict | None = None, time
     r = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", "sh", "-c",
                         f'mount -t tmpfs -o size={size} tmpfs "$1" && exec "$2" "$3"',
                         "sh", str(mnt), sys.executable, str(script)],
-                       capture_output=True, text=True, cwd=REPO, timeout=timeout,
+                       capture_output=True, text=True, cwd=REPO, timeout=timeout, check=False,
                        env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})})
     assert r.returncode == 0 and out.exists(), f"script failed:\n{r.stdout}\n{r.stderr}"
     return json.loads(out.read_text())
@@ -85,7 +85,7 @@ json.dump({"err": err, "files": listing(MNT + "/root"), "state": store.check("sp
           open(OUT, "w"))
 """)
     assert got["err"] is not None and got["err"][0] == "DiskFull", got
-    name, msg, needed = got["err"]
+    _name, msg, needed = got["err"]
     assert msg.startswith(f"artifacts {tmp_path / 'mnt' / 'root'}: no space left on device writing 0000/splat/00000000000000ab")
     assert needed >= 600_000
     assert got["state"] == "missing"
@@ -98,7 +98,7 @@ def test_a_run_on_a_full_disk_stops_with_one_line_and_writes_run_json(tmpfs_ok, 
     got = on_tmpfs(tmp_path, "200k", LISTING + f"""
 import subprocess, sys
 r = subprocess.run([sys.executable, "-m", "flows.cli", "run", "--dataset", {str(smoke_dataset)!r}, "--scenes", "0",
-                    "--profile", "smoke", "--quiet", "--artifacts", MNT + "/root"], capture_output=True, text=True)
+                    "--profile", "smoke", "--quiet", "--artifacts", MNT + "/root"], capture_output=True, text=True, check=False)
 runs = [f for f in listing(MNT + "/root") if f.endswith("run.json")]
 doc = json.load(open(os.path.join(MNT, "root", runs[0]))) if runs else None
 json.dump({{"rc": r.returncode, "stderr": r.stderr, "files": listing(MNT + "/root"), "run": doc}}, open(OUT, "w"))
