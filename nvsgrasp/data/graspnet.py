@@ -354,8 +354,9 @@ def load_scene(root: str | Path, scene_id: int, camera: str = "realsense",
     first = cam_dir / "rgb" / "0000.png"
     if not first.is_file():
         raise DatasetError(f"{first}: missing file")
+    inside(first)  # a DatasetError naming the file and where it leads
     try:
-        with Image.open(inside(first)) as im:
+        with Image.open(first) as im:
             width, height = im.size
     except (OSError, ValueError) as exc:  # PIL's UnidentifiedImageError is an OSError
         raise DatasetError(f"{first}: cannot read PNG ({exc})") from None
