@@ -6,7 +6,7 @@ ARTIFACTS ?= ./artifacts
 PORT ?= 4200
 POOL ?= local
 
-.PHONY: setup demo sweep trigger-sweep test test-all bench lock serve pool deploy worker trigger clean
+.PHONY: setup demo sweep trigger-sweep test check bench lock serve pool deploy worker trigger clean
 
 setup:
 	@bash scripts/setup.sh
@@ -23,6 +23,12 @@ sweep: setup
 test: setup
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+## The development loop: the linter and every test except the end-to-end ones (marker e2e: a real
+## Prefect server and worker, a Dask cluster, PostgreSQL, a server killed mid-run). CI runs `make test`.
+check: setup
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q -m "not e2e"
 
 ## Upgrade: re-resolve every dependency to the newest versions pyproject.toml allows and write them to
 ## constraints.txt (then run `make test` and commit the file). torch stays at the pinned CPU wheel.

@@ -76,6 +76,7 @@ def child(spec: dict) -> dict:
     from storage import ArtifactStore, codecs
     from tasks import graph
     from tasks.common import SceneInput
+    from tasks.stages import TASKS
 
     sets = list(spec["sets"])
     full = build_config(spec["profile"], sets=sets)
@@ -94,7 +95,7 @@ def child(spec: dict) -> dict:
             for node in graph.nodes(branches):
                 params = graph.task_parameters(node, refs, c, si, spec["threads"])
                 t0 = time.perf_counter()
-                refs[node.name] = node.stage.task.fn(artifacts=store.root, scene=f"{si.scene_id:04d}", **params)
+                refs[node.name] = TASKS[node.stage.name].fn(artifacts=store.root, scene=f"{si.scene_id:04d}", **params)
                 times[column_of(node)] += time.perf_counter() - t0
             return refs
 

@@ -17,14 +17,11 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from flows.errors import CLIError
 from nvsgrasp.config import PROFILES
 
 if TYPE_CHECKING:  # imported lazily, so that `nvsgrasp --help` stays fast
     import numpy as np
-
-
-class CLIError(Exception):
-    """A user-facing error: printed as one line, exit status 2."""
 
 
 def _progress(msg: str) -> None:

@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import queue
-import threading
 from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import Any
@@ -33,12 +31,12 @@ from prefect.states import Completed
 from flows import progress
 from flows.prefect_server import on_server_lost, prefect_api
 from flows.runners import check_cluster, make_task_runner
+from flows.scheduler import Scheduler, StageGraph, all_branches, out_of_space, record_unfinished
 from nvsgrasp.config import PipelineConfig, ProfileName, build_config, config_to_dict, merge_overrides
 from nvsgrasp.readings import Reading, alternative_readings, base_reading, prerequisites
 from storage import ArtifactRef, ArtifactStore, make_run_key, scene_dir_name, write_run
 from storage.runs import list_runs, read_run
 from storage.store import DiskFull, is_disk_full, mib
-from tasks import graph
 from tasks.common import SceneInput, logger
 from tasks.dataset import dataset_task
 from tasks.reduce import reduce_task, write_report
@@ -50,12 +48,6 @@ class ScenesFailed(RuntimeError):
     def __init__(self, message: str, result: dict | None = None) -> None:
         super().__init__(message)
         self.result = result
-
-
-def _branches() -> list[str]:
-    from nvsgrasp.postprocess import BRANCHES
-
-    return list(BRANCHES)
 
 
 def _select_scenes(dataset_root: str, scenes: list[int] | None, num_scenes: int | None) -> list[int]:
@@ -104,135 +96,23 @@ def run_in_process(flow_fn: Callable[..., Any], failed_type: type, observer: pro
     return value
 
 
-class _Scheduler:
-    """Submits each work item's next stage when the previous one finishes; bounded items in flight.
-
-    An item is a scene under one reading (nvsgrasp.readings): its base run (the item is the scene's
-    own name) or an alternative reading (``"<scene> · <reading>"``, started once the base finished;
-    the store shares what the readings have in common, so only what differs is computed).
-    """
-
-    def __init__(self, runner: Any, artifacts: str, inputs: dict[str, SceneInput], branches: list[str]) -> None:
-        self.runner, self.artifacts, self.inputs, self.branches = runner, artifacts, inputs, branches
-        self.events: queue.Queue = queue.Queue()
-        self.items: dict[str, tuple[str, PipelineConfig]] = {}  # item -> (scene, config)
-        self.refs: dict[str, dict[str, ArtifactRef]] = {}
-        self.submitted: dict[str, set[str]] = {}
-        self.inflight: dict[str, int] = {}
-        self.failed: dict[str, str] = {}
-        self.completed: list[str] = []
-        self.n_nodes = len(graph.nodes(branches))
-        #: The first disk-full failure (storage.store.is_disk_full): nothing more is submitted after it.
-        self.disk_full: BaseException | None = None
-        #: Held while an event is recorded, so a recorder on another thread (a lost Prefect server,
-        #: flows.prefect_server.ServerWatch) sees a consistent state.
-        self.lock = threading.RLock()
-
-    def add(self, item: str, scene: str, cfg: PipelineConfig) -> None:
-        self.items[item] = (scene, cfg)
-        self.refs[item], self.submitted[item], self.inflight[item] = {}, set(), 0
-
-    def _submit_ready(self, item: str) -> None:
-        """Submit every stage of ``item`` whose upstream artifacts are all there (tasks.graph)."""
-        if self.disk_full is not None:
-            return  # a full artifact root fails every later write too: let what runs finish, start nothing
-        scene, cfg = self.items[item]
-        r = self.refs[item]
-        for node in graph.ready(set(r), self.submitted[item], self.branches):
-            params = graph.task_parameters(node, r, cfg, self.inputs[scene], cfg.run.torch_threads)
-            fut = self.runner.submit(node.stage.task,
-                                     parameters={"artifacts": self.artifacts, "scene": scene, **params})
-            self.submitted[item].add(node.name)
-            self.inflight[item] += 1
-            progress.current().stage_started(item, node.name)
-            fut.add_done_callback(lambda f, stage=node.name: self.events.put((item, stage, f)))
-
-    def start(self, item: str) -> None:
-        self._submit_ready(item)
-
-    def _advance(self, item: str, stage: str, ref: ArtifactRef) -> None:
-        self.refs[item][stage] = ref
-        if len(self.refs[item]) == self.n_nodes:
-            self.completed.append(item)
-        else:
-            self._submit_ready(item)
-
-    def finished(self, item: str) -> bool:
-        return self.inflight[item] == 0 and (item in self.failed or item in self.completed)
-
-    def idle(self) -> bool:
-        """No task of any item is in flight."""
-        return not any(self.inflight.values())
-
-    def stopped(self) -> bool:
-        """The run cannot go on (a full disk) and nothing is in flight any more."""
-        return self.disk_full is not None and self.idle()
-
-    def abandon(self, reason: str) -> None:
-        """Record every item that neither finished nor failed as failed with ``reason``."""
-        for item in self.items:
-            if item not in self.completed and item not in self.failed:
-                self.failed[item] = reason
-
-    def _wait(self) -> tuple[str, str, Any]:
-        """The next finished task; with a runner that can tell (flows.runners.DaskRunner), its
-        cluster is checked while nothing finishes, so a cluster without workers fails the run."""
-        check = getattr(self.runner, "check_alive", None)
-        if check is None:
-            return self.events.get()
-        while True:
-            try:
-                return self.events.get(timeout=self.runner.poll_s)
-            except queue.Empty:
-                check()
-
-    def next_event(self) -> str:
-        """Wait for one task to finish, record it, submit what follows; returns its item."""
-        item, stage, fut = self._wait()
-        with self.lock:
-            self.inflight[item] -= 1
-            progress.current().stage_finished(item, stage)
-            try:
-                value = fut.result(raise_on_failure=False)
-            except Exception as exc:  # noqa: BLE001 (the runner's own verdict: e.g. Dask's KilledWorker, a cancelled future)
-                if hasattr(self.runner, "check_alive"):
-                    self.runner.check_alive()  # a lost cluster fails the run with one line, not every scene
-                value = exc
-            if isinstance(value, BaseException) or not isinstance(value, ArtifactRef):
-                if item not in self.failed:
-                    err = value if isinstance(value, BaseException) else RuntimeError(f"unexpected result {value!r}")
-                    self.failed[item] = f"{stage}: {type(err).__name__}: {err}"
-                    logger().error("%s failed at %s: %s", item, stage, err)
-                    if self.disk_full is None and is_disk_full(err):
-                        self.disk_full = err
-            elif item not in self.failed:
-                self._advance(item, stage, value)
-        return item
-
-
 def _reading_item(scene: str, reading: Reading) -> str:
     return f"{scene} · {reading.name}"
 
 
-def _scene_entry(sched: _Scheduler, item: str) -> dict:
-    failed = item in sched.failed
-    return {"status": "failed" if failed else "completed", "error": sched.failed.get(item),
-            "artifacts": {st: {"key": sched.refs[item][st].key, "path": sched.refs[item][st].uri}
-                          for st in graph.artifact_names(sched.branches) if st in sched.refs[item]}}
-
-
-def _run_doc(run_key: str, dataset_root: str, profile: str, cfg: PipelineConfig, sched: _Scheduler,
+def _run_doc(run_key: str, dataset_root: str, profile: str, cfg: PipelineConfig, sched: Scheduler,
              readings: list[Reading], report_path: str | None) -> dict:
-    scenes = {s: _scene_entry(sched, s) for s in sorted(sched.inputs)}
+    ids = sorted(item for item in sched.items if sched.items[item][0] == item)  # the base items: the scenes
+    scenes = {s: sched.entry(s) for s in ids}
     alt = [{"fc_mode": r.fc_mode, "widths": r.widths, "overrides": dict(r.overrides),
-            "scenes": {s: _scene_entry(sched, _reading_item(s, r)) for s in sorted(sched.inputs)
-                       if _reading_item(s, r) in sched.items}} for r in readings]
+            "scenes": {s: sched.entry(_reading_item(s, r)) for s in ids if _reading_item(s, r) in sched.items}}
+           for r in readings]
     return {"run_key": run_key, "created": datetime.now(UTC).isoformat(timespec="seconds"),
             "dataset": dataset_root, "profile": profile, "config": config_to_dict(cfg), "scenes": scenes,
             "readings": alt, "report": report_path}
 
 
-def _reading_refs(sched: _Scheduler, base: Reading, readings: list[Reading],
+def _reading_refs(sched: Scheduler, base: Reading, readings: list[Reading],
                   completed: dict[str, dict[str, ArtifactRef]]) -> list[dict[str, Any]]:
     """Every reading's finished scenes for the report (tasks.reduce.write_report), the base reading first."""
     out: list[dict[str, Any]] = [{"fc_mode": base.fc_mode, "widths": base.widths, "scenes": completed}]
@@ -278,7 +158,7 @@ def nvs_grasp(
     ids = [si.scene_id for si in inputs.values()]
     log = logger()
     run_key = make_run_key(dataset_root, list(inputs), profile, config_to_dict(cfg))
-    branches = _branches()
+    branches = all_branches()
     log.info("run %s: %d scene(s) of %s, profile %s, artifacts %s", run_key, len(ids), dataset_root, profile,
              artifacts)
 
@@ -294,36 +174,29 @@ def nvs_grasp(
     lost = contextlib.ExitStack()  # while the scheduler runs and until run.json is written
     with lost:
         with make_task_runner(cfg.run) as runner:
-            sched = _Scheduler(runner, artifacts, inputs, branches)
+            stages = StageGraph(runner, artifacts, inputs, branches)
+            sched = Scheduler(stages, cfg.run.max_scenes_in_flight, stages.check())
             lost.enter_context(on_server_lost(lambda reason: record_unfinished(
                 store, sched, reason, lambda: _run_doc(run_key, dataset_root, profile, cfg, sched, readings, None),
                 write_run)))
             for scene in inputs:
                 sched.add(scene, scene, cfg)
-            waiting = list(inputs)
-            active: set[str] = set()
-            while (waiting or active) and not sched.stopped():
-                while waiting and len(active) < cfg.run.max_scenes_in_flight and sched.disk_full is None:
-                    item = waiting.pop(0)
-                    active.add(item)
-                    sched.start(item)
-                item = sched.next_event()
-                if item in active and sched.finished(item):
-                    active.discard(item)
-                    done = len(sched.completed) + len(sched.failed)
-                    update_progress_artifact(ui_progress, progress=100.0 * done / n_items)
-                    observer.scene_finished(item, sched.failed.get(item))
-                    log.info("%s %s (%d/%d)", item, "failed" if item in sched.failed else "finished", done, n_items)
-                    scene = sched.items[item][0]
-                    if scene in sched.failed:  # a failed scene has no readings: count them as done
-                        update_progress_artifact(ui_progress, progress=100.0 * (done + len(readings)) / n_items)
-                        continue
-                    for r, rcfg in reading_cfgs:  # the scene's readings whose prerequisites are done, next
-                        it = _reading_item(scene, r)
-                        before = [_reading_item(scene, p) for p in prerequisites(r, readings)]
-                        if it not in sched.items and all(b in sched.items and sched.finished(b) for b in before):
-                            sched.add(it, scene, rcfg)
-                            waiting.insert(0, it)
+
+            def finished(item: str) -> None:
+                done = len(sched.completed) + len(sched.failed)
+                scene = sched.items[item][0]
+                if scene in sched.failed:  # a failed scene has no readings: count them as done
+                    done += len(readings) if item == scene else 0
+                update_progress_artifact(ui_progress, progress=100.0 * done / n_items)
+                if scene in sched.failed:
+                    return
+                for r, rcfg in reading_cfgs:  # the scene's readings whose prerequisites are done, next
+                    it = _reading_item(scene, r)
+                    before = [_reading_item(scene, p) for p in prerequisites(r, readings)]
+                    if it not in sched.items and all(b in sched.items and sched.finished(b) for b in before):
+                        sched.add(it, scene, rcfg, first=True)
+
+            sched.run(n_items, finished)
 
         scene_failed = {s: e for s, e in sched.failed.items() if s in inputs}
         completed = {s: sched.refs[s] for s in sorted(sched.completed) if s in inputs}
@@ -359,62 +232,6 @@ def nvs_grasp(
         return Completed(data=result, name="Partially failed", message=msg)
     # A Failed state must carry an exception (Prefect cannot resolve other data into one).
     raise ScenesFailed(msg, result)
-
-
-def record_unfinished(store: ArtifactStore, sched: _Scheduler, reason: str, make_doc: Callable[[], dict],
-                      write: Callable[[ArtifactStore, dict], str], record: str = "run.json") -> str:
-    """Write the run's record with every item that did not finish failed as ``"not finished: <reason>"``
-    (none marked when ``reason`` is empty); returns the clause for the error line: its path, or that
-    it could not be written for want of space."""
-    locked = sched.lock.acquire(timeout=10)  # from another thread (a lost server): do not wait forever
-    try:
-        if reason:
-            sched.abandon(f"not finished: {reason}")
-        doc = make_doc()
-    finally:
-        if locked:
-            sched.lock.release()
-    try:
-        return f"{record} (what finished): {write(store, doc)}"
-    except Exception as exc:
-        if not is_disk_full(exc):
-            raise
-        return f"{record} could not be written either (no space)"
-
-
-def out_of_space(store: ArtifactStore, sched: _Scheduler, make_doc: Callable[[], dict],
-                 write: Callable[[ArtifactStore, dict], str], record: str = "run.json") -> DiskFull:
-    """The one-line error of a run stopped by a full artifact root, after writing its record if it fits.
-
-    Every item that did not finish is recorded as failed ("not finished: no space left ...");
-    the space needed is estimated from the folders of the scenes all of whose items finished (their
-    mean size times the other scenes, less what those already wrote), and is at least what the failed
-    write needed. ``record`` names the record ``write`` writes (run.json, sweep.json).
-    """
-    with sched.lock:
-        sched.abandon(f"not finished: no space left on device under the artifact root {store.root}")
-    err = sched.disk_full
-    needed = getattr(err, "needed", None)
-    items_of: dict[str, list[str]] = {}
-    for item, (scene, _cfg) in sched.items.items():
-        items_of.setdefault(scene, []).append(item)
-    done = [s for s, items in items_of.items() if all(i in sched.completed for i in items)]
-    left = [s for s in items_of if s not in done]
-    if done and left:
-        per_scene = sum(store.size_of(store.scene_dir(s)) for s in done) / len(done)
-        written = sum(store.size_of(store.scene_dir(s)) for s in left)
-        estimate = max(int(per_scene * len(left)) - written, needed or 0)
-        needs = (f"the {len(left)} unfinished scene(s) need about {mib(estimate)} more (estimated from the "
-                 f"{len(done)} finished), and the report its own")
-    elif needed is not None:
-        what = "the report" if not left else "the run"
-        needs = f"{what} needs at least {mib(needed)} more (the write that failed)"
-    else:
-        needs = "the space needed is not known"
-    saved = record_unfinished(store, sched, "", make_doc, write, record)
-    return DiskFull(f"artifacts {store.root}: no space left on device ({mib(store.free_bytes())} free); {needs}; "
-                    f"free space there (or copy the root to a larger disk) and rerun: what finished is reused; "
-                    f"{saved}", needed=needed)
 
 
 def _scene_table(doc: dict, counts: list[dict]) -> None:
@@ -515,7 +332,7 @@ def rebuild_report(artifacts: str = "./artifacts", run_key: str | None = None) -
                   "scenes": {s: refs for s, refs in finished(r["scenes"]).items() if s in completed}}
                  for r in doc.get("readings", [])]
     meta = {"run": doc["run_key"], "dataset": doc["dataset"], "profile": doc["profile"]}
-    out = _write(store.root, doc["run_key"], completed, failed, _branches(), meta, readings, force=True)
+    out = _write(store.root, doc["run_key"], completed, failed, all_branches(), meta, readings, force=True)
     return out["report_md"]
 
 

@@ -38,7 +38,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _run_doc(store, run_key: str | None) -> dict:
-    from flows.cli import CLIError
+    from flows.errors import CLIError
     from storage import list_runs, read_run
     from storage.store import ArtifactError
 
@@ -54,7 +54,7 @@ def _run_doc(store, run_key: str | None) -> dict:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    from flows.cli import CLIError
+    from flows.errors import CLIError
     from nvsgrasp.grasps import SETS
 
     out = Path(args.out)

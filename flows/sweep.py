@@ -27,18 +27,10 @@ from prefect.artifacts import create_table_artifact
 from prefect.states import Completed
 
 from flows import progress
-from flows.nvs_grasp import (
-    _branches,
-    _scene_entry,
-    _Scheduler,
-    check_inputs,
-    out_of_space,
-    prepare_scenes,
-    record_unfinished,
-    run_in_process,
-)
+from flows.nvs_grasp import check_inputs, prepare_scenes, run_in_process
 from flows.prefect_server import on_server_lost
 from flows.runners import check_cluster, make_task_runner
+from flows.scheduler import Scheduler, StageGraph, all_branches, out_of_space, record_unfinished
 from nvsgrasp.config import ProfileName, build_config, config_to_dict, merge_overrides
 from storage.store import is_disk_full
 from storage.sweeps import make_sweep_key, write_sweep
@@ -90,7 +82,7 @@ def nvs_grasp_sweep(
 
     g = Grid.parse(grid)
     cfg = build_config(profile, config or {}, source="flow parameter 'config'")
-    branches = _branches()
+    branches = all_branches()
     if branch not in branches:
         raise ValueError(f"branch {branch!r}: not one of {branches}")
     if not camera_move_s >= 0:
@@ -129,7 +121,7 @@ def nvs_grasp_sweep(
                          title=f"sweep {sweep_key}: {n_items} run(s) of the stage graph (scene · grid point)")
     def points_doc() -> list[dict]:
         return [{"label": p.label, "num_real": p.num_real, "num_novel": p.num_novel, "strategy": p.strategy,
-                 "overrides": p.overrides(), "scenes": {s: _scene_entry(sched, _item(s, p.label)) for s in inputs}}
+                 "overrides": p.overrides(), "scenes": {s: sched.entry(_item(s, p.label)) for s in inputs}}
                 for p in points]
 
     def make_doc(report: str | None) -> dict:
@@ -141,28 +133,14 @@ def nvs_grasp_sweep(
     lost = contextlib.ExitStack()  # while the scheduler runs and until sweep.json is written
     with lost:
         with make_task_runner(cfg.run) as runner:
-            sched = _Scheduler(runner, artifacts, inputs, branches)
+            stages = StageGraph(runner, artifacts, inputs, branches)
+            sched = Scheduler(stages, cfg.run.max_scenes_in_flight, stages.check())
             lost.enter_context(on_server_lost(lambda reason: record_unfinished(
                 store, sched, reason, lambda: make_doc(None), write_sweep, "sweep.json")))
             for (s, _m), chain in chains.items():
-                for it in chain:
-                    sched.add(it, s, point_cfgs[it.split(" · ", 1)[1]])
-            queue = list(chains.values())
-            active: dict[str, list[str]] = {}  # running item -> the rest of its chain
-            while (queue or active) and not sched.stopped():
-                while queue and len(active) < cfg.run.max_scenes_in_flight and sched.disk_full is None:
-                    chain = queue.pop(0)
-                    active[chain[0]] = chain[1:]
-                    sched.start(chain[0])
-                item = sched.next_event()
-                if item in active and sched.finished(item):
-                    rest = active.pop(item)
-                    done = len(sched.completed) + len(sched.failed)
-                    observer.scene_finished(item, sched.failed.get(item))
-                    log.info("%s %s (%d/%d)", item, "failed" if item in sched.failed else "finished", done, n_items)
-                    if rest and sched.disk_full is None:
-                        active[rest[0]] = rest[1:]
-                        sched.start(rest[0])
+                for prev, it in zip([None, *chain[:-1]], chain):
+                    sched.add(it, s, point_cfgs[it.split(" · ", 1)[1]], after=prev)
+            sched.run(n_items)
 
         point_docs = points_doc()
         computed = computed_since(store, planned, started)

@@ -8,10 +8,13 @@ Per scene the stages form a small graph (docs/architecture.md shows it):
 novel viewpoints after the fit (the ``coverage`` strategy chooses them from the splat's rendered
 depth): so one fit serves every N and strategy with the same real views (the sweep flow relies on it).
 
-A :class:`Stage` names its task, the stages it reads (``upstream``), the section of
+A :class:`Stage` names the stages it reads (``upstream``), the section of
 :class:`~nvsgrasp.config.PipelineConfig` it is configured by, whether it runs once per
 post-processing branch, and its version (bump it when its algorithm or payload changes: old
-artifacts then stop matching). The flow's scheduler, the artifact keys (tasks.common.run_stage),
+artifacts then stop matching). The graph is data only: each stage's Prefect task is
+``tasks.stages.TASKS[name]``, called with ``artifacts``, ``scene``, ``cfg`` (its config section),
+``<upstream>_ref`` per upstream stage, ``si`` if ``reads_dataset``, ``branch`` if ``per_branch``
+and ``torch_threads`` if ``torch`` (:func:`task_parameters`). The flow's scheduler, the artifact keys (tasks.common.run_stage),
 run.json, the command line, the benchmarks and the tests read this module; none repeats it.
 """
 
@@ -19,7 +22,6 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from importlib import import_module
 from typing import Any
 
 
@@ -30,9 +32,6 @@ class Stage:
     Attributes:
         name: stage name; a per-branch stage's artifacts are named ``<name>-<branch>``.
         version: part of every artifact key of the stage.
-        task_name: its Prefect task in tasks.stages (:attr:`task`); called with ``artifacts``, ``scene``, ``cfg`` (its config section),
-            ``<upstream>_ref`` per upstream stage, ``si`` if ``reads_dataset``, ``branch`` if
-            ``per_branch`` and ``torch_threads`` if ``torch``.
         upstream: the stages whose artifacts it reads (a per-branch upstream of a per-branch stage is
             the same branch's).
         config: the PipelineConfig section it is configured by.
@@ -46,7 +45,6 @@ class Stage:
 
     name: str
     version: int
-    task_name: str
     upstream: tuple[str, ...]
     config: str
     per_branch: bool = False
@@ -54,21 +52,16 @@ class Stage:
     torch: bool = False
     extra_config: tuple[str, ...] = ()
 
-    @property
-    def task(self) -> Any:
-        """The Prefect task (tasks.stages is imported on first use: run_stage reads versions from here)."""
-        return getattr(import_module("tasks.stages"), self.task_name)
-
 
 STAGES: tuple[Stage, ...] = (
-    Stage("load", 1, "load_task", (), "dataset", reads_dataset=True),
-    Stage("real", 1, "real_task", ("load",), "views"),
-    Stage("splat", 3, "splat_task", ("load", "real"), "splat", torch=True),
-    Stage("views", 3, "views_task", ("load", "real", "splat"), "views", torch=True, extra_config=("splat",)),
-    Stage("render", 7, "render_task", ("load", "views", "splat"), "splat", torch=True),
-    Stage("detect", 4, "detect_task", ("load", "views", "render"), "detect", torch=True),
-    Stage("post", 3, "post_task", ("detect",), "postprocess", per_branch=True),
-    Stage("eval", 4, "eval_task", ("load", "post"), "evaluate", per_branch=True),
+    Stage("load", 1, (), "dataset", reads_dataset=True),
+    Stage("real", 1, ("load",), "views"),
+    Stage("splat", 3, ("load", "real"), "splat", torch=True),
+    Stage("views", 3, ("load", "real", "splat"), "views", torch=True, extra_config=("splat",)),
+    Stage("render", 7, ("load", "views", "splat"), "splat", torch=True),
+    Stage("detect", 4, ("load", "views", "render"), "detect", torch=True),
+    Stage("post", 3, ("detect",), "postprocess", per_branch=True),
+    Stage("eval", 4, ("load", "post"), "evaluate", per_branch=True),
 )
 BY_NAME: dict[str, Stage] = {s.name: s for s in STAGES}
 

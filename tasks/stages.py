@@ -36,6 +36,7 @@ from tasks.common import (
     run_stage,
     set_torch_threads,
 )
+from tasks.graph import STAGES
 
 _OPTS = {**STAGE_TASK_OPTIONS, **RETRY_OPTIONS}
 
@@ -439,3 +440,10 @@ def eval_task(
 
     return run_stage(store, f"eval-{branch}", scene, config_to_dict(cfg), {"load": load_ref, "post": post_ref},
                      compute)
+
+
+#: The Prefect task of each stage of tasks.graph, by stage name (the graph itself is data only).
+TASKS: dict[str, Any] = {"load": load_task, "real": real_task, "splat": splat_task, "views": views_task,
+                         "render": render_task, "detect": detect_task, "post": post_task, "eval": eval_task}
+if set(TASKS) != {s.name for s in STAGES}:
+    raise RuntimeError(f"tasks.stages.TASKS {sorted(TASKS)} and tasks.graph.STAGES disagree")

@@ -154,3 +154,98 @@ def test_folders_named_like_the_layers_elsewhere_on_sys_path_do_not_shadow_them(
     assert out.returncode == 0, out.stderr[-2000:]
     files = out.stdout.split()
     assert len(files) == 4 and all(Path(f).parent.parent == ROOT for f in files), out.stdout
+
+
+# ---------------------------------------------------------------------------- import circles
+CYCLE_PACKAGES = ("nvsgrasp", "storage", "tasks", "flows")
+
+
+def module_imports(root: Path = ROOT, packages: tuple[str, ...] = CYCLE_PACKAGES) -> dict[str, set[str]]:
+    """Module -> the project modules it imports anywhere in its source (module level or lazily, and
+    ``import_module("x")``); ``from a import b`` counts as ``a.b`` when that is a module, else ``a``."""
+    mods = {name: path for pkg in packages for name, path in modules_of(pkg, root)}
+
+    def resolve(name: str) -> str | None:
+        while name and name not in mods:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    edges: dict[str, set[str]] = {}
+    for module, path in mods.items():
+        package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+        names: list[str] = []
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names += [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = package
+                    for _ in range(node.level - 1):
+                        up = up.rpartition(".")[0]
+                    base = f"{up}.{base}" if base else up
+                names += [f"{base}.{a.name}" for a in node.names]
+            elif isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant):
+                func = node.func
+                called = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", None)
+                if called in ("import_module", "__import__") and isinstance(node.args[0].value, str):
+                    names.append(node.args[0].value)
+        edges[module] = {r for r in map(resolve, names) if r is not None and r != module}
+    return edges
+
+
+def import_circles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected groups of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(edges.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                group.append(w)
+                if w == v:
+                    break
+            if len(group) > 1:
+                found.append(sorted(group))
+
+    for v in sorted(edges):
+        if v not in index:
+            visit(v)
+    return sorted(found)
+
+
+def test_no_import_circles():
+    edges = module_imports()
+    assert len(edges) > 60 and "tasks.graph" in edges["flows.scheduler"]  # the walk sees the project
+    assert import_circles(edges) == [], "modules that import each other (directly or around a circle)"
+
+
+def test_an_import_circle_is_found(tmp_path):
+    """A lazy import, a relative one and an import_module call each close a circle the test sees."""
+    pkg = tmp_path / "nvsgrasp"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from nvsgrasp.sub import b\n")
+    (pkg / "sub" / "b.py").write_text("def f():\n    from ..a import x\n")
+    (pkg / "c.py").write_text("import importlib\nimportlib.import_module('nvsgrasp.d')\n")
+    (pkg / "d.py").write_text("from nvsgrasp import c\n")
+    (pkg / "e.py").write_text("from nvsgrasp import a, c\n")
+    edges = module_imports(tmp_path, ("nvsgrasp",))
+    assert edges["nvsgrasp.e"] == {"nvsgrasp.a", "nvsgrasp.c"}
+    assert import_circles(edges) == [["nvsgrasp.a", "nvsgrasp.sub.b"], ["nvsgrasp.c", "nvsgrasp.d"]]

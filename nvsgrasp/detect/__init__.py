@@ -7,20 +7,16 @@ instance. Detectors:
 * ``antipodal``: analytic antipodal pairs on estimated normals; no learning, fast, deterministic.
 * ``graspnet_baseline``: the paper's network; needs the user's checkpoint (``detect.graspnet_baseline.checkpoint``).
 
-Entry points: :func:`detect_views` (pipeline), :func:`detect_cloud` (CLI), :func:`prepare_view_cloud`.
+Entry points (nvsgrasp.detect.pipeline): :func:`detect_views` (pipeline), :func:`detect_cloud` (CLI),
+:func:`prepare_view_cloud`. The detector protocol and shared helpers: nvsgrasp.detect.base.
 A step that subsamples a cloud to stay within its memory bound warns with
 :class:`CloudSubsampledWarning`.
 """
 
 from __future__ import annotations
 
-from nvsgrasp.detect.base import (
-    CloudSubsampledWarning,
-    Detector,
-    detect_cloud,
-    detect_views,
-    prepare_view_cloud,
-)
+from nvsgrasp.detect.base import CloudSubsampledWarning, Detector
+from nvsgrasp.detect.pipeline import detect_cloud, detect_views, prepare_view_cloud
 from nvsgrasp.detect.registry import DETECTORS, get_detector
 
 __all__ = [

@@ -19,7 +19,7 @@ import distributed  # the dask extra, which scripts/setup.sh installs
 import pytest
 from flow_helpers import manifests
 
-pytestmark = pytest.mark.timeout(600)
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(600)]
 
 TORCH_STAGES = ("splat", "render", "detect")
 
@@ -72,6 +72,7 @@ def _last_flow_run_task_states(flow_name: str = "nvs-grasp") -> list[tuple[str, 
 
 
 def test_the_flow_runs_on_a_dask_cluster_and_survives_a_killed_worker(prefect_api, smoke_dataset, tmp_path):
+    from flows.scheduler import all_branches
     from tasks.common import torch_threads_for
     from tasks.graph import artifact_names
     from tasks.stages import DETECT_VIEW
@@ -102,7 +103,7 @@ def test_the_flow_runs_on_a_dask_cluster_and_survives_a_killed_worker(prefect_ap
     docs = [json.loads(p.read_text()) for p in root.glob("scenes/*/*/*/manifest.json")]
     per_view = [d for d in docs if d["stage"] == DETECT_VIEW]  # written by the detect task, in its worker
     docs = [d for d in docs if d["stage"] != DETECT_VIEW]
-    assert len(docs) == 2 * len(artifact_names(_branches())) and per_view
+    assert len(docs) == 2 * len(artifact_names(all_branches())) and per_view
     assert all(d["computed_by"]["pid"] != os.getpid() for d in per_view)
     for d in docs:
         by = d["computed_by"]
@@ -118,7 +119,7 @@ def test_the_flow_runs_on_a_dask_cluster_and_survives_a_killed_worker(prefect_ap
     states = _last_flow_run_task_states()
     names = [name for name, _ in states]
     assert sorted(names) == sorted(["dataset", "reduce-" + result["run_key"],
-                                    *(f"{st}-{s}" for s in ("0000", "0001") for st in artifact_names(_branches()))]), names
+                                    *(f"{st}-{s}" for s in ("0000", "0001") for st in artifact_names(all_branches()))]), names
     assert all(s[-1] == "COMPLETED" for _, s in states), states
 
     # the same artifacts a threads run uses: a threads run on this root recomputes nothing
@@ -127,12 +128,6 @@ def test_the_flow_runs_on_a_dask_cluster_and_survives_a_killed_worker(prefect_ap
     assert manifests(root) == before
     assert ({s: e["artifacts"] for s, e in again["scenes"].items()}
             == {s: e["artifacts"] for s, e in result["scenes"].items()})
-
-
-def _branches():
-    from nvsgrasp.postprocess import BRANCHES
-
-    return list(BRANCHES)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -189,14 +184,15 @@ def test_a_task_whose_worker_dies_each_time_fails_its_scene_alone(prefect_api, t
     import dask
     from prefect import task
 
-    from flows.nvs_grasp import _Scheduler
     from flows.runners import DaskRunner
+    from flows.scheduler import Scheduler, StageGraph
     from nvsgrasp.config import build_config
 
     die = task(lambda: os.kill(os.getpid(), signal.SIGKILL), name="die")  # a lambda travels by value
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}), _cluster(1) as cluster, \
             DaskRunner(cluster.scheduler_address, worker_timeout_s=30) as runner:
-        sched = _Scheduler(runner, str(tmp_path), {}, [])
+        stages = StageGraph(runner, str(tmp_path), {}, [])
+        sched = Scheduler(stages, 1, stages.check())
         sched.add("0000", "0000", build_config("smoke"))
         sched.inflight["0000"] = 1
         runner.submit(die, parameters={}).add_done_callback(lambda f: sched.events.put(("0000", "splat", f)))

@@ -37,6 +37,7 @@ def _answers(url: str) -> bool:
         return False
 
 
+@pytest.mark.e2e
 @pytest.mark.timeout(400)
 def test_a_run_whose_server_dies_records_what_finished_and_exits_with_one_line(tmp_path, smoke_dataset):
     home = tmp_path / "prefect-home"

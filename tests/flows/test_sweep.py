@@ -78,7 +78,7 @@ def test_first_sweep_fits_once_and_detects_each_image_once(first):
 
 def test_plan_keys_are_the_keys_the_run_writes(first):
     """The plan (tasks.plan.item_keys) predicts every artifact key the run wrote."""
-    from flows.nvs_grasp import _branches
+    from flows.scheduler import all_branches
     from nvsgrasp.config import build_config, merge_overrides
     from tasks.common import SceneInput
     from tasks.plan import fingerprint_of, item_keys
@@ -87,7 +87,7 @@ def test_plan_keys_are_the_keys_the_run_writes(first):
     point = next(p for p in res["points"] if p["strategy"] == "coverage")
     cfg = build_config("smoke", merge_overrides(point["overrides"], {"run": {"readings": False}}))
     si = SceneInput(res["dataset"], 0, cfg.dataset.camera)
-    keys = item_keys("0000", si, cfg, _branches(), fingerprint_of(si))
+    keys = item_keys("0000", si, cfg, all_branches(), fingerprint_of(si))
     assert keys == {st: a["key"] for st, a in point["scenes"]["0000"]["artifacts"].items()}
 
 
