@@ -7,23 +7,20 @@ The functions below back the ``nvsgrasp artifacts ls|show|path|gc`` commands.
 from __future__ import annotations
 
 import os
-import warnings
-from datetime import datetime
 from typing import Any
 
+from storage.gc import UnreadableRunWarning, gc
 from storage.keys import InvalidName, artifact_key, hash_key, scene_dir_name, validate_key
 from storage.runs import (
     list_runs,
     make_run_key,
     read_run,
     report_dir,
-    run_created,
     run_dir,
     scan_runs,
     write_report_files,
     write_run,
 )
-from storage.schema import parse_timestamp
 from storage.store import (
     ArtifactError,
     ArtifactRef,
@@ -58,10 +55,6 @@ __all__ = [
     "write_report_files",
     "write_run",
 ]
-
-
-class UnreadableRunWarning(UserWarning):
-    """gc went on past a run.json or sweep.json it could not read (``ignore_unreadable_runs``)."""
 
 
 def _store(root: str | os.PathLike | ArtifactStore) -> ArtifactStore:
@@ -169,103 +162,3 @@ def latest_run_key(root: str | os.PathLike | ArtifactStore) -> str:
     if not runs:
         raise ArtifactError(f"{store.uri_of(store.runs_dir())}: no runs (no runs/<run_key>/run.json)")
     return runs[-1]["run_key"]
-
-
-def gc(
-    root: str | os.PathLike | ArtifactStore, keep_runs: int = 1, dry_run: bool = False,
-    ignore_unreadable_runs: bool = False,
-) -> list[str]:
-    """Delete what no kept run uses and nothing that a run newer than the newest recorded one may use.
-
-    The rule (docs/storage.md, "gc"). Let the *horizon* be the ``created`` time of the newest readable
-    run.json. Removed are exactly:
-
-    * the readable runs older than the newest ``keep_runs`` (their folders);
-    * artifacts no kept run names whose age is before the horizon: for a valid artifact the
-      manifest's ``created``, for a corrupt one the latest modification time of its files;
-    * ``.tmp-``/``.trash-`` folders of interrupted writes last modified before the horizon.
-
-    With no readable run there is no horizon and no artifact or folder is removed. Anything whose
-    age is unknown counts as new. A run folder whose run.json is missing, unreadable or not of the
-    schema stops gc before anything is removed, since the artifacts that run uses cannot be known;
-    so does a sweep folder whose sweep.json is. With ``ignore_unreadable_runs`` gc warns
-    (:class:`UnreadableRunWarning`) and goes on as if that run or sweep named no artifact, and never
-    removes its folder. Before removing anything, every
-    folder involved is checked for write permission (local roots), so that gc does not stop half-way.
-
-    Returns:
-        the paths (or URLs) removed, or that would be removed when ``dry_run``.
-
-    Raises:
-        ArtifactError: an unreadable run or sweep (without ``ignore_unreadable_runs``), or a path that cannot be
-            removed; the message starts with the path.
-    """
-    if keep_runs < 0:
-        raise ValueError(f"keep_runs must be >= 0, got {keep_runs}")
-    store = _store(root)
-    # Every sweep is kept (storage.sweeps): its points' artifacts with those of the kept runs. An
-    # unreadable sweep.json could name any artifact, so it stops gc exactly as an unreadable run.json.
-    from storage.sweeps import scan_sweeps
-
-    runs, run_problems = scan_runs(store)
-    sweeps, sweep_problems = scan_sweeps(store)
-    problems = [(p, "run") for p in run_problems] + [(p, "sweep") for p in sweep_problems]
-    if problems and not ignore_unreadable_runs:
-        first, kind = problems[0]
-        more = f" (and {len(problems) - 1} more unreadable run(s) or sweep(s))" if len(problems) > 1 else ""
-        raise ArtifactError(f"{first}{more}; gc removed nothing: repair or delete that {kind} folder, "
-                            "or pass --ignore-unreadable-runs")
-    for problem, kind in problems:
-        warnings.warn(f"{problem}; gc goes on without this {kind} (ignore_unreadable_runs): its folder is kept, "
-                      "the artifacts it uses are not protected", UnreadableRunWarning, stacklevel=2)
-    if not runs:
-        return []
-    horizon = max(run_created(d) for d in runs)
-    kept = runs[len(runs) - keep_runs:] if keep_runs else []
-    keep: set[tuple[str, str, str]] = set()
-    for doc in kept:  # the scenes' artifacts and those of the run's other readings
-        for scenes in [doc["scenes"], *(r["scenes"] for r in doc.get("readings", []))]:
-            for sid, entry in scenes.items():
-                for st, art in entry["artifacts"].items():
-                    keep.add((sid, st, art["key"]))
-    for doc in sweeps:
-        for point in doc["points"]:
-            for sid, entry in point["scenes"].items():
-                for st, art in entry["artifacts"].items():
-                    keep.add((sid, st, art["key"]))
-    for sid, st, key in list(keep):  # a kept detect artifact's per-view detections (tasks.stages.DETECT_VIEW)
-        if st == "detect" and store.check(st, sid, key, verify_hash=False).state == "valid":
-            for vkey in store.manifest(store.ref(st, sid, key)).get("summary", {}).get("view_keys", []):
-                keep.add((sid, "detect-view", vkey))
-    doomed = [run_dir(store, d["run_key"]) for d in runs if d not in kept]
-
-    def older(t: datetime | None) -> bool:
-        return t is not None and t < horizon
-
-    for sc, st, key in store.iter_artifacts():
-        if (sc, st, key) in keep:
-            continue
-        adir = store.artifact_dir(st, sc, key)
-        created = None
-        if store.check(st, sc, key, verify_hash=False).state == "valid":
-            try:
-                created = parse_timestamp(store.manifest(store.ref(st, sc, key))["created"])
-            except ArtifactError:  # changed since the check: judged as corrupt
-                pass
-        if created is None:
-            created = store.modified(adir)
-        if older(created):
-            doomed.append(adir)
-    doomed += [p for p in store.leftovers() if older(store.modified(p))]
-    if not dry_run:
-        for path in doomed:
-            problem = store.unwritable(path)
-            if problem:
-                raise ArtifactError(f"{problem}; gc removed nothing (cannot remove {store.uri_of(path)})")
-        for i, path in enumerate(doomed):
-            try:
-                store.remove(path)
-            except OSError as exc:
-                raise ArtifactError(f"{store.uri_of(path)}: cannot remove ({exc.strerror or exc}); "
-                                    f"gc removed {i} of {len(doomed)} paths before it") from None
-    return [store.uri_of(p) for p in doomed]

@@ -37,15 +37,15 @@ def make_run_key(dataset: str, scenes: list[str], profile: str, config: Mapping[
 
 
 def run_dir(store: ArtifactStore, run_key: str) -> str:
-    return store._join("runs", validate_key(run_key, "run key"))
+    return store.join("runs", validate_key(run_key, "run key"))
 
 
 def report_dir(store: ArtifactStore, run_key: str) -> str:
-    return store._join("runs", validate_key(run_key, "run key"), REPORT_DIR)
+    return store.join("runs", validate_key(run_key, "run key"), REPORT_DIR)
 
 
 def run_json_path(store: ArtifactStore, run_key: str) -> str:
-    return store._join("runs", validate_key(run_key, "run key"), RUN_JSON)
+    return store.join("runs", validate_key(run_key, "run key"), RUN_JSON)
 
 
 def validate_run(doc: Mapping[str, Any]) -> None:
@@ -105,7 +105,7 @@ def scan_runs(store: ArtifactStore) -> tuple[list[dict], list[str]]:
     ``created``), and one problem line (starting with the path) per run folder whose run.json is
     missing, unreadable or not of the schema. Folders whose names are not run keys are not runs."""
     runs, problems = [], []
-    for name in store._ls_dirs(store.runs_dir()):
+    for name in store.list_dirs(store.runs_dir()):
         try:
             validate_key(name)
         except InvalidName:

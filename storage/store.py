@@ -386,7 +386,8 @@ class ArtifactStore:
             self.fs.pipe_file(path, data)
 
     # ------------------------------------------------------------------ enumeration
-    def _ls_dirs(self, path: str) -> list[str]:
+    def list_dirs(self, path: str) -> list[str]:
+        """The names of the folders directly in ``path`` (a store path), sorted; none if it does not exist."""
         try:
             entries = self.fs.ls(path, detail=True)
         except (FileNotFoundError, NotADirectoryError):
@@ -395,15 +396,15 @@ class ArtifactStore:
 
     def iter_artifacts(self, scene: str | None = None, stage: str | None = None) -> Iterator[tuple[str, str, str]]:
         """(scene, stage, key) of every artifact directory (valid or not), sorted; temp dirs skipped."""
-        scenes = [validate_scene_id(scene)] if scene is not None else self._ls_dirs(self._join("scenes"))
+        scenes = [validate_scene_id(scene)] if scene is not None else self.list_dirs(self._join("scenes"))
         for sc in scenes:
             try:
                 validate_scene_id(sc)
             except ValueError:
                 continue
-            stages = [validate_stage(stage)] if stage is not None else self._ls_dirs(self._join("scenes", sc))
+            stages = [validate_stage(stage)] if stage is not None else self.list_dirs(self._join("scenes", sc))
             for st in stages:
-                for key in self._ls_dirs(self._join("scenes", sc, st)):
+                for key in self.list_dirs(self._join("scenes", sc, st)):
                     try:
                         validate_key(key)
                     except ValueError:
@@ -413,10 +414,10 @@ class ArtifactStore:
     def leftovers(self) -> list[str]:
         """Temporary and trash directories of interrupted or lost writes."""
         out = []
-        for sc in self._ls_dirs(self._join("scenes")):
-            for st in self._ls_dirs(self._join("scenes", sc)):
+        for sc in self.list_dirs(self._join("scenes")):
+            for st in self.list_dirs(self._join("scenes", sc)):
                 d = self._join("scenes", sc, st)
-                out += [self._join("scenes", sc, st, n) for n in self._ls_dirs(d)
+                out += [self._join("scenes", sc, st, n) for n in self.list_dirs(d)
                         if n.startswith((_TMP_PREFIX, _TRASH_PREFIX))]
         return out
 

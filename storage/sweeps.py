@@ -29,11 +29,11 @@ def make_sweep_key(dataset: str, scenes: list[str], profile: str, config: Mappin
 
 
 def sweep_dir(store: ArtifactStore, sweep_key: str) -> str:
-    return store._join("sweeps", validate_key(sweep_key, "sweep key"))
+    return store.join("sweeps", validate_key(sweep_key, "sweep key"))
 
 
 def sweep_report_dir(store: ArtifactStore, sweep_key: str) -> str:
-    return store._join("sweeps", validate_key(sweep_key, "sweep key"), REPORT_DIR)
+    return store.join("sweeps", validate_key(sweep_key, "sweep key"), REPORT_DIR)
 
 
 def write_sweep(store: ArtifactStore, doc: Mapping[str, Any]) -> str:
@@ -41,7 +41,7 @@ def write_sweep(store: ArtifactStore, doc: Mapping[str, Any]) -> str:
     problem = schema.check(schema.SweepDoc, doc)
     if problem:
         raise ValueError(f"sweep.json: {problem}")
-    path = store._join("sweeps", validate_key(doc["sweep_key"], "sweep key"), SWEEP_JSON)
+    path = store.join("sweeps", validate_key(doc["sweep_key"], "sweep key"), SWEEP_JSON)
     store.write_file(path, json.dumps(doc, indent=2).encode())
     return store.uri_of(path)
 
@@ -52,7 +52,7 @@ def read_sweep(store: ArtifactStore, sweep_key: str) -> dict:
     Raises:
         ArtifactError: missing, unreadable, not JSON or not of the schema (the message starts with its path).
     """
-    path = store._join("sweeps", validate_key(sweep_key, "sweep key"), SWEEP_JSON)
+    path = store.join("sweeps", validate_key(sweep_key, "sweep key"), SWEEP_JSON)
     where = store.uri_of(path)
     try:
         doc = json.loads(store.fs.cat_file(path))
@@ -69,7 +69,7 @@ def read_sweep(store: ArtifactStore, sweep_key: str) -> dict:
 def scan_sweeps(store: ArtifactStore) -> tuple[list[dict], list[str]]:
     """Every readable sweep.json (oldest first) and one problem line per unreadable sweep folder."""
     docs, problems = [], []
-    for name in store._ls_dirs(store._join("sweeps")):
+    for name in store.list_dirs(store.join("sweeps")):
         try:
             validate_key(name)
         except InvalidName:
