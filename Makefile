@@ -24,8 +24,8 @@ test: setup
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
-## The development loop: the linter and every test except the end-to-end ones (marker e2e: a real
-## Prefect server and worker, a Dask cluster, PostgreSQL, a server killed mid-run). CI runs `make test`.
+## The development loop: the linter and every test except the end-to-end ones (marker e2e: a flow run
+## on a real Prefect server; the worker, Dask cluster and PostgreSQL tests). CI runs `make test`.
 check: setup
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q -m "not e2e"

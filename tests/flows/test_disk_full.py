@@ -92,6 +92,7 @@ json.dump({"err": err, "files": listing(MNT + "/root"), "state": store.check("sp
     assert got["files"] == ["scenes", "scenes/0000", "scenes/0000/splat"], got["files"]
 
 
+@pytest.mark.e2e  # a flow run end to end on a real Prefect server (not in `make check`)
 def test_a_run_on_a_full_disk_stops_with_one_line_and_writes_run_json(tmpfs_ok, tmp_path, prefect_api, smoke_dataset):
     """The CLI on a root that fills during the first scene: exit 2, one ``nvsgrasp: error:`` line naming
     the root and the space, no traceback, run.json (the scene failed, report null), no report folder."""

@@ -25,6 +25,9 @@ from nvsgrasp.postprocess import BRANCHES as POST_BRANCHES
 from storage import ArtifactStore, codecs
 from tasks.graph import artifact_names
 
+# A flow run end to end on a real Prefect server: in `make test`, not in `make check`.
+pytestmark = pytest.mark.e2e
+
 REPO = Path(__file__).resolve().parents[2]
 BRANCHES = tuple(POST_BRANCHES)  # every declared branch: raw, nms, nms30, cluster
 STAGES = tuple(artifact_names(BRANCHES))  # load, real, splat, views, render, detect, post-<b>..., eval-<b>...

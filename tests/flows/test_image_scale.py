@@ -4,12 +4,14 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from nvsgrasp.data.graspnet import load_scene
 from nvsgrasp.splat.scale import ScaledCamera
 from storage import ArtifactStore, codecs
 
 
+@pytest.mark.e2e  # a flow run end to end on a real Prefect server (not in `make check`)
 def test_a_half_scale_run_renders_scores_and_detects_at_half_size(prefect_api, smoke_dataset, tmp_path):
     from flows.nvs_grasp import run_pipeline
 

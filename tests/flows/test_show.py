@@ -22,6 +22,9 @@ from nvsgrasp.gripper import CATEGORY_COLORS, grasp_colors
 from nvsgrasp.postprocess import BRANCHES as POST_BRANCHES
 from storage import ArtifactStore, codecs
 
+# A flow run end to end on a real Prefect server: in `make test`, not in `make check`.
+pytestmark = pytest.mark.e2e
+
 BRANCHES = tuple(POST_BRANCHES)  # every declared branch: raw, nms, nms30, cluster
 PICTURE_LINK = re.compile(r"\]\(([^()\s]+\.png)\)")
 

@@ -17,6 +17,9 @@ from flows.progress import RunObserver
 from storage import ArtifactStore, codecs
 from tasks.stages import DETECT_VIEW
 
+# A flow run end to end on a real Prefect server: in `make test`, not in `make check`.
+pytestmark = pytest.mark.e2e
+
 GRID = {"num_real": [1], "num_novel": [0, 2], "strategies": ["dataset", "coverage"]}
 
 

@@ -1,0 +1,35 @@
+"""The ``synth`` command: a synthetic dataset in the GraspNet-1Billion layout."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+
+from flows.cli.console import progress_line
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from nvsgrasp.data.synthetic import generate_dataset
+
+    ids = generate_dataset(
+        args.out, num_scenes=args.scenes, seed=args.seed, width=args.width, height=args.height,
+        num_views=args.views, meshes_dir=args.meshes, depth_noise=args.depth_noise, progress=progress_line,
+    )
+    print(f"wrote {len(ids)} scene(s) to {Path(args.out).resolve()}")
+    if args.summary:
+        _print_dataset_summary(Path(args.out), ids)
+    return 0
+
+
+def _print_dataset_summary(root: Path, ids: Sequence[int]) -> None:
+    """One line per scene: objects, image size, views, depth coverage of view 0."""
+    from nvsgrasp.data.graspnet import load_scene
+
+    print(f"{'scene':>6} {'objects':>8} {'size':>10} {'views':>6} {'obj px (view 0)':>16}  object ids")
+    for sid in ids:
+        sc = load_scene(root, sid)
+        lab = sc.label(0)
+        frac = float((lab >= 0).mean())
+        print(f"{sid:>6} {len(sc.objects):>8} {sc.width:>4}x{sc.height:<5} {sc.num_views:>6} {frac:>15.1%}  "
+              f"{' '.join(str(o.object_id) for o in sc.objects)}")

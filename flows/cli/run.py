@@ -1,0 +1,133 @@
+"""The ``run`` and ``sweep`` commands: the flows in this process, then the run's table."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from flows.cli.console import progress_line
+from flows.errors import CLIError
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from nvsgrasp.config import build_config, read_overrides
+
+    # Validate the configuration before anything starts, so a typo fails in a second.
+    overrides = read_overrides(args.config, args.set or [])  # the YAML read and --set parsed once
+    build_config(args.profile, overrides, source=args.config or "config")
+    scenes = _parse_scene_ids(args.scenes)
+    from flows.nvs_grasp import run_pipeline
+    from flows.progress import RunObserver, TerminalProgress
+
+    observer = RunObserver() if args.quiet else TerminalProgress(sys.stderr)
+    result = run_pipeline(
+        dataset=args.dataset, scenes=scenes, num_scenes=args.num_scenes, profile=args.profile,
+        config=overrides, artifacts=args.artifacts, observer=observer, say=progress_line,
+    )
+    scenes_doc = result.get("scenes", {})
+    failed = {k: v.get("error") for k, v in scenes_doc.items() if v.get("status") != "completed"}
+    _print_run_table(result.get("report_dir"))
+    for sid, err in failed.items():
+        print(f"scene {sid} failed: {err}")
+    print(f"run.json: {result.get('run_json')}")
+    if result.get("report_dir"):
+        print(f"report:   {result['report_dir'].rstrip('/')}/report.md")
+    return 0 if not failed else 1
+
+
+def _parse_grid(text: str) -> dict[str, list] | str:
+    """``--grid``: ``demo``, ``full``, JSON, or ``M=1,3 N=0,4,16 strategies=dataset,coverage``."""
+
+    text = text.strip()
+    if text.startswith("{"):
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise CLIError(f"--grid {text!r}: not valid JSON ({exc})") from None
+    if "=" not in text:
+        return text
+    out: dict[str, list] = {}
+    for part in text.replace(";", " ").split():
+        key, sep, values = part.partition("=")
+        if not sep or not values:
+            raise CLIError(f"--grid {text!r}: expected KEY=V1,V2 ... (e.g. M=1,3 N=0,4,16 strategies=dataset)")
+        items = [v for v in values.split(",") if v]
+        out[key] = [int(v) if v.lstrip("-").isdigit() else v for v in items]
+    return out
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from nvsgrasp.config import build_config, read_overrides
+
+    overrides = read_overrides(args.config, args.set or [])
+    build_config(args.profile, overrides, source=args.config or "config")
+    from flows.progress import RunObserver, TerminalProgress
+    from flows.sweep import run_sweep
+
+    observer = RunObserver() if args.quiet else TerminalProgress(sys.stderr)
+    result = run_sweep(dataset=args.dataset, scenes=_parse_scene_ids(args.scenes), num_scenes=args.num_scenes,
+                       profile=args.profile, config=overrides, grid=_parse_grid(args.grid),
+                       camera_move_s=args.camera_move_s, branch=args.branch, artifacts=args.artifacts,
+                       observer=observer, say=progress_line)
+    failed = [(p["label"], s, e["error"]) for p in result.get("points", []) for s, e in p["scenes"].items()
+              if e["status"] != "completed"]
+    _print_upper_bound(result.get("report_dir"), args.branch)
+    for label, sid, err in failed:
+        print(f"grid point {label}, scene {sid} failed: {err}")
+    print("computed now: " + ", ".join(f"{v} {k}" for k, v in result.get("computed", {}).items()))
+    print(f"sweep.json: {result.get('sweep_json')}")
+    print(f"report:     {result.get('report_md')}")
+    return 0 if not failed else 1
+
+
+def _print_upper_bound(report_dir: str | None, branch: str) -> None:
+    """The sweep's upper-bound table for ``branch`` (median over scenes), from its Parquet."""
+    if not report_dir:
+        return
+    import pandas as pd
+
+    try:
+        ub = pd.read_parquet(f"{report_dir.rstrip('/')}/upper_bound.parquet")
+    except (FileNotFoundError, OSError):
+        return
+    if "branch" in ub.columns:
+        ub = ub[ub["branch"] == branch]
+    if ub.empty:
+        return
+    print(f"\nbranch {branch}, median over scenes (the report has every branch):")
+    print(ub.drop(columns=["branch"], errors="ignore").to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+
+
+def _parse_scene_ids(text: str | None) -> list[int] | None:
+    if not text:
+        return None
+    try:
+        return [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise CLIError(f"--scenes {text!r}: expected comma-separated scene ids, e.g. 0,3,7") from None
+
+
+def _print_run_table(report_dir: str | None) -> None:
+    """A short table: per branch and set, mean FC grasps and coverage over the finished scenes."""
+    if not report_dir:
+        return
+    import pandas as pd
+
+    try:
+        counts = pd.read_parquet(f"{report_dir.rstrip('/')}/counts.parquet")
+    except (FileNotFoundError, OSError):
+        return
+    if counts.empty:
+        print("no finished scenes")
+        return
+    n = counts["scene"].nunique()
+    print(f"\nmean over {n} scene(s): FC grasps, FC collision-free, covered objects / objects")
+    print(f"{'branch':<8} {'set':<11} {'grasps':>8} {'FC':>8} {'FC-cf':>8} {'covered':>8} {'coverage':>9}")
+    order = {"raw": 0, "nms": 1, "nms30": 2, "cluster": 3, "real": 0, "nvs": 1, "real+nvs": 2, "oracle": 3,
+             "real+oracle": 4}
+    g = counts.groupby(["branch", "set"], sort=False).mean(numeric_only=True).reset_index()
+    g = g.sort_values(["branch", "set"], key=lambda c: c.map(order).fillna(9))
+    for r in g.itertuples():
+        print(f"{r.branch:<8} {r.set:<11} {r.n_grasps:>8.1f} {r.n_fc:>8.1f} {r.n_fc_collision_free:>8.1f} "
+              f"{r.n_covered:>4.1f}/{r.n_objects:<3.0f} {r.coverage:>9.1%}")
