@@ -42,6 +42,7 @@ import numpy as np
 import pandas as pd
 
 from nvsgrasp.grasps import SETS, GraspSet, sets_for
+from nvsgrasp.splat.columns import METRIC_COLUMNS
 
 COUNT_COLUMNS = ["n_grasps", "n_fc", "n_fc_collision_free", "n_objects", "n_covered", "coverage",
                  "n_covered_collision_free", "n_fc_novel", "n_covered_novel_only", "n_fc_collision_free_novel",
@@ -56,12 +57,6 @@ CONTRIBUTION_READINGS = {
     "provenance": ("fc_novel", "covered_novel_only"),
     "provenance, collision-free": ("fc_collision_free_novel", "covered_collision_free_novel_only"),
 }
-#: The render stage's metrics, the columns of its metrics table after view_id and kind (storage.codecs).
-METRIC_COLUMNS = ["psnr", "ms_ssim", "lpips", "depth_l1", "psnr_seen", "depth_l1_seen", "seen_fraction"]
-#: What the render stage also writes to its metrics table (docs/formats.md), optional on read (older
-#: render artifacts lack them): ``hole_fraction`` (float64, SplaTAM eval_nvs's holes), ``nvs_eval``
-#: (bool, a novel view that eval_nvs's hole rule keeps) and ``lpips_note`` (string, why LPIPS is NaN).
-EXTRA_METRIC_COLUMNS = ["depth_l1_acc", "hole_fraction", "nvs_eval", "lpips_note"]
 
 
 @dataclass(frozen=True)

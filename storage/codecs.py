@@ -17,7 +17,7 @@ import pyarrow as pa
 
 from nvsgrasp.evaluate.coverage import SUMMARY_COLUMNS
 from nvsgrasp.grasps import GRASPNET_COLUMNS, PROVENANCE_COLUMNS, GraspSet
-from nvsgrasp.report import METRIC_COLUMNS
+from nvsgrasp.splat.columns import METRIC_COLUMNS
 from nvsgrasp.views import VIEW_COLUMNS, poses_from_column
 from storage.store import ArtifactError, ArtifactRef, ArtifactStore
 

@@ -8,39 +8,38 @@ Public entry points (numpy in, numpy out):
 * :func:`image_metrics` (PSNR, MS-SSIM, LPIPS when given the network, depth L1, holes; SplaTAM's definitions)
 * :func:`score_renders` -> :class:`RenderScores` (a scene's renders against the dataset: metrics, seen masks)
 * :func:`rasterize` (differentiable torch rasterizer, one view)
-* :func:`rasterize_numba` (the same, compiled for the CPU; imported on first use, so importing this
-  package does not load numba)
+* :func:`rasterize_numba` (the same, compiled for the CPU)
+
+Each name is imported from its module on first use, so importing the package (or a light module of
+it, such as :mod:`nvsgrasp.splat.columns`, the render metrics' schema that storage reads) loads
+neither torch nor numba.
 
 See docs/splat.md.
 """
 
-from nvsgrasp.splat.fit import FitResult, fit_splat
-from nvsgrasp.splat.metrics import image_metrics, seen_mask
-from nvsgrasp.splat.model import PARAM_KEYS, init_gaussians
-from nvsgrasp.splat.rasterize import rasterize
-from nvsgrasp.splat.render import RenderResult, render_splat
-from nvsgrasp.splat.scoring import RenderScores, score_renders
+from __future__ import annotations
 
-__all__ = [
-    "PARAM_KEYS",
-    "FitResult",
-    "RenderResult",
-    "RenderScores",
-    "fit_splat",
-    "image_metrics",
-    "init_gaussians",
-    "rasterize",
-    "rasterize_numba",
-    "render_splat",
-    "score_renders",
-    "seen_mask",
+from importlib import import_module
+from typing import Any
+
+#: Each public name -> the module of this package that defines it.
+_HOME = {
+    "FitResult": "fit", "fit_splat": "fit",
+    "image_metrics": "metrics", "seen_mask": "metrics",
+    "PARAM_KEYS": "model", "init_gaussians": "model",
+    "rasterize": "rasterize", "rasterize_numba": "rasterize_numba",
+    "RenderResult": "render", "render_splat": "render",
+    "RenderScores": "scoring", "score_renders": "scoring",
+}
+__all__ = [  # noqa: RUF022 (as _HOME)
+    "FitResult", "fit_splat", "image_metrics", "seen_mask", "PARAM_KEYS", "init_gaussians", "rasterize",
+    "rasterize_numba", "RenderResult", "render_splat", "RenderScores", "score_renders",
 ]
+if set(__all__) != set(_HOME):
+    raise RuntimeError("nvsgrasp.splat: __all__ and _HOME disagree")
 
 
-def __getattr__(name: str):
-    # rasterize_numba imports numba (and compiles or loads its kernels) only when first asked for.
-    if name == "rasterize_numba":
-        from nvsgrasp.splat.rasterize_numba import rasterize_numba
-
-        return rasterize_numba
+def __getattr__(name: str) -> Any:
+    if name in _HOME:
+        return getattr(import_module(f"nvsgrasp.splat.{_HOME[name]}"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -15,8 +15,8 @@ import numpy as np
 import pandas as pd
 
 from nvsgrasp.config import SplatRenderConfig
-from nvsgrasp.report import EXTRA_METRIC_COLUMNS
-from nvsgrasp.report import METRIC_COLUMNS as RENDER_METRICS  # the metrics table's columns, one home
+from nvsgrasp.splat.columns import EXTRA_METRIC_COLUMNS
+from nvsgrasp.splat.columns import METRIC_COLUMNS as RENDER_METRICS
 from nvsgrasp.splat.lpips import MIN_SIDE as LPIPS_MIN_SIDE
 from nvsgrasp.splat.metrics import image_metrics, seen_mask
 
