@@ -29,9 +29,9 @@ from prefect.artifacts import create_progress_artifact, create_table_artifact, u
 from prefect.states import Completed
 
 from flows import progress
-from flows.prefect_server import on_server_lost, prefect_api
+from flows.prefect_server import prefect_api
 from flows.runners import check_cluster, make_task_runner
-from flows.scheduler import Scheduler, StageGraph, all_branches, out_of_space, record_unfinished
+from flows.scheduler import Scheduler, all_branches, out_of_space
 from nvsgrasp.config import PipelineConfig, ProfileName, build_config, config_to_dict, merge_overrides
 from nvsgrasp.readings import Reading, alternative_readings, base_reading, prerequisites
 from storage import ArtifactRef, ArtifactStore, make_run_key, scene_dir_name, write_run
@@ -174,11 +174,9 @@ def nvs_grasp(
     lost = contextlib.ExitStack()  # while the scheduler runs and until run.json is written
     with lost:
         with make_task_runner(cfg.run) as runner:
-            stages = StageGraph(runner, artifacts, inputs, branches)
-            sched = Scheduler(stages, cfg.run.max_scenes_in_flight, stages.check())
-            lost.enter_context(on_server_lost(lambda reason: record_unfinished(
-                store, sched, reason, lambda: _run_doc(run_key, dataset_root, profile, cfg, sched, readings, None),
-                write_run)))
+            sched = Scheduler.for_stages(runner, artifacts, inputs, branches, cfg.run.max_scenes_in_flight)
+            lost.enter_context(sched.records_on_server_lost(
+                store, lambda: _run_doc(run_key, dataset_root, profile, cfg, sched, readings, None), write_run))
             for scene in inputs:
                 sched.add(scene, scene, cfg)
 

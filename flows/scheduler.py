@@ -24,6 +24,7 @@ from collections.abc import Callable, Iterable, Sequence
 from typing import Any, Protocol
 
 from flows import progress
+from flows.prefect_server import on_server_lost
 from storage import ArtifactRef, ArtifactStore
 from storage.store import DiskFull, is_disk_full, mib
 from tasks import graph
@@ -121,6 +122,19 @@ class Scheduler:
         self.active: set[str] = set()
         self.events: queue.Queue = queue.Queue()
         self._followers: dict[str, list[str]] = {}  # item -> the items queued when it finishes
+
+    @classmethod
+    def for_stages(cls, runner: Any, artifacts: str, inputs: dict[str, SceneInput], branches: Sequence[str],
+                   max_in_flight: int) -> Scheduler:
+        """The flows' scheduler: the stage graph on ``runner``, checked while it waits if the runner can be."""
+        stages = StageGraph(runner, artifacts, inputs, branches)
+        return cls(stages, max_in_flight, stages.check())
+
+    def records_on_server_lost(self, store: ArtifactStore, make_doc: Callable[[], dict],
+                               write: Callable[[ArtifactStore, dict], str], record: str = "run.json") -> Any:
+        """A context: while it is open, a lost Prefect server (flows.prefect_server.ServerWatch) writes
+        ``record`` with what finished (:func:`record_unfinished`) before the command ends."""
+        return on_server_lost(lambda reason: record_unfinished(store, self, reason, make_doc, write, record))
 
     # ------------------------------------------------------------------ items
     def add(self, item: str, scene: str, cfg: Any, first: bool = False, after: str | None = None) -> None:

@@ -28,9 +28,8 @@ from prefect.states import Completed
 
 from flows import progress
 from flows.nvs_grasp import check_inputs, prepare_scenes, run_in_process
-from flows.prefect_server import on_server_lost
 from flows.runners import check_cluster, make_task_runner
-from flows.scheduler import Scheduler, StageGraph, all_branches, out_of_space, record_unfinished
+from flows.scheduler import Scheduler, all_branches, out_of_space
 from nvsgrasp.config import ProfileName, build_config, config_to_dict, merge_overrides
 from storage.store import is_disk_full
 from storage.sweeps import make_sweep_key, write_sweep
@@ -133,10 +132,8 @@ def nvs_grasp_sweep(
     lost = contextlib.ExitStack()  # while the scheduler runs and until sweep.json is written
     with lost:
         with make_task_runner(cfg.run) as runner:
-            stages = StageGraph(runner, artifacts, inputs, branches)
-            sched = Scheduler(stages, cfg.run.max_scenes_in_flight, stages.check())
-            lost.enter_context(on_server_lost(lambda reason: record_unfinished(
-                store, sched, reason, lambda: make_doc(None), write_sweep, "sweep.json")))
+            sched = Scheduler.for_stages(runner, artifacts, inputs, branches, cfg.run.max_scenes_in_flight)
+            lost.enter_context(sched.records_on_server_lost(store, lambda: make_doc(None), write_sweep, "sweep.json"))
             for (s, _m), chain in chains.items():
                 for prev, it in zip([None, *chain[:-1]], chain):
                     sched.add(it, s, point_cfgs[it.split(" · ", 1)[1]], after=prev)
