@@ -12,8 +12,10 @@ failed; the other items go on. A failure for want of space (storage.store.DiskFu
 admission and submission: every later write would fail too.
 
 The flows decide what comes next when an item finishes (``on_finished``): ``nvs-grasp`` adds a
-scene's readings once its base finished, the sweep the next grid point of a chain. Nothing here
-imports Prefect; the tests drive it with a plain thread pool (tests/flows/test_scheduler.py).
+scene's readings once its base finished, the sweep the next grid point of a chain. :class:`Scheduler`
+uses no Prefect API (only :class:`StageGraph` hands tasks to a Prefect task runner; the module
+still loads Prefect through tasks/), so the tests drive it with a toy graph on a plain thread pool
+(tests/flows/test_scheduler.py).
 """
 
 from __future__ import annotations
