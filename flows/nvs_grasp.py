@@ -199,14 +199,8 @@ def nvs_grasp(
         scene_failed = {s: e for s, e in sched.failed.items() if s in inputs}
         completed = {s: sched.refs[s] for s in sorted(sched.completed) if s in inputs}
         meta = {"run": run_key, "dataset": dataset_root, "profile": profile}
-        if sched.disk_full is None:
-            try:
-                out = reduce_task(artifacts, run_key, completed, scene_failed, branches, meta,
-                                  _reading_refs(sched, base, readings, completed))
-            except Exception as exc:
-                if not is_disk_full(exc):
-                    raise
-                sched.disk_full = exc
+        out = sched.unless_disk_full(lambda: reduce_task(artifacts, run_key, completed, scene_failed, branches, meta,
+                                                         _reading_refs(sched, base, readings, completed)))
         if sched.disk_full is not None:
             observer.run_finished()
             raise out_of_space(store, sched, lambda: _run_doc(run_key, dataset_root, profile, cfg, sched, readings, None),

@@ -138,6 +138,19 @@ class Scheduler:
         ``record`` with what finished (:func:`record_unfinished`) before the command ends."""
         return on_server_lost(lambda reason: record_unfinished(store, self, reason, make_doc, write, record))
 
+    def unless_disk_full(self, fn: Callable[[], Any]) -> Any:
+        """``fn()`` (a flow's reduce) unless the disk is already full, else None; a full disk during
+        it is recorded in ``disk_full`` like a stage's (and None returned), any other failure raises."""
+        if self.disk_full is not None:
+            return None
+        try:
+            return fn()
+        except Exception as exc:
+            if not is_disk_full(exc):
+                raise
+            self.disk_full = exc
+            return None
+
     # ------------------------------------------------------------------ items
     def add(self, item: str, scene: str, cfg: Any, first: bool = False, after: str | None = None) -> None:
         """Queue ``item`` (``first``: ahead of the queue, e.g. a reading of a scene that just finished).

@@ -31,7 +31,6 @@ from flows.nvs_grasp import check_inputs, prepare_scenes, run_in_process
 from flows.runners import check_cluster, make_task_runner
 from flows.scheduler import Scheduler, all_branches, out_of_space
 from nvsgrasp.config import ProfileName, build_config, config_to_dict, merge_overrides
-from storage.store import is_disk_full
 from storage.sweeps import make_sweep_key, write_sweep
 from tasks.common import logger
 from tasks.plan import Planned, computed_since, fingerprint_of, item_keys, plan_counts, plan_text
@@ -144,13 +143,8 @@ def nvs_grasp_sweep(
         computed["per-view detections"] = len({(s, k) for s, _, k in store.iter_artifacts(stage=DETECT_VIEW)} - views_before)
         meta = {"sweep": sweep_key, "dataset": dataset_root, "profile": profile, "scenes": len(inputs)}
 
-        if sched.disk_full is None:
-            try:
-                out = sweep_reduce_task(artifacts, sweep_key, point_docs, branches, grid_doc, camera_move_s, branch, meta)
-            except Exception as exc:
-                if not is_disk_full(exc):
-                    raise
-                sched.disk_full = exc
+        out = sched.unless_disk_full(lambda: sweep_reduce_task(artifacts, sweep_key, point_docs, branches, grid_doc,
+                                                               camera_move_s, branch, meta))
         if sched.disk_full is not None:
             observer.run_finished()
             raise out_of_space(store, sched, lambda: make_doc(None), write_sweep, "sweep.json")

@@ -170,3 +170,14 @@ def test_a_chain_runs_one_link_at_a_time_whatever_its_links_do(pool):
     assert span["x1"][1] <= span["x2"][0] and span["x2"][1] <= span["x3"][0] and span["y1"][1] <= span["y2"][0]
     with pytest.raises(ValueError, match="was not added"):
         sched.add("z", "z", "z", after="nope")
+
+
+def test_the_reduce_runs_unless_the_disk_is_full_and_a_full_disk_in_it_is_recorded(pool):
+    sched = Scheduler(ToyGraph(pool), max_in_flight=1)
+    assert sched.unless_disk_full(lambda: "report") == "report"
+    with pytest.raises(RuntimeError, match="not a full disk"):
+        sched.unless_disk_full(lambda: (_ for _ in ()).throw(RuntimeError("not a full disk")))
+    full = DiskFull("artifacts /r: no space left on device writing the report", needed=10)
+    assert sched.unless_disk_full(lambda: (_ for _ in ()).throw(full)) is None and sched.disk_full is full
+    called = []
+    assert sched.unless_disk_full(lambda: called.append(1)) is None and not called  # full: not run at all
