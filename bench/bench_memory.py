@@ -155,6 +155,7 @@ def child_raster(root: Path, step: int, backward_mib: float | None) -> None:
     from nvsgrasp.geometry import invert
     from nvsgrasp.splat import init_gaussians
     from nvsgrasp.splat.model import PARAM_KEYS
+    from nvsgrasp.splat.raster_types import Gaussians, RasterCamera
     from nvsgrasp.splat.rasterize import rasterize
     from nvsgrasp.splat.render import saved_elements
 
@@ -172,8 +173,8 @@ def child_raster(root: Path, step: int, backward_mib: float | None) -> None:
     base = _rss_mb()
     t0 = time.perf_counter()
     budget = None if backward_mib is None else saved_elements(cfg)
-    out = rasterize(*[t[k] for k in PARAM_KEYS], torch.as_tensor(invert(sc.poses[v])), torch.as_tensor(K), W, H,
-                    near=cfg.near_m, tile=cfg.tile_size, max_saved_elements=budget)
+    out = rasterize(Gaussians.of(t), RasterCamera(torch.as_tensor(invert(sc.poses[v])), torch.as_tensor(K), W, H,
+                                                  near=cfg.near_m), tile=cfg.tile_size, max_saved_elements=budget)
     gt = torch.as_tensor(rgb).float() / 255
     loss = (out.rgb - gt).abs().mean() + (out.depth - torch.as_tensor(depth)).abs().mean()
     loss.backward()

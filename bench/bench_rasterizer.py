@@ -37,6 +37,7 @@ from bench.bench_splat import _dataset, _init_from_views, _tensors
 from nvsgrasp.config import SplatConfig
 from nvsgrasp.geometry import invert
 from nvsgrasp.splat.model import concat_params
+from nvsgrasp.splat.raster_types import Gaussians, RasterCamera
 from nvsgrasp.splat.rasterize import rasterize
 from nvsgrasp.splat.render import saved_elements
 
@@ -53,7 +54,7 @@ def _first_call_s() -> tuple[float, str]:
     for t in tens:
         t.requires_grad_(True)
     K = torch.tensor([[40.0, 0, 31.5], [0, 40.0, 23.5], [0, 0, 1]])
-    out = rn.rasterize_numba(*tens, torch.eye(4), K, 64, 48)
+    out = rn.rasterize_numba(Gaussians(*tens), RasterCamera(torch.eye(4), K, 64, 48))
     (out.rgb.sum() + out.depth.sum() + out.alpha.sum()).backward()
     seconds = time.perf_counter() - t0
     stats = [v.stats for v in vars(rn).values() if hasattr(v, "stats") and hasattr(v, "py_func")]
@@ -66,20 +67,20 @@ def _first_call_s() -> tuple[float, str]:
 def _runners(tens, T, K, W, H, torch_budget):
     from nvsgrasp.splat.rasterize_numba import rasterize_numba
 
-    def torch_fn(*a):
-        return rasterize(*a, max_saved_elements=torch_budget)
+    def torch_fn(gaussians, camera):
+        return rasterize(gaussians, camera, max_saved_elements=torch_budget)
 
     def fwd(fn):
         def run():
             with torch.no_grad():
-                fn(*tens, T, K, W, H)
+                fn(Gaussians(*tens), RasterCamera(T, K, W, H))
         return run
 
     def fwd_bwd(fn):
         def run():
             for t in tens:
                 t.grad = None
-            out = fn(*tens, T, K, W, H)
+            out = fn(Gaussians(*tens), RasterCamera(T, K, W, H))
             (out.rgb.sum() + out.depth.sum() + out.alpha.sum()).backward()
         return run
 
@@ -103,8 +104,8 @@ def _compare(title: str, tens, T, K, W, H, reps: int, torch_budget: int | None) 
             wall[key].append(time.perf_counter() - t0)
             cpu[key].append(time.process_time() - c0)
     with torch.no_grad():
-        a = rasterize(*tens, T, K, W, H, max_saved_elements=torch_budget)
-        b = rasterize_numba(*tens, T, K, W, H)
+        a = rasterize(Gaussians(*tens), RasterCamera(T, K, W, H), max_saved_elements=torch_budget)
+        b = rasterize_numba(Gaussians(*tens), RasterCamera(T, K, W, H))
     print(f"Gaussians {tens[0].shape[0]:,}, visible {a.projected.index.numel():,}; tile-Gaussian pairs torch {a.pairs:,} "
           f"(8-px tiles), numba {b.pairs:,} (8-px tiles); {reps} alternating repetitions after one warm-up")
     print("pass    | torch median / min ms | numba median / min ms | torch/numba (median, min) | numba CPU ms")

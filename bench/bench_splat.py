@@ -33,6 +33,7 @@ from nvsgrasp.splat import fit_splat, image_metrics, init_gaussians, render_spla
 from nvsgrasp.splat._dense import rasterize_dense
 from nvsgrasp.splat.metrics import seen_mask
 from nvsgrasp.splat.model import PARAM_KEYS, concat_params
+from nvsgrasp.splat.raster_types import Gaussians, RasterCamera
 from nvsgrasp.splat.rasterize import rasterize
 from nvsgrasp.views import novel_dataset_view_ids, real_view_ids
 
@@ -80,9 +81,9 @@ def _fwd_bwd(tensors, T, K, W, H, dense=False):
         for t in tensors:
             t.grad = None
         if dense:
-            img = rasterize_dense(*tensors, T, K, W, H)
+            img = rasterize_dense(Gaussians(*tensors), RasterCamera(T, K, W, H))
         else:
-            out = rasterize(*tensors, T, K, W, H)
+            out = rasterize(Gaussians(*tensors), RasterCamera(T, K, W, H))
             img = torch.cat([out.rgb, out.depth[..., None], out.alpha[..., None]], -1)
         img.sum().backward()
 
@@ -92,7 +93,7 @@ def _fwd_bwd(tensors, T, K, W, H, dense=False):
 def _fwd(tensors, T, K, W, H):
     def run():
         with torch.no_grad():
-            rasterize(*tensors, T, K, W, H)
+            rasterize(Gaussians(*tensors), RasterCamera(T, K, W, H))
 
     return run
 
@@ -197,7 +198,7 @@ def section_scale(sc, reps: int) -> None:
         Kt = torch.tensor(K)
         tens = _tensors(src, n)
         with torch.no_grad():
-            o = rasterize(*tens, T, Kt, W, H)
+            o = rasterize(Gaussians(*tens), RasterCamera(T, Kt, W, H))
         f = _time(_fwd(tens, T, Kt, W, H), reps)
         fb = _time(_fwd_bwd(tens, T, Kt, W, H), reps)
         print(f"{n} | {W}x{H} | {o.pairs} | {o.elements} | {f[0] * 1000:.0f}/{f[1] * 1000:.0f} | "

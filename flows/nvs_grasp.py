@@ -21,106 +21,155 @@ from __future__ import annotations
 import contextlib
 import os
 from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
 from prefect import flow
 from prefect.artifacts import create_progress_artifact, create_table_artifact, update_progress_artifact
-from prefect.states import Completed
 
 from flows import progress
-from flows.prefect_server import prefect_api
+from flows.common import (
+    RunFailed,
+    check_inputs,
+    final_state,
+    prepare_scenes,
+    reduce_and_record,
+    run_in_process,
+)
 from flows.runners import check_cluster, make_task_runner
-from flows.scheduler import Scheduler, all_branches, out_of_space
+from flows.scheduler import Scheduler, all_branches
 from nvsgrasp.config import PipelineConfig, ProfileName, build_config, config_to_dict, merge_overrides
 from nvsgrasp.readings import Reading, alternative_readings, base_reading, prerequisites
-from storage import ArtifactRef, ArtifactStore, make_run_key, scene_dir_name, write_run
+from storage import ArtifactRef, ArtifactStore, make_run_key, write_run
 from storage.runs import list_runs, read_run
 from storage.store import DiskFull, is_disk_full, mib
 from tasks.common import SceneInput, logger
-from tasks.dataset import dataset_task
 from tasks.reduce import reduce_task, write_report
 
 
-class ScenesFailed(RuntimeError):
+class ScenesFailed(RunFailed):
     """Every scene of the run failed; ``result`` holds run.json's content (each scene's error)."""
-
-    def __init__(self, message: str, result: dict | None = None) -> None:
-        super().__init__(message)
-        self.result = result
-
-
-def _select_scenes(dataset_root: str, scenes: list[int] | None, num_scenes: int | None) -> list[int]:
-    from nvsgrasp.data.graspnet import list_scenes
-
-    present = list_scenes(dataset_root)
-    if scenes:
-        missing = sorted({int(s) for s in scenes} - set(present))
-        if missing:
-            raise ValueError(f"scenes {missing}: not in dataset {dataset_root} (has {present[:10]}"
-                             f"{' ...' if len(present) > 10 else ''})")
-        return sorted({int(s) for s in scenes})
-    if num_scenes is not None:
-        if num_scenes < 1:
-            raise ValueError(f"num_scenes must be >= 1, got {num_scenes}")
-        return present[:num_scenes]
-    return present
-
-
-def prepare_scenes(dataset: str, scenes: list[int] | None, num_scenes: int | None, cfg: PipelineConfig,
-                   artifacts: str) -> tuple[ArtifactStore, str, dict[str, SceneInput]]:
-    """(store, dataset root, scene dir name -> SceneInput) of a flow's scenes: the synthetic dataset is
-    generated first (the dataset task) when ``dataset == "synthetic"``; the flows' shared start."""
-    store = ArtifactStore(artifacts)
-    n_synth = num_scenes or (max(scenes) + 1 if scenes else cfg.dataset.synthetic_scenes)
-    dataset_root = dataset_task(store.root, dataset, cfg.dataset, n_synth)
-    if dataset == "synthetic" and not scenes and num_scenes is None:
-        num_scenes = cfg.dataset.synthetic_scenes
-    ids = _select_scenes(dataset_root, scenes, num_scenes)
-    if not ids:
-        raise ValueError(f"dataset {dataset_root}: no scenes to run")
-    return store, dataset_root, {scene_dir_name(i): SceneInput(dataset_root, i, cfg.dataset.camera) for i in ids}
-
-
-def run_in_process(flow_fn: Callable[..., Any], failed_type: type, observer: progress.RunObserver | None,
-                   say: Callable[[str], None], **params: Any) -> dict:
-    """Run a flow in this process against the Prefect API of :func:`flows.prefect_server.prefect_api`;
-    its result, also when it failed with ``failed_type`` (which carries it); other failures raise."""
-    with prefect_api(say=say), progress.observing(observer or progress.RunObserver()):
-        state = flow_fn(**params, return_state=True)
-    value = state.result(raise_on_failure=False)
-    if isinstance(value, failed_type) and getattr(value, "result", None) is not None:
-        return value.result
-    if isinstance(value, BaseException):
-        raise value
-    return value
 
 
 def _reading_item(scene: str, reading: Reading) -> str:
     return f"{scene} · {reading.name}"
 
 
-def _run_doc(run_key: str, dataset_root: str, profile: str, cfg: PipelineConfig, sched: Scheduler,
-             readings: list[Reading], report_path: str | None) -> dict:
+@dataclass(frozen=True)
+class RunPlan:
+    """What a run covers, fixed before any stage runs: its scenes, config, key and readings."""
+
+    store: ArtifactStore
+    dataset_root: str
+    inputs: dict[str, SceneInput]
+    profile: str
+    cfg: PipelineConfig
+    run_key: str
+    branches: list[str]
+    base: Reading
+    readings: list[Reading]
+    reading_cfgs: list[tuple[Reading, PipelineConfig]]
+
+    @property
+    def n_items(self) -> int:
+        return len(self.inputs) * (1 + len(self.readings))
+
+    def meta(self) -> dict[str, str]:
+        return {"run": self.run_key, "dataset": self.dataset_root, "profile": self.profile}
+
+
+def _plan(dataset: str, scenes: list[int] | None, num_scenes: int | None, profile: str,
+          config: dict[str, Any] | None, artifacts: str) -> RunPlan:
+    cfg = build_config(profile, config or {}, source="flow parameter 'config'")
+    try:
+        store, dataset_root, inputs = prepare_scenes(dataset, scenes, num_scenes, cfg, artifacts)
+    except Exception as exc:
+        if not is_disk_full(exc):
+            raise
+        free = ArtifactStore(artifacts).free_bytes()
+        raise DiskFull(f"artifacts {artifacts}: no space left on device while preparing the dataset ({mib(free)} "
+                       "free); no scene was run and no run.json written") from exc
+    readings = alternative_readings(cfg) if cfg.run.readings else []
+    reading_cfgs = [(r, build_config(profile, merge_overrides(config or {}, r.overrides), source=f"reading {r.name}"))
+                    for r in readings]
+    run_key = make_run_key(dataset_root, list(inputs), profile, config_to_dict(cfg))
+    plan = RunPlan(store, dataset_root, inputs, profile, cfg, run_key, all_branches(), base_reading(cfg), readings,
+                   reading_cfgs)
+    logger().info("run %s: %d scene(s) of %s, profile %s, artifacts %s", run_key, len(inputs), dataset_root, profile,
+                  store.root)
+    return plan
+
+
+def _run(plan: RunPlan, lost: contextlib.ExitStack) -> Scheduler:
+    """Every scene's stage graph, then each of its readings as soon as the readings it builds on are done."""
+    ui_progress = create_progress_artifact(progress=0.0, key="nvs-grasp-progress",
+                                           description=f"scenes finished of {len(plan.inputs)} (run {plan.run_key})")
+    progress.current().run_started(plan.run_key, [*plan.inputs, *(_reading_item(s, r) for r in plan.readings
+                                                                  for s in plan.inputs)])
+    with make_task_runner(plan.cfg.run) as runner:
+        sched = Scheduler.for_stages(runner, plan.store.root, plan.inputs, plan.branches,
+                                     plan.cfg.run.max_scenes_in_flight)
+        lost.enter_context(sched.records_on_server_lost(plan.store, lambda: _run_doc(plan, sched, None), write_run))
+        for scene in plan.inputs:
+            sched.add(scene, scene, plan.cfg)
+
+        def finished(item: str) -> None:
+            done = len(sched.completed) + len(sched.failed)
+            scene = sched.items[item][0]
+            if scene in sched.failed:  # a failed scene has no readings: count them as done
+                done += len(plan.readings) if item == scene else 0
+            update_progress_artifact(ui_progress, progress=100.0 * done / plan.n_items)
+            if scene in sched.failed:
+                return
+            for r, rcfg in plan.reading_cfgs:  # the scene's readings whose prerequisites are done, next
+                it = _reading_item(scene, r)
+                before = [_reading_item(scene, p) for p in prerequisites(r, plan.readings)]
+                if it not in sched.items and all(b in sched.items and sched.finished(b) for b in before):
+                    sched.add(it, scene, rcfg, first=True)
+
+        sched.run(plan.n_items, finished)
+    return sched
+
+
+def _completed(plan: RunPlan, sched: Scheduler) -> dict[str, dict[str, ArtifactRef]]:
+    return {s: sched.refs[s] for s in sorted(sched.completed) if s in plan.inputs}
+
+
+def _reduce(plan: RunPlan, sched: Scheduler) -> dict:
+    """The report over the finished scenes, with every reading's (the base reading first)."""
+    completed = _completed(plan, sched)
+    readings: list[dict[str, Any]] = [{"fc_mode": plan.base.fc_mode, "widths": plan.base.widths,
+                                       "scenes": completed}]
+    for r in plan.readings:
+        readings.append({"fc_mode": r.fc_mode, "widths": r.widths,
+                         "scenes": {s: sched.refs[_reading_item(s, r)] for s in completed
+                                    if _reading_item(s, r) in sched.completed}})
+    failed = {s: e for s, e in sched.failed.items() if s in plan.inputs}
+    return reduce_task(plan.store.root, plan.run_key, completed, failed, plan.branches, plan.meta(), readings)
+
+
+def _run_doc(plan: RunPlan, sched: Scheduler, report_path: str | None) -> dict:
+    """run.json: the run's facts and config, every scene's and reading's status and artifacts."""
     ids = sorted(item for item in sched.items if sched.items[item][0] == item)  # the base items: the scenes
     scenes = {s: sched.entry(s) for s in ids}
     alt = [{"fc_mode": r.fc_mode, "widths": r.widths, "overrides": dict(r.overrides),
             "scenes": {s: sched.entry(_reading_item(s, r)) for s in ids if _reading_item(s, r) in sched.items}}
-           for r in readings]
-    return {"run_key": run_key, "created": datetime.now(UTC).isoformat(timespec="seconds"),
-            "dataset": dataset_root, "profile": profile, "config": config_to_dict(cfg), "scenes": scenes,
-            "readings": alt, "report": report_path}
+           for r in plan.readings]
+    return {"run_key": plan.run_key, "created": datetime.now(UTC).isoformat(timespec="seconds"),
+            "dataset": plan.dataset_root, "profile": plan.profile, "config": config_to_dict(plan.cfg),
+            "scenes": scenes, "readings": alt, "report": report_path}
 
 
-def _reading_refs(sched: Scheduler, base: Reading, readings: list[Reading],
-                  completed: dict[str, dict[str, ArtifactRef]]) -> list[dict[str, Any]]:
-    """Every reading's finished scenes for the report (tasks.reduce.write_report), the base reading first."""
-    out: list[dict[str, Any]] = [{"fc_mode": base.fc_mode, "widths": base.widths, "scenes": completed}]
-    for r in readings:
-        out.append({"fc_mode": r.fc_mode, "widths": r.widths,
-                    "scenes": {s: sched.refs[_reading_item(s, r)] for s in completed
-                               if _reading_item(s, r) in sched.completed}})
-    return out
+def _failures(plan: RunPlan, sched: Scheduler) -> str:
+    """One line naming the failed scenes and reading runs with their errors ("" when none failed)."""
+    n_scenes = len(plan.inputs)
+    scene_failed = sorted((s, e) for s, e in sched.failed.items() if s in plan.inputs)
+    reading_failed = sorted((s, e) for s, e in sched.failed.items() if s not in plan.inputs)
+    return "; ".join(
+        f"{len(fails)} of {n} {what} failed: " + ", ".join(f"{s} ({e.splitlines()[0][:200]})" for s, e in fails)
+        for what, n, fails in (("scene(s)", n_scenes, scene_failed),
+                               ("reading run(s)", plan.n_items - n_scenes, reading_failed)) if fails)
 
 
 @flow(name="nvs-grasp", log_prints=True)
@@ -145,85 +194,18 @@ def nvs_grasp(
     Returns:
         run.json's content plus ``run_json`` and ``report_dir`` (paths).
     """
-    cfg = build_config(profile, config or {}, source="flow parameter 'config'")
-    try:
-        store, dataset_root, inputs = prepare_scenes(dataset, scenes, num_scenes, cfg, artifacts)
-    except Exception as exc:
-        if not is_disk_full(exc):
-            raise
-        free = ArtifactStore(artifacts).free_bytes()
-        raise DiskFull(f"artifacts {artifacts}: no space left on device while preparing the dataset ({mib(free)} "
-                       "free); no scene was run and no run.json written") from exc
-    artifacts = store.root  # absolute, so worker processes and threads agree
-    ids = [si.scene_id for si in inputs.values()]
-    log = logger()
-    run_key = make_run_key(dataset_root, list(inputs), profile, config_to_dict(cfg))
-    branches = all_branches()
-    log.info("run %s: %d scene(s) of %s, profile %s, artifacts %s", run_key, len(ids), dataset_root, profile,
-             artifacts)
-
-    base = base_reading(cfg)
-    readings = alternative_readings(cfg) if cfg.run.readings else []
-    reading_cfgs = [(r, build_config(profile, merge_overrides(config or {}, r.overrides), source=f"reading {r.name}"))
-                    for r in readings]
-    n_items = len(ids) * (1 + len(readings))
-    ui_progress = create_progress_artifact(progress=0.0, key="nvs-grasp-progress",
-                                           description=f"scenes finished of {len(ids)} (run {run_key})")
-    observer = progress.current()
-    observer.run_started(run_key, [*inputs, *(_reading_item(s, r) for r in readings for s in inputs)])
-    lost = contextlib.ExitStack()  # while the scheduler runs and until run.json is written
-    with lost:
-        with make_task_runner(cfg.run) as runner:
-            sched = Scheduler.for_stages(runner, artifacts, inputs, branches, cfg.run.max_scenes_in_flight)
-            lost.enter_context(sched.records_on_server_lost(
-                store, lambda: _run_doc(run_key, dataset_root, profile, cfg, sched, readings, None), write_run))
-            for scene in inputs:
-                sched.add(scene, scene, cfg)
-
-            def finished(item: str) -> None:
-                done = len(sched.completed) + len(sched.failed)
-                scene = sched.items[item][0]
-                if scene in sched.failed:  # a failed scene has no readings: count them as done
-                    done += len(readings) if item == scene else 0
-                update_progress_artifact(ui_progress, progress=100.0 * done / n_items)
-                if scene in sched.failed:
-                    return
-                for r, rcfg in reading_cfgs:  # the scene's readings whose prerequisites are done, next
-                    it = _reading_item(scene, r)
-                    before = [_reading_item(scene, p) for p in prerequisites(r, readings)]
-                    if it not in sched.items and all(b in sched.items and sched.finished(b) for b in before):
-                        sched.add(it, scene, rcfg, first=True)
-
-            sched.run(n_items, finished)
-
-        scene_failed = {s: e for s, e in sched.failed.items() if s in inputs}
-        completed = {s: sched.refs[s] for s in sorted(sched.completed) if s in inputs}
-        meta = {"run": run_key, "dataset": dataset_root, "profile": profile}
-        out = sched.unless_disk_full(lambda: reduce_task(artifacts, run_key, completed, scene_failed, branches, meta,
-                                                         _reading_refs(sched, base, readings, completed)))
-        if sched.disk_full is not None:
-            observer.run_finished()
-            raise out_of_space(store, sched, lambda: _run_doc(run_key, dataset_root, profile, cfg, sched, readings, None),
-                               write_run)
-        doc = _run_doc(run_key, dataset_root, profile, cfg, sched, readings, out["report_md"])
-        run_json = write_run(store, doc)
+    plan = _plan(dataset, scenes, num_scenes, profile, config, artifacts)
+    with contextlib.ExitStack() as lost:  # run.json is written if the server is lost, until it is written here
+        sched = _run(plan, lost)
+        out, doc, run_json = reduce_and_record(sched, plan.store, lambda: _reduce(plan, sched),
+                                               lambda report: _run_doc(plan, sched, report), write_run)
     _scene_table(doc, out["tables"]["counts"])
-    observer.run_finished()
-    result = {**doc, "run_json": run_json, "report_dir": out["report_dir"]}
+    progress.current().run_finished()
+    log = logger()
     log.info("run.json: %s", run_json)
     log.info("report:   %s", out["report_md"])
-    if not sched.failed:
-        return result
-    msg = "; ".join(
-        f"{len(fails)} of {n} {what} failed: " + ", ".join(f"{s} ({e.splitlines()[0][:200]})" for s, e in fails)
-        for what, n, fails in (
-            ("scene(s)", len(ids), sorted(scene_failed.items())),
-            ("reading run(s)", n_items - len(ids), sorted((s, e) for s, e in sched.failed.items() if s not in inputs)),
-        ) if fails)
-    if completed:
-        return Completed(data=result, name="Partially failed", message=msg)
-    # A Failed state must carry an exception (Prefect cannot resolve other data into one).
-    raise ScenesFailed(msg, result)
+    result = {**doc, "run_json": run_json, "report_dir": out["report_dir"]}
+    return final_state(result, _failures(plan, sched), bool(_completed(plan, sched)), ScenesFailed)
 
 
 def _scene_table(doc: dict, counts: list[dict]) -> None:
@@ -269,35 +251,8 @@ def run_pipeline(
     """
     check_inputs(dataset, scenes, num_scenes, artifacts)
     check_cluster(build_config(profile, config or {}, source="config").run)  # dask: scheduler and a worker
-    return run_in_process(nvs_grasp, ScenesFailed, observer, say, dataset=dataset, scenes=scenes,
+    return run_in_process(nvs_grasp, observer, say, dataset=dataset, scenes=scenes,
                           num_scenes=num_scenes, profile=profile, config=config, artifacts=os.fspath(artifacts))
-
-
-def check_inputs(dataset: str, scenes: list[int] | None, num_scenes: int | None, artifacts: str = "./artifacts") -> None:
-    """The checks a run can make before Prefect starts: scene count, artifact root, dataset folder, scene ids.
-
-    Raises:
-        ValueError / FileNotFoundError / DatasetError / ArtifactError: naming the parameter or the
-        file and what is wrong.
-    """
-    from storage.store import ArtifactError
-
-    store = ArtifactStore(os.fspath(artifacts))  # a root that is (or lies below) a file fails here
-    problem = store.unwritable(store.root, deep=False)
-    if problem:
-        raise ArtifactError(f"artifacts {store.root}: {problem}")
-    if num_scenes is not None and num_scenes < 1:
-        raise ValueError(f"num_scenes must be >= 1, got {num_scenes}")
-    if scenes is not None and any(int(s) < 0 for s in scenes):
-        raise ValueError(f"scenes {sorted(scenes)}: scene ids are >= 0")
-    if dataset == "synthetic":
-        return
-    from pathlib import Path
-
-    if not Path(dataset).expanduser().is_dir():
-        raise FileNotFoundError(f"dataset {dataset!r}: no such folder (give a GraspNet-layout root or 'synthetic')")
-    if not _select_scenes(str(Path(dataset).expanduser()), scenes, num_scenes):
-        raise ValueError(f"dataset {dataset}: no scenes to run (no scenes/scene_NNNN folders)")
 
 
 def rebuild_report(artifacts: str = "./artifacts", run_key: str | None = None) -> str:

@@ -19,35 +19,143 @@ from __future__ import annotations
 
 import contextlib
 import os
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
 from prefect import flow
 from prefect.artifacts import create_table_artifact
-from prefect.states import Completed
 
 from flows import progress
-from flows.nvs_grasp import check_inputs, prepare_scenes, run_in_process
+from flows.common import (
+    RunFailed,
+    check_inputs,
+    final_state,
+    prepare_scenes,
+    reduce_and_record,
+    run_in_process,
+)
 from flows.runners import check_cluster, make_task_runner
-from flows.scheduler import Scheduler, all_branches, out_of_space
-from nvsgrasp.config import ProfileName, build_config, config_to_dict, merge_overrides
+from flows.scheduler import Scheduler, all_branches
+from nvsgrasp.config import PipelineConfig, ProfileName, build_config, config_to_dict, merge_overrides
+from nvsgrasp.sweep.grid import Grid
+from storage import ArtifactStore
 from storage.sweeps import make_sweep_key, write_sweep
-from tasks.common import logger
+from tasks.common import SceneInput, logger
 from tasks.plan import Planned, computed_since, fingerprint_of, item_keys, plan_counts, plan_text
 from tasks.stages import DETECT_VIEW
 from tasks.sweep_reduce import sweep_reduce_task
 
 
-class SweepFailed(RuntimeError):
+class SweepFailed(RunFailed):
     """No grid point of the sweep finished on any scene; ``result`` holds sweep.json's content."""
-
-    def __init__(self, message: str, result: dict | None = None) -> None:
-        super().__init__(message)
-        self.result = result
 
 
 def _item(scene: str, label: str) -> str:
     return f"{scene} · {label}"
+
+
+@dataclass
+class SweepPlan:
+    """What a sweep covers: its scenes, grid points and their configs, the chains the scheduler runs,
+    and what of it is cached (``plan``, the counts the flow prints first)."""
+
+    store: ArtifactStore
+    dataset_root: str
+    inputs: dict[str, SceneInput]
+    profile: str
+    cfg: PipelineConfig
+    grid: Grid
+    sweep_key: str
+    branches: list[str]
+    point_cfgs: dict[str, PipelineConfig]
+    chains: dict[tuple[str, int], list[str]]
+    planned: list[Planned]
+    plan: dict[str, dict[str, int]]
+    camera_move_s: float
+    branch: str
+
+    @property
+    def n_items(self) -> int:
+        return sum(len(c) for c in self.chains.values())
+
+
+def _plan(dataset: str, scenes: list[int] | None, num_scenes: int | None, profile: str,
+          config: dict[str, Any] | None, grid: dict[str, list[Any]] | str, camera_move_s: float,
+          branch: str, artifacts: str) -> SweepPlan:
+    g = Grid.parse(grid)
+    cfg = build_config(profile, config or {}, source="flow parameter 'config'")
+    branches = all_branches()
+    if branch not in branches:
+        raise ValueError(f"branch {branch!r}: not one of {branches}")
+    if not camera_move_s >= 0:
+        raise ValueError(f"camera_move_s must be >= 0 s, got {camera_move_s}")
+    store, dataset_root, inputs = prepare_scenes(dataset, scenes, num_scenes, cfg, artifacts)
+    sweep_key = make_sweep_key(dataset_root, list(inputs), profile, config_to_dict(cfg), g.to_dict())
+    # Every grid point's config, every item's artifact keys, and what of it is cached already.
+    points = g.points()
+    point_cfgs = {p.label: build_config(profile, merge_overrides(merge_overrides(config or {}, p.overrides()),
+                                                                 {"run": {"readings": False}}),
+                                        source=f"sweep point {p.label}") for p in points}
+    fps = {s: fingerprint_of(si, cfg.dataset.follow_outside_links) for s, si in inputs.items()}
+    planned = [Planned(s, name, key) for p in points for s, si in inputs.items()
+               for name, key in item_keys(s, si, point_cfgs[p.label], branches, fps[s]).items()]
+    # One chain per (scene, M): its first point alone, then the others in grid order.
+    chains: dict[tuple[str, int], list[str]] = {}
+    for s in inputs:
+        for p in sorted(points, key=lambda p: (p.num_real, p.num_novel, p.strategy)):
+            chains.setdefault((s, p.num_real), []).append(_item(s, p.label))
+    return SweepPlan(store, dataset_root, inputs, profile, cfg, g, sweep_key, branches, point_cfgs, chains, planned,
+                     plan_counts(store, planned), float(camera_move_s), branch)
+
+
+def _announce(plan: SweepPlan) -> None:
+    """The plan's counts (needed, cached) printed and as a table artifact, before anything runs."""
+    n_points = len(plan.grid.points())
+    plan_msg = (f"sweep {plan.sweep_key}: {n_points} grid point(s) x {len(plan.inputs)} scene(s) = "
+                f"{n_points * len(plan.inputs)} runs of the stage graph; artifacts:\n{plan_text(plan.plan)}")
+    progress.current().note(plan_msg)
+    create_table_artifact(key="nvs-grasp-sweep-plan", description=plan_msg.splitlines()[0],
+                          table=[{"artifacts": k, **c, "to compute": c["needed"] - c["cached"]}
+                                 for k, c in plan.plan.items()])
+
+
+def _run(plan: SweepPlan, lost: contextlib.ExitStack) -> Scheduler:
+    """Every chain of grid points, each point after the one before it (its fit and views then cached)."""
+    progress.current().run_started(
+        plan.sweep_key, [it for c in plan.chains.values() for it in c],
+        title=f"sweep {plan.sweep_key}: {plan.n_items} run(s) of the stage graph (scene · grid point)")
+    with make_task_runner(plan.cfg.run) as runner:
+        sched = Scheduler.for_stages(runner, plan.store.root, plan.inputs, plan.branches,
+                                     plan.cfg.run.max_scenes_in_flight)
+        lost.enter_context(sched.records_on_server_lost(plan.store, lambda: _sweep_doc(plan, sched, None),
+                                                        write_sweep, "sweep.json"))
+        for (s, _m), chain in plan.chains.items():
+            for prev, it in zip([None, *chain[:-1]], chain):
+                sched.add(it, s, plan.point_cfgs[it.split(" · ", 1)[1]], after=prev)
+        sched.run(plan.n_items)
+    return sched
+
+
+def _points_doc(plan: SweepPlan, sched: Scheduler) -> list[dict]:
+    return [{"label": p.label, "num_real": p.num_real, "num_novel": p.num_novel, "strategy": p.strategy,
+             "overrides": p.overrides(), "scenes": {s: sched.entry(_item(s, p.label)) for s in plan.inputs}}
+            for p in plan.grid.points()]
+
+
+def _sweep_doc(plan: SweepPlan, sched: Scheduler, report: str | None) -> dict:
+    """sweep.json: the sweep's facts, grid, plan and every (point, scene)'s status and artifacts."""
+    return {"sweep_key": plan.sweep_key, "created": datetime.now(UTC).isoformat(timespec="seconds"),
+            "dataset": plan.dataset_root, "profile": plan.profile, "config": config_to_dict(plan.cfg),
+            "grid": plan.grid.to_dict(), "camera_move_s": plan.camera_move_s, "branch": plan.branch,
+            "plan": plan.plan, "points": _points_doc(plan, sched), "report": report}
+
+
+def _reduce(plan: SweepPlan, sched: Scheduler) -> dict:
+    meta = {"sweep": plan.sweep_key, "dataset": plan.dataset_root, "profile": plan.profile,
+            "scenes": len(plan.inputs)}
+    return sweep_reduce_task(plan.store.root, plan.sweep_key, _points_doc(plan, sched), plan.branches,
+                             plan.grid.to_dict(), plan.camera_move_s, plan.branch, meta)
 
 
 @flow(name="nvs-grasp-sweep", log_prints=True)
@@ -76,93 +184,28 @@ def nvs_grasp_sweep(
         sweep.json's content plus ``sweep_json``, ``report_dir``, ``report_md`` and ``computed``
         (per artifact kind: how many this run computed).
     """
-    from nvsgrasp.sweep import Grid
-
-    g = Grid.parse(grid)
-    cfg = build_config(profile, config or {}, source="flow parameter 'config'")
-    branches = all_branches()
-    if branch not in branches:
-        raise ValueError(f"branch {branch!r}: not one of {branches}")
-    if not camera_move_s >= 0:
-        raise ValueError(f"camera_move_s must be >= 0 s, got {camera_move_s}")
-    store, dataset_root, inputs = prepare_scenes(dataset, scenes, num_scenes, cfg, artifacts)
-    artifacts = store.root
-    log = logger()
-    grid_doc = g.to_dict()
-    sweep_key = make_sweep_key(dataset_root, list(inputs), profile, config_to_dict(cfg), grid_doc)
-
-    # Every grid point's config, every item's artifact keys, and what of it is cached already.
-    points = g.points()
-    point_cfgs = {p.label: build_config(profile, merge_overrides(merge_overrides(config or {}, p.overrides()),
-                                                                 {"run": {"readings": False}}),
-                                        source=f"sweep point {p.label}") for p in points}
-    fps = {s: fingerprint_of(si, cfg.dataset.follow_outside_links) for s, si in inputs.items()}
-    planned = [Planned(s, name, key) for p in points for s, si in inputs.items()
-               for name, key in item_keys(s, si, point_cfgs[p.label], branches, fps[s]).items()]
-    plan = plan_counts(store, planned)
-    plan_msg = (f"sweep {sweep_key}: {len(points)} grid point(s) x {len(inputs)} scene(s) = "
-                f"{len(points) * len(inputs)} runs of the stage graph; artifacts:\n{plan_text(plan)}")
-    progress.current().note(plan_msg)
-    create_table_artifact(key="nvs-grasp-sweep-plan", description=plan_msg.splitlines()[0],
-                          table=[{"artifacts": k, **c, "to compute": c["needed"] - c["cached"]} for k, c in plan.items()])
-    views_before = {(s, k) for s, _, k in store.iter_artifacts(stage=DETECT_VIEW)}
+    plan = _plan(dataset, scenes, num_scenes, profile, config, grid, camera_move_s, branch, artifacts)
+    _announce(plan)
+    views_before = {(s, k) for s, _, k in plan.store.iter_artifacts(stage=DETECT_VIEW)}
     started = datetime.now(UTC)
-
-    # One chain per (scene, M): its first point alone, then the others in grid order.
-    chains: dict[tuple[str, int], list[str]] = {}
-    for s in inputs:
-        for p in sorted(points, key=lambda p: (p.num_real, p.num_novel, p.strategy)):
-            chains.setdefault((s, p.num_real), []).append(_item(s, p.label))
-    n_items = sum(len(c) for c in chains.values())
-    observer = progress.current()
-    observer.run_started(sweep_key, [it for c in chains.values() for it in c],
-                         title=f"sweep {sweep_key}: {n_items} run(s) of the stage graph (scene · grid point)")
-    def points_doc() -> list[dict]:
-        return [{"label": p.label, "num_real": p.num_real, "num_novel": p.num_novel, "strategy": p.strategy,
-                 "overrides": p.overrides(), "scenes": {s: sched.entry(_item(s, p.label)) for s in inputs}}
-                for p in points]
-
-    def make_doc(report: str | None) -> dict:
-        return {"sweep_key": sweep_key, "created": datetime.now(UTC).isoformat(timespec="seconds"),
-                "dataset": dataset_root, "profile": profile, "config": config_to_dict(cfg), "grid": grid_doc,
-                "camera_move_s": float(camera_move_s), "branch": branch, "plan": plan, "points": points_doc(),
-                "report": report}
-
-    lost = contextlib.ExitStack()  # while the scheduler runs and until sweep.json is written
-    with lost:
-        with make_task_runner(cfg.run) as runner:
-            sched = Scheduler.for_stages(runner, artifacts, inputs, branches, cfg.run.max_scenes_in_flight)
-            lost.enter_context(sched.records_on_server_lost(store, lambda: make_doc(None), write_sweep, "sweep.json"))
-            for (s, _m), chain in chains.items():
-                for prev, it in zip([None, *chain[:-1]], chain):
-                    sched.add(it, s, point_cfgs[it.split(" · ", 1)[1]], after=prev)
-            sched.run(n_items)
-
-        point_docs = points_doc()
-        computed = computed_since(store, planned, started)
-        computed["per-view detections"] = len({(s, k) for s, _, k in store.iter_artifacts(stage=DETECT_VIEW)} - views_before)
-        meta = {"sweep": sweep_key, "dataset": dataset_root, "profile": profile, "scenes": len(inputs)}
-
-        out = sched.unless_disk_full(lambda: sweep_reduce_task(artifacts, sweep_key, point_docs, branches, grid_doc,
-                                                               camera_move_s, branch, meta))
-        if sched.disk_full is not None:
-            observer.run_finished()
-            raise out_of_space(store, sched, lambda: make_doc(None), write_sweep, "sweep.json")
-        doc = make_doc(out["report_md"])
-        sweep_json = write_sweep(store, doc)
-    observer.run_finished()
-    log.info("sweep %s: computed now: %s", sweep_key, ", ".join(f"{v} {k}" for k, v in computed.items()))
+    with contextlib.ExitStack() as lost:  # sweep.json is written if the server is lost, until it is written here
+        sched = _run(plan, lost)
+        computed = computed_since(plan.store, plan.planned, started)
+        computed["per-view detections"] = len(
+            {(s, k) for s, _, k in plan.store.iter_artifacts(stage=DETECT_VIEW)} - views_before)
+        out, doc, sweep_json = reduce_and_record(sched, plan.store, lambda: _reduce(plan, sched),
+                                                 lambda report: _sweep_doc(plan, sched, report), write_sweep,
+                                                 "sweep.json")
+    progress.current().run_finished()
+    log = logger()
+    log.info("sweep %s: computed now: %s", plan.sweep_key, ", ".join(f"{v} {k}" for k, v in computed.items()))
     log.info("sweep.json: %s", sweep_json)
     log.info("report:     %s", out["report_md"])
     result = {**doc, "sweep_json": sweep_json, "report_dir": out["report_dir"], "report_md": out["report_md"],
               "computed": computed}
-    if not sched.failed:
-        return result
-    msg = f"{len(sched.failed)} of {n_items} grid runs failed: " + "; ".join(
-        f"{it} ({e.splitlines()[0][:200]})" for it, e in sorted(sched.failed.items()))
-    if sched.completed:
-        return Completed(data=result, name="Partially failed", message=msg)
-    raise SweepFailed(msg, result)
+    failures = "" if not sched.failed else (f"{len(sched.failed)} of {plan.n_items} grid runs failed: " + "; ".join(
+        f"{it} ({e.splitlines()[0][:200]})" for it, e in sorted(sched.failed.items())))
+    return final_state(result, failures, bool(sched.completed), SweepFailed)
 
 
 def run_sweep(
@@ -182,12 +225,10 @@ def run_sweep(
 
     Failed grid points do not raise: they are in the result's ``points`` (status ``failed``, error).
     """
-    from nvsgrasp.sweep import Grid
-
     Grid.parse(grid)  # a bad grid fails here, before Prefect starts
     check_inputs(dataset, scenes, num_scenes, artifacts)
     check_cluster(build_config(profile, config or {}, source="config").run)
-    return run_in_process(nvs_grasp_sweep, SweepFailed, observer, say, dataset=dataset, scenes=scenes,
+    return run_in_process(nvs_grasp_sweep, observer, say, dataset=dataset, scenes=scenes,
                           num_scenes=num_scenes, profile=profile, config=config, grid=grid,
                           camera_move_s=camera_move_s, branch=branch, artifacts=os.fspath(artifacts))
 

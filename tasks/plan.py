@@ -1,7 +1,7 @@
 """What a set of work items needs before it starts: every artifact's key, and which are cached.
 
 An item is one scene under one pipeline config (a sweep's grid point, flows.sweep). Every artifact
-key chains from load's fingerprint through the stages' key configs (tasks.stages.stage_key) and
+key chains from load's fingerprint through the stages' key configs (tasks.keys.stage_key) and
 the upstream keys (tasks.common.run_stage), so the keys of a whole grid are known before anything
 runs, except that they assume the dataset's files are what load fingerprints now. The per-view
 detections (tasks.stages.DETECT_VIEW) are not in the plan: the coverage strategy's views are known
@@ -43,7 +43,7 @@ class Planned:
 def item_keys(scene: str, si: SceneInput, cfg: PipelineConfig, branches: Sequence[str],
               fingerprint: str) -> dict[str, str]:
     """Artifact name -> key of every node of one item (``fingerprint``: load's, of the scene's input files)."""
-    from tasks.stages import stage_key
+    from tasks.keys import stage_key
 
     keys: dict[str, str] = {}
     for node in graph.nodes(branches):

@@ -1,4 +1,5 @@
-"""The reduce stage: read every finished scene's artifacts, build the dataset report, write it.
+"""The reduce stage: per finished scene one bundle of its artifacts (storage.bundles), then the
+pure report and picture functions (nvsgrasp.report), then one write of the report folder.
 
 :func:`write_report` is a plain function (also used by ``nvsgrasp report`` to rebuild a report
 from run.json); :func:`reduce_task` wraps it as a Prefect task and publishes the UI artifacts:
@@ -13,12 +14,13 @@ import os
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-import numpy as np
 from prefect import task
 from prefect.artifacts import create_image_artifact, create_markdown_artifact, create_table_artifact
 
 from nvsgrasp import report as rp
-from storage import ArtifactError, ArtifactRef, ArtifactStore, codecs, hash_key
+from nvsgrasp.report.visuals import scene_pictures
+from storage import ArtifactRef, ArtifactStore, codecs, hash_key
+from storage.bundles import read_scene_artifacts
 from storage.runs import REPORT_DIR, current_report, report_dir, write_report_files
 from tasks.common import STAGE_TASK_OPTIONS, logger
 
@@ -28,107 +30,6 @@ VISUAL_BRANCH = "nms"
 VISUAL_GLB_POINTS = 50_000
 #: Bump when the report's content or layout changes, so that current reports are rebuilt.
 REPORT_VERSION = 5
-
-
-def _dataset_images(store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef], r: Mapping[str, np.ndarray],
-                    view_ids: list[int]) -> tuple[np.ndarray, np.ndarray] | None:
-    """(rgb, depth) dataset images of ``view_ids``: from the render artifact, which stores the ones the report
-    shows; an older render artifact without them has them read from the dataset (None if that fails)."""
-    from nvsgrasp.data.graspnet import DatasetError
-
-    images = codecs.shown_images(r, view_ids)
-    if images is not None:
-        return images
-    try:
-        sc = codecs.read_loaded_scene(store, refs["load"])
-        return np.stack([sc.rgb(v) for v in view_ids]), np.stack([sc.depth(v) for v in view_ids])
-    except (DatasetError, OSError) as exc:
-        logger().warning("%s: no dataset images for the report's pictures (%s)", scene, exc)
-        return None
-
-
-def _render_K(store: ArtifactStore, refs: Mapping[str, ArtifactRef], r: Mapping[str, np.ndarray]) -> np.ndarray:
-    """Intrinsics of the render artifact's images (splat.image_scale); an older one without K is full size."""
-    return r["K"] if "K" in r else codecs.read_scene(store, refs["load"])[0]["K"]
-
-
-def scene_glb(store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef], branch: str,
-              grasp_set: str, max_points: int, render: Mapping[str, np.ndarray] | None = None
-              ) -> tuple[bytes, dict[str, Any]]:
-    """One scene as a .glb: object meshes at their poses, the real views' fused cloud, and the grippers
-    of ``branch`` / ``grasp_set`` coloured by outcome (nvsgrasp.viz); also what it holds, for a summary.
-
-    Reads the artifacts ``load`` (the meshes' paths and poses), ``views``, ``render`` (the real views'
-    dataset images; ``render``: its arrays when the caller has read them already), ``post-<branch>``
-    and ``eval-<branch>`` of ``refs``.
-    """
-    from nvsgrasp.evaluate.scene import scene_meshes
-    from nvsgrasp.gripper import grasp_categories
-    from nvsgrasp.viz import fuse_views, grasp_scene
-    from nvsgrasp.viz import scene_glb as encode
-
-    views = codecs.read_views(store, refs["views"])
-    grasps = codecs.read_grasps(store, refs[f"post-{branch}"])
-    table, _ = codecs.read_eval(store, refs[f"eval-{branch}"])
-    sc = codecs.read_loaded_scene(store, refs["load"])
-    real = views[views["kind"] == "real"]
-    real_ids = real["view_id"].astype(int).tolist()
-    r = codecs.read_render(store, refs["render"]) if render is None else render
-    images = _dataset_images(store, scene, refs, r, real_ids)
-    if images is None:
-        raise ArtifactError(f"{scene}: the real views' images are neither in its render artifact nor readable "
-                            f"from the dataset at {sc.root}")
-    points, colors = fuse_views(list(images[1]), list(images[0]), _render_K(store, refs, r),
-                                codecs.column_to_poses(real["pose"]),
-                                max_points=max_points)
-    keep = np.asarray(grasps.extra["set"]).astype(str) == grasp_set
-    fc = table["fc"].to_numpy(bool)[keep]
-    collision = table["collision"].to_numpy(object)[keep]
-    meshes = scene_meshes(sc.objects)
-    glb = encode(grasp_scene(meshes, grasps.subset(keep), fc, collision, points, colors))
-    return glb, {"objects": len(meshes), "points": len(points), "real_views": real_ids,
-                 "grasps": int(keep.sum()), "categories": grasp_categories(fc, collision)}
-
-
-def _scene_visuals(store: ArtifactStore, scene: str, refs: Mapping[str, ArtifactRef], branches: list[str]
-                   ) -> dict[str, bytes]:
-    """Per-scene PNGs: rendered vs dataset images of a few novel views, and per branch the grasps of the
-    three sets (real | novel | real + novel) as grippers over the first real view. The dataset images
-    come from the render artifact (nvsgrasp.report.shown_views)."""
-    out: dict[str, bytes] = {}
-    views = codecs.read_views(store, refs["views"])
-    r = codecs.read_render(store, refs["render"])
-    check, _ = rp.shown_views(views)
-    if check:
-        images = _dataset_images(store, scene, refs, r, check)
-        if images is not None:
-            idx = [int(np.flatnonzero(r["view_ids"] == v)[0]) for v in check]
-            out[f"scenes/{scene}/render_vs_dataset.png"] = rp.render_check_png(
-                check, r["rgb"][idx], images[0], r["depth"][idx], images[1],
-                seen=r["seen"][idx] if "seen" in r else None)
-    real = views[views["kind"] == "real"].iloc[0]
-    vid = int(real["view_id"])
-    first = _dataset_images(store, scene, refs, r, [vid])
-    image = first[0][0] if first is not None else r["rgb"][int(np.flatnonzero(r["view_ids"] == vid)[0])]
-    K = _render_K(store, refs, r)
-    T = codecs.column_to_poses(views.loc[[real.name], "pose"])[0]
-    for branch in branches:
-        post, ev = refs.get(f"post-{branch}"), refs.get(f"eval-{branch}")
-        if post is None or ev is None:
-            continue
-        table, summary = codecs.read_eval(store, ev)
-        panels = rp.grasp_panels(codecs.read_grasps(store, post), table, summary)
-        source = "dataset image" if first is not None else "splat render"
-        out[f"scenes/{scene}/grasps_{branch}.png"] = rp.grasp_sets_png(
-            image, K, T, panels, title=f"scene {scene}, branch {branch}: grasps over real view {vid} ({source})")
-    branch = VISUAL_BRANCH if VISUAL_BRANCH in branches else branches[0]
-    if first is not None and f"post-{branch}" in refs and f"eval-{branch}" in refs:
-        try:
-            out[f"scenes/{scene}/scene_{branch}.glb"] = scene_glb(store, scene, refs, branch, "real+nvs",
-                                                                  VISUAL_GLB_POINTS, render=r)[0]
-        except (ArtifactError, OSError) as exc:  # e.g. the dataset's meshes are gone
-            logger().warning("%s: no 3-D scene in the report (%s)", scene, exc)
-    return out
 
 
 def write_report(
@@ -177,11 +78,14 @@ def write_report(
         return _result(store, run_key, cached)
     results = []
     visuals: dict[str, bytes] = {}
+    glb_branch = VISUAL_BRANCH if VISUAL_BRANCH in branches else branches[0]
     for scene in sorted(completed):
-        refs = completed[scene]
-        summaries = {b: codecs.read_eval(store, refs[f"eval-{b}"])[1] for b in branches}
-        results.append(rp.SceneResult(scene, summaries, codecs.read_metrics(store, refs["render"])))
-        visuals.update(_scene_visuals(store, scene, refs, branches))
+        bundle = read_scene_artifacts(store, scene, completed[scene], branches)  # each artifact read once
+        results.append(bundle.result())
+        pictures, notes = scene_pictures(bundle, branches, glb_branch, VISUAL_GLB_POINTS)
+        visuals.update(pictures)
+        for note in notes:
+            logger().warning("%s", note)
     scene_figs: dict[str, list[str]] = {}
     for name in visuals:
         scene_figs.setdefault(name.split("/")[1], []).append(name)

@@ -21,7 +21,6 @@ from nvsgrasp.config import (
     DatasetConfig,
     DetectConfig,
     EvaluateConfig,
-    PipelineConfig,
     PostprocessConfig,
     SplatConfig,
     ViewsConfig,
@@ -37,6 +36,7 @@ from tasks.common import (
     set_torch_threads,
 )
 from tasks.graph import STAGES
+from tasks.keys import detect_key, load_key, post_key, real_key, render_key, splat_key, views_key
 
 _OPTS = {**STAGE_TASK_OPTIONS, **RETRY_OPTIONS}
 
@@ -89,71 +89,6 @@ def real_task(artifacts: str, scene: str, load_ref: ArtifactRef, cfg: ViewsConfi
         return codecs.encode_views(views), {"n_real": len(views), "view_ids": views["view_id"].tolist()}
 
     return run_stage(store, "real", scene, real_key(cfg), {"load": load_ref}, compute)
-
-
-def rasterizer_key(cfg: SplatConfig) -> dict[str, Any]:
-    """The rasterizer ``splat.backend`` resolves to on this machine (``auto``: gsplat on CUDA, the compiled
-    one on a CPU, nvsgrasp.splat.render.resolve_backend), for the splat's and the render's keys: the
-    backends agree to float precision, not bit for bit, so a fit from one is not reused as the other's."""
-    from nvsgrasp.splat.render import resolve_backend, resolve_device
-
-    return {"rasterizer": resolve_backend(cfg, resolve_device(cfg))}
-
-
-# ---------------------------------------------------------------------- artifact keys
-# What each stage's artifact key hashes besides its upstream keys (tasks.common.run_stage). The tasks
-# call these, and so does the sweep's plan (tasks.plan), which counts cached artifacts before a start.
-def load_key(cfg: DatasetConfig) -> dict[str, Any]:
-    # Only the camera decides what is read from a given dataset; the synthetic_* fields decide
-    # which dataset exists, and that is already in the fingerprint. Following links out of the
-    # dataset root is keyed only when on (the later stages read the flag back from load's manifest),
-    # so the default keeps the keys it always had.
-    return {"camera": cfg.camera, **({"follow_outside_links": True} if cfg.follow_outside_links else {})}
-
-
-def real_key(cfg: ViewsConfig) -> dict[str, Any]:
-    return cfg.real_key()
-
-
-def splat_key(cfg: SplatConfig) -> dict[str, Any]:
-    return {**cfg.fit_key(), **rasterizer_key(cfg)}
-
-
-def views_key(cfg: ViewsConfig, splat_cfg: SplatConfig) -> dict[str, Any]:
-    key = cfg.key_config()
-    if cfg.novel_strategy == "coverage" and cfg.num_novel > 0:  # it renders the splat's depth to choose
-        key["splat_render"] = {**splat_cfg.render_key(), **rasterizer_key(splat_cfg)}
-    return key
-
-
-def render_key(cfg: SplatConfig) -> dict[str, Any]:
-    from tasks.lpips_weights import find_backbone
-
-    # Whether LPIPS can be computed decides the metrics: a backbone put in place later re-scores.
-    return {**cfg.render_key(), **rasterizer_key(cfg),
-            "lpips_backbone_found": find_backbone(cfg.render.lpips_backbone) is not None}
-
-
-def stage_key(stage: str, cfg: PipelineConfig, branch: str | None = None) -> dict[str, Any]:
-    """The key config of ``stage`` (a tasks.graph stage name) under the whole pipeline config."""
-    match stage:
-        case "load":
-            return load_key(cfg.dataset)
-        case "real":
-            return real_key(cfg.views)
-        case "splat":
-            return splat_key(cfg.splat)
-        case "views":
-            return views_key(cfg.views, cfg.splat)
-        case "render":
-            return render_key(cfg.splat)
-        case "detect":
-            return cfg.detect.key_config()  # the shared settings and the active detector's
-        case "post":
-            return cfg.postprocess.key_config(branch)
-        case "eval":
-            return config_to_dict(cfg.evaluate)
-    raise ValueError(f"stage {stage!r}: no key config declared")
 
 
 # ---------------------------------------------------------------------- splat
@@ -361,7 +296,7 @@ def detect_task(
                                  [job["kind"]], cfg, valids=None if valid is None else valid[None])
                 return codecs.encode_grasps(g), {"n_grasps": len(g)}
 
-            key = {"detect": cfg.key_config(), "source": job["source"], "view_id": job["view_id"],
+            key = {"detect": detect_key(cfg), "source": job["source"], "view_id": job["view_id"],
                    "kind": job["kind"], "pose": job["pose"].reshape(16).tolist()}
             status = store.check(DETECT_VIEW, scene, _view_key(key))
             ref = run_stage(store, DETECT_VIEW, scene, key, {}, one, log_level=logging.DEBUG)
@@ -381,7 +316,7 @@ def detect_task(
                    "view_keys": view_keys}  # nvsgrasp gc keeps these with the detect artifact
         return codecs.encode_grasps(grasps), summary
 
-    return run_stage(store, "detect", scene, cfg.key_config(),  # the shared settings and the active detector's
+    return run_stage(store, "detect", scene, detect_key(cfg),  # the shared settings and the active detector's
                      {"load": load_ref, "views": views_ref, "render": render_ref}, compute)
 
 
@@ -415,7 +350,7 @@ def post_task(
         return codecs.encode_grasps(out), {"n_grasps": len(out), "sets": list(sets_for(oracle)),
                                            **{f"n_{k}": int(v) for k, v in sets.items()}}
 
-    return run_stage(store, f"post-{branch}", scene, cfg.key_config(branch), {"detect": detect_ref}, compute)
+    return run_stage(store, f"post-{branch}", scene, post_key(cfg, branch), {"detect": detect_ref}, compute)
 
 
 # ---------------------------------------------------------------------- eval-<branch>

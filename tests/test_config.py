@@ -6,6 +6,7 @@ import pytest
 from pydantic import ValidationError
 
 from nvsgrasp.config import PROFILES, ConfigError, PipelineConfig, build_config, load_config, parse_override
+from tasks.keys import detect_key, fit_key, splat_render_key
 
 
 def test_paper_defaults():
@@ -83,13 +84,14 @@ def test_each_detector_has_its_own_section_and_only_the_active_one_is_in_the_key
     tuned = build_config("paper", sets=["detect.antipodal.cone_deg=30", "detect.antipodal.num_seeds=50"])
     assert tuned.detect.antipodal.cone_deg == 30 and tuned.detect.antipodal.num_seeds == 50
     # contact_graspnet is active: tuning antipodal leaves its key config, so its cached detections, as they are
-    assert tuned.detect.key_config() == base.detect.key_config()
-    assert "antipodal" not in base.detect.key_config() and "contact_graspnet" in base.detect.key_config()
+    assert detect_key(tuned.detect) == detect_key(base.detect)
+    assert "antipodal" not in detect_key(base.detect) and "contact_graspnet" in detect_key(base.detect)
     anti = build_config("paper", sets=["detect.detector=antipodal"])
     anti_tuned = build_config("paper", sets=["detect.detector=antipodal", "detect.antipodal.cone_deg=30"])
-    assert anti.detect.key_config() != anti_tuned.detect.key_config()
-    assert build_config("paper", sets=["detect.detector=antipodal", "detect.contact_graspnet.threshold=0.3"]) \
-        .detect.key_config() == anti.detect.key_config()
+    assert detect_key(anti.detect) != detect_key(anti_tuned.detect)
+    assert detect_key(build_config("paper", sets=["detect.detector=antipodal",
+                                                  "detect.contact_graspnet.threshold=0.3"]).detect) \
+        == detect_key(anti.detect)
     with pytest.raises(ConfigError, match=r"detect\.antipodal\.cone: unknown field"):
         build_config("paper", sets=["detect.antipodal.cone=3"])
     with pytest.raises(ConfigError, match=r"detect\.antipodal_cone_deg: unknown field"):
@@ -103,12 +105,12 @@ def test_splat_has_fit_and_render_sections_and_each_stage_keys_only_its_own():
     raster = build_config("paper", sets=["splat.near_m=0.05"])
     assert refit.splat.fit.iterations == 10 and rerender.splat.render.valid_alpha == 0.7
     # a render setting leaves the fit's key (so the cached splat) as it is, and the other way round
-    assert rerender.splat.fit_key() == base.splat.fit_key()
-    assert rerender.splat.render_key() != base.splat.render_key()
-    assert refit.splat.render_key() == base.splat.render_key()
-    assert refit.splat.fit_key() != base.splat.fit_key()
+    assert fit_key(rerender.splat) == fit_key(base.splat)
+    assert splat_render_key(rerender.splat) != splat_render_key(base.splat)
+    assert splat_render_key(refit.splat) == splat_render_key(base.splat)
+    assert fit_key(refit.splat) != fit_key(base.splat)
     # the rasterizer both use is in both keys
-    assert raster.splat.fit_key() != base.splat.fit_key() and raster.splat.render_key() != base.splat.render_key()
+    assert fit_key(raster.splat) != fit_key(base.splat) and splat_render_key(raster.splat) != splat_render_key(base.splat)
 
 
 def test_a_flat_splat_field_names_its_new_section():

@@ -56,3 +56,29 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     print(rebuild_report(store.root, run_key))
     return 0
+
+
+def add_parsers(sub) -> None:
+    """Register ``artifacts`` and ``report`` on the ``nvsgrasp`` sub-command parsers."""
+    from tasks.graph import name_patterns  # no heavy imports: the declared stage graph only
+
+    a = sub.add_parser("artifacts", help="list, show, locate or clean cached artifacts",
+                       description="Inspect the artifact store: ls, show (manifest), path (payload folder), gc.")
+    a.add_argument("action", choices=["ls", "show", "path", "gc"])
+    a.add_argument("--artifacts", default="./artifacts", help="artifact root (default ./artifacts)")
+    a.add_argument("--scene", default=None, help="scene id")
+    a.add_argument("--stage", default=None, help=f"stage name ({', '.join(name_patterns())}, e.g. post-nms)")
+    a.add_argument("--key", default=None, help="artifact key (default: the latest)")
+    a.add_argument("--dry-run", action="store_true", help="gc: only list what would be removed")
+    a.add_argument("--keep-runs", type=int, default=1,
+                   help="gc: keep every artifact used by the newest N runs (default 1)")
+    a.add_argument("--ignore-unreadable-runs", action="store_true",
+                   help="gc: go on past run and sweep folders whose run.json or sweep.json cannot be read "
+                        "(they are kept, but the artifacts they use are not protected)")
+    a.set_defaults(func=cmd_artifacts)
+
+    rp = sub.add_parser("report", help="rebuild a run's dataset report",
+                        description="Rebuild the reduce outputs (tables, histograms, report.md) of a run.")
+    rp.add_argument("--artifacts", default="./artifacts", help="artifact root (default ./artifacts)")
+    rp.add_argument("--run", default=None, help="run key (default: the latest run)")
+    rp.set_defaults(func=cmd_report)

@@ -90,11 +90,13 @@ def cmd_show(args: argparse.Namespace) -> int:
     refs = {st: store.ref(st, scene, arts[st]["key"]) for st in ("load", "views", "render", f"post-{args.branch}",
                                                                  f"eval-{args.branch}")}
     from nvsgrasp.gripper import CATEGORY_LABELS
-    from tasks.reduce import scene_glb
+    from nvsgrasp.report.visuals import scene_glb
+    from storage.bundles import read_scene_artifacts
 
     try:
-        glb, what = scene_glb(store, scene, refs, args.branch, args.grasp_set, args.max_points)
-    except ArtifactError as exc:
+        glb, what = scene_glb(read_scene_artifacts(store, scene, refs, [args.branch]), args.branch, args.grasp_set,
+                              args.max_points)
+    except (ArtifactError, ValueError) as exc:
         raise CLIError(f"--scene {args.scene}: {exc}") from None
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

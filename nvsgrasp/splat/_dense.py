@@ -10,23 +10,14 @@ from __future__ import annotations
 
 import torch
 
+from nvsgrasp.splat.raster_types import Gaussians, RasterCamera
 from nvsgrasp.splat.rasterize import ALPHA_MAX, ALPHA_MIN, T_STOP, project_gaussians
 
 
-def rasterize_dense(
-    means: torch.Tensor,
-    log_scales: torch.Tensor,
-    quats: torch.Tensor,
-    opacity_logits: torch.Tensor,
-    colors: torch.Tensor,
-    T_cam_scene: torch.Tensor,
-    K: torch.Tensor,
-    width: int,
-    height: int,
-    near: float = 0.01,
-) -> torch.Tensor:
+def rasterize_dense(gaussians: Gaussians, camera: RasterCamera) -> torch.Tensor:
     """Render (H, W, 5) = RGB, accumulated depth Σwz (m), alpha Σw; arguments as :func:`rasterize`."""
-    proj = project_gaussians(means, log_scales, quats, opacity_logits, T_cam_scene, K, width, height, near)
+    proj = project_gaussians(gaussians, camera)
+    means, colors, width, height = gaussians.means, gaussians.colors, camera.width, camera.height
     dtype = means.dtype
     ys, xs = torch.meshgrid(
         torch.arange(height, dtype=dtype, device=means.device), torch.arange(width, dtype=dtype, device=means.device), indexing="ij"

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import torch
 
+from nvsgrasp.splat.raster_types import Gaussians, RasterCamera
+
 
 def gsplat_available() -> bool:
     """True when CUDA is available and gsplat imports."""
@@ -27,18 +29,7 @@ def gsplat_available() -> bool:
     return True
 
 
-def rasterize_gsplat(
-    means: torch.Tensor,
-    log_scales: torch.Tensor,
-    quats: torch.Tensor,
-    opacity_logits: torch.Tensor,
-    colors: torch.Tensor,
-    T_cam_scene: torch.Tensor,
-    K: torch.Tensor,
-    width: int,
-    height: int,
-    near: float = 0.01,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def rasterize_gsplat(gaussians: Gaussians, camera: RasterCamera) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Render one view with ``gsplat.rasterization``; tensors on a CUDA device.
 
     Returns:
@@ -46,6 +37,8 @@ def rasterize_gsplat(
     """
     from gsplat import rasterization
 
+    means, log_scales, quats, opacity_logits, colors = gaussians
+    T_cam_scene, K, width, height, near = camera.T_cam_scene, camera.K, camera.width, camera.height, camera.near
     dev = means.device
     scales = torch.exp(log_scales)
     if scales.shape[1] == 1:

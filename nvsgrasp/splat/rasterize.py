@@ -39,41 +39,20 @@ from dataclasses import dataclass
 
 import torch
 
-#: Inria / SplaTAM constants (docs/splat.md, Rasterizer constants).
-ALPHA_MAX = 0.99
-"""Upper clamp on α (Inria; gsplat uses 0.999)."""
-ALPHA_MIN = 1.0 / 255.0
-"""Pairs with α below this are skipped (Inria and gsplat)."""
-T_STOP = 1e-4
-"""A pixel stops before the Gaussian that would take its transmittance below this (Inria and gsplat)."""
-EPS2D = 0.3
-"""Low-pass added to the 2D covariance, px² (Inria and gsplat)."""
+from nvsgrasp.splat.raster_types import (
+    ALPHA_MAX,
+    ALPHA_MIN,
+    CLAMP_FOV,
+    EPS2D,
+    T_STOP,
+    Gaussians,
+    Projected,
+    RasterCamera,
+    RasterOutput,
+)
+
 _LOG_ALPHA_FLOOR = -30.0  # exp below about -87 takes float32's slow denormal path; -30 is far under 1/255
 _LOG_ALPHA_FLOOR_F64 = -200.0  # the same floor for float64 (its underflow starts near -708)
-_CLAMP_FOV = 1.3  # x/z, y/z clamped to the frustum widened by 30 % (Inria: 1.3·tan(fov/2), gsplat: +0.3·tan)
-
-
-@dataclass(frozen=True)
-class Projected:
-    """Per-Gaussian screen-space quantities of the visible Gaussians of one view (autograd tensors).
-
-    Attributes:
-        index: (P,) int64 index into the model's Gaussians, sorted front to back (ascending z).
-        mean2d: (P, 2) pixel coordinates (x = column, y = row) of the centres.
-        conic: (P, 3) (a, b, c) of Σ₂⁻¹ = [[a, b], [b, c]], px⁻².
-        cov2d: (P, 3) (Σxx, Σxy, Σyy) of Σ₂, px².
-        opacity: (P,) in (0, 1).
-        depth: (P,) camera-frame z of the centres, m.
-        radius: (P,) int64 support radius, px (no gradient).
-    """
-
-    index: torch.Tensor
-    mean2d: torch.Tensor
-    conic: torch.Tensor
-    cov2d: torch.Tensor
-    opacity: torch.Tensor
-    depth: torch.Tensor
-    radius: torch.Tensor
 
 
 def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
@@ -90,38 +69,23 @@ def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
     ).reshape(-1, 3, 3)
 
 
-def project_gaussians(
-    means: torch.Tensor,
-    log_scales: torch.Tensor,
-    quats: torch.Tensor,
-    opacity_logits: torch.Tensor,
-    T_cam_scene: torch.Tensor,
-    K: torch.Tensor,
-    width: int,
-    height: int,
-    near: float = 0.01,
-) -> Projected:
+def project_gaussians(gaussians: Gaussians, camera: RasterCamera) -> Projected:
     """EWA-project Gaussians into one camera and cull the invisible ones (docs/splat.md, Rasterizer).
 
-    Args:
-        means: (N, 3) centres, scene frame, m.
-        log_scales: (N, 1) isotropic or (N, 3) per-axis log standard deviations, log m.
-        quats: (N, 4) rotations (w, x, y, z), need not be normalised (unused when isotropic).
-        opacity_logits: (N,) logits of the opacity.
-        T_cam_scene: (4, 4) world-to-camera transform (OpenCV camera).
-        K: (3, 3) pinhole intrinsics, px.
-        width, height: image size, px.
-        near: Gaussians with camera z below this are culled, m.
+    Gaussians with camera z below ``camera.near`` are culled, and so are those whose support
+    (α ≥ 1/255) misses the image. ``quats`` are unused when ``log_scales`` is (N, 1) (isotropic).
 
     Returns:
         The visible Gaussians' :class:`Projected` quantities, sorted front to back.
     """
-    R = T_cam_scene[:3, :3].to(device=means.device, dtype=means.dtype)
-    t = T_cam_scene[:3, 3].to(device=means.device, dtype=means.dtype)
+    means, width, height = gaussians.means, camera.width, camera.height
+    R = camera.T_cam_scene[:3, :3].to(device=means.device, dtype=means.dtype)
+    t = camera.T_cam_scene[:3, 3].to(device=means.device, dtype=means.dtype)
+    K = camera.K
     fx, fy, cx, cy = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
     with torch.no_grad():
         z_all = means.detach() @ R[2] + t[2]
-        keep = torch.nonzero(z_all > near).squeeze(1)
+        keep = torch.nonzero(z_all > camera.near).squeeze(1)
     everyone = keep.numel() == means.shape[0]  # the usual case: no gather (and no scatter in backward)
 
     def kept(x: torch.Tensor) -> torch.Tensor:
@@ -132,36 +96,19 @@ def project_gaussians(
     inv_z = 1.0 / z
     tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
     # Clamp the Jacobian's x/z like gsplat (asymmetric frustum + 30 %), with our pixel-centre convention.
-    lo_x, hi_x = -(cx + 0.5) / fx - (_CLAMP_FOV - 1) * tan_x, (width - 0.5 - cx) / fx + (_CLAMP_FOV - 1) * tan_x
-    lo_y, hi_y = -(cy + 0.5) / fy - (_CLAMP_FOV - 1) * tan_y, (height - 0.5 - cy) / fy + (_CLAMP_FOV - 1) * tan_y
+    lo_x, hi_x = -(cx + 0.5) / fx - (CLAMP_FOV - 1) * tan_x, (width - 0.5 - cx) / fx + (CLAMP_FOV - 1) * tan_x
+    lo_y, hi_y = -(cy + 0.5) / fy - (CLAMP_FOV - 1) * tan_y, (height - 0.5 - cy) / fy + (CLAMP_FOV - 1) * tan_y
     ux = (x * inv_z).clamp(lo_x, hi_x)
     uy = (y * inv_z).clamp(lo_y, hi_y)
     # J = [[fx/z, 0, -fx·ux/z], [0, fy/z, -fy·uy/z]]
-    j00, j02 = fx * inv_z, -fx * ux * inv_z
-    j11, j12 = fy * inv_z, -fy * uy * inv_z
-    ls = kept(log_scales)
-    if ls.shape[1] == 1:
-        s2 = torch.exp(2.0 * ls[:, 0])
-        # Σ_c = s² I (rotation invariant): Σ₂ = s² J Jᵀ
-        sxx = s2 * (j00 * j00 + j02 * j02)
-        sxy = s2 * (j02 * j12)
-        syy = s2 * (j11 * j11 + j12 * j12)
-    else:
-        Rq = quat_to_rotmat(kept(quats))
-        M = R @ Rq * torch.exp(ls)[:, None, :]  # camera-frame R_cam·R_q·diag(s), (P, 3, 3)
-        Sc = M @ M.transpose(1, 2)
-        # rows of J: (j00, 0, j02) and (0, j11, j12)
-        a0 = j00[:, None] * Sc[:, 0, :] + j02[:, None] * Sc[:, 2, :]  # J[0] Σ_c
-        a1 = j11[:, None] * Sc[:, 1, :] + j12[:, None] * Sc[:, 2, :]  # J[1] Σ_c
-        sxx = a0[:, 0] * j00 + a0[:, 2] * j02
-        sxy = a0[:, 1] * j11 + a0[:, 2] * j12
-        syy = a1[:, 1] * j11 + a1[:, 2] * j12
-    sxx = sxx + EPS2D
-    syy = syy + EPS2D
+    J = (fx * inv_z, -fx * ux * inv_z, fy * inv_z, -fy * uy * inv_z)
+    ls = kept(gaussians.log_scales)
+    quats = gaussians.quats if ls.shape[1] == 1 else kept(gaussians.quats)  # unused when isotropic
+    sxx, sxy, syy = _covariance_2d(ls, quats, R, J)
     det = sxx * syy - sxy * sxy
     mx = fx * x * inv_z + cx
     my = fy * y * inv_z + cy
-    opac = torch.sigmoid(kept(opacity_logits))
+    opac = torch.sigmoid(kept(gaussians.opacity_logits))
     with torch.no_grad():
         mid = 0.5 * (sxx + syy)
         lam = mid + torch.sqrt(torch.clamp(mid * mid - det, min=0.1))
@@ -189,6 +136,30 @@ def project_gaussians(
         depth=z[sel],
         radius=rad[sel].long(),
     )
+
+
+def _covariance_2d(ls: torch.Tensor, quats: torch.Tensor, R: torch.Tensor,
+                   J: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(Σxx, Σxy, Σyy) of Σ₂ = J Σ_c Jᵀ + 0.3·I for log-scales ``ls`` (isotropic when (P, 1)), with the
+    Jacobian's nonzero entries ``J = (j00, j02, j11, j12)`` per Gaussian and the camera rotation ``R``."""
+    j00, j02, j11, j12 = J
+    if ls.shape[1] == 1:
+        s2 = torch.exp(2.0 * ls[:, 0])
+        # Σ_c = s² I (rotation invariant): Σ₂ = s² J Jᵀ
+        sxx = s2 * (j00 * j00 + j02 * j02)
+        sxy = s2 * (j02 * j12)
+        syy = s2 * (j11 * j11 + j12 * j12)
+    else:
+        Rq = quat_to_rotmat(quats)
+        M = R @ Rq * torch.exp(ls)[:, None, :]  # camera-frame R_cam·R_q·diag(s), (P, 3, 3)
+        Sc = M @ M.transpose(1, 2)
+        # rows of J: (j00, 0, j02) and (0, j11, j12)
+        a0 = j00[:, None] * Sc[:, 0, :] + j02[:, None] * Sc[:, 2, :]  # J[0] Σ_c
+        a1 = j11[:, None] * Sc[:, 1, :] + j12[:, None] * Sc[:, 2, :]  # J[1] Σ_c
+        sxx = a0[:, 0] * j00 + a0[:, 2] * j02
+        sxy = a0[:, 1] * j11 + a0[:, 2] * j12
+        syy = a1[:, 1] * j11 + a1[:, 2] * j12
+    return sxx + EPS2D, sxy, syy + EPS2D
 
 
 @dataclass
@@ -554,37 +525,9 @@ def _tile(img: torch.Tensor, plan: _Plan) -> torch.Tensor:
     return full.reshape(plan.tiles_y, t, plan.tiles_x, t, C).permute(0, 2, 4, 1, 3).reshape(-1, C, t * t)
 
 
-@dataclass
-class RasterOutput:
-    """One view's render (autograd tensors).
-
-    Attributes:
-        rgb: (H, W, 3) Σ wᵢcᵢ, black background.
-        depth: (H, W) Σ wᵢzᵢ, un-normalised accumulated camera z, m (SplaTAM's depth channel).
-        alpha: (H, W) Σ wᵢ = 1 − T_final (silhouette).
-        projected: the visible Gaussians (for densification statistics).
-        pairs: tile-Gaussian pairs of the plan; elements: padded dense elements composited.
-    """
-
-    rgb: torch.Tensor
-    depth: torch.Tensor
-    alpha: torch.Tensor
-    projected: Projected
-    pairs: int
-    elements: int
-
-
 def rasterize(
-    means: torch.Tensor,
-    log_scales: torch.Tensor,
-    quats: torch.Tensor,
-    opacity_logits: torch.Tensor,
-    colors: torch.Tensor,
-    T_cam_scene: torch.Tensor,
-    K: torch.Tensor,
-    width: int,
-    height: int,
-    near: float = 0.01,
+    gaussians: Gaussians,
+    camera: RasterCamera,
     tile: int = 8,
     chunk_elements: int = 1 << 19,
     max_saved_elements: int | None = None,
@@ -592,15 +535,7 @@ def rasterize(
     """Render colour, accumulated depth and silhouette of one view; differentiable w.r.t. all Gaussian tensors.
 
     Args:
-        means: (N, 3) centres, scene frame, m.
-        log_scales: (N, 1) or (N, 3) log standard deviations, log m.
-        quats: (N, 4) rotations (w, x, y, z).
-        opacity_logits: (N,) opacity logits.
-        colors: (N, 3) RGB in [0, 1] (used as is: no activation, as SplaTAM).
-        T_cam_scene: (4, 4) world-to-camera (OpenCV).
-        K: (3, 3) intrinsics, px.
-        width, height: image size, px.
-        near: near-plane cull, m.
+        gaussians: the splat's tensors. camera: the view.
         tile: tile edge, px (8 is the measured optimum for σ₂D ≈ 2 px; 4 for 1-px Gaussians).
         chunk_elements: padded dense elements per compositing chunk (bounds temporaries).
         max_saved_elements: composited elements whose weights the forward keeps for the backward
@@ -610,10 +545,11 @@ def rasterize(
     Returns:
         :class:`RasterOutput`.
     """
-    proj = project_gaussians(means, log_scales, quats, opacity_logits, T_cam_scene, K, width, height, near)
+    width, height = camera.width, camera.height
+    proj = project_gaussians(gaussians, camera)
     plan = _plan_tiles(proj.mean2d, proj.radius, width, height, tile, chunk_elements)
     idx = proj.index
-    feats = torch.cat([colors[idx], proj.depth[:, None], torch.ones_like(proj.depth)[:, None]], dim=1)
+    feats = torch.cat([gaussians.colors[idx], proj.depth[:, None], torch.ones_like(proj.depth)[:, None]], dim=1)
     geom = torch.cat([proj.mean2d, proj.conic, torch.log(proj.opacity)[:, None]], dim=1)
     img = _Composite.apply(geom, feats, plan, height, width, max_saved_elements)
     return RasterOutput(img[..., :3], img[..., 3], img[..., 4], proj, plan.pairs, plan.elements)

@@ -54,13 +54,15 @@ from numba import njit, prange
 from numba.core import types
 from numba.extending import intrinsic
 
-from nvsgrasp.splat.rasterize import (
-    _CLAMP_FOV,
+from nvsgrasp.splat.raster_types import (
     ALPHA_MAX,
     ALPHA_MIN,
+    CLAMP_FOV,
     EPS2D,
     T_STOP,
+    Gaussians,
     Projected,
+    RasterCamera,
     RasterOutput,
 )
 
@@ -757,8 +759,8 @@ def _camera(K: torch.Tensor, width: int, height: int) -> np.ndarray:
     """(fx, fy, cx, cy, lo_x, hi_x, lo_y, hi_y) float32, the Jacobian clamp as project_gaussians."""
     fx, fy, cx, cy = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
     tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
-    lo_x, hi_x = -(cx + 0.5) / fx - (_CLAMP_FOV - 1) * tan_x, (width - 0.5 - cx) / fx + (_CLAMP_FOV - 1) * tan_x
-    lo_y, hi_y = -(cy + 0.5) / fy - (_CLAMP_FOV - 1) * tan_y, (height - 0.5 - cy) / fy + (_CLAMP_FOV - 1) * tan_y
+    lo_x, hi_x = -(cx + 0.5) / fx - (CLAMP_FOV - 1) * tan_x, (width - 0.5 - cx) / fx + (CLAMP_FOV - 1) * tan_x
+    lo_y, hi_y = -(cy + 0.5) / fy - (CLAMP_FOV - 1) * tan_y, (height - 0.5 - cy) / fy + (CLAMP_FOV - 1) * tan_y
     return np.array([fx, fy, cx, cy, lo_x, hi_x, lo_y, hi_y], np.float32)
 
 
@@ -961,19 +963,7 @@ class _Composite(torch.autograd.Function):
         return g[:, 0:2], g[:, 2:5], g[:, 5], g[:, 9], torch.from_numpy(g_colors), None, None, None, None, None, None
 
 
-def rasterize_numba(
-    means: torch.Tensor,
-    log_scales: torch.Tensor,
-    quats: torch.Tensor,
-    opacity_logits: torch.Tensor,
-    colors: torch.Tensor,
-    T_cam_scene: torch.Tensor,
-    K: torch.Tensor,
-    width: int,
-    height: int,
-    near: float = 0.01,
-    tile: int = DEFAULT_TILE,
-) -> RasterOutput:
+def rasterize_numba(gaussians: Gaussians, camera: RasterCamera, tile: int = DEFAULT_TILE) -> RasterOutput:
     """Render colour, accumulated depth and silhouette of one view with the compiled CPU rasterizer.
 
     Same arguments, rules and outputs as :func:`nvsgrasp.splat.rasterize.rasterize` (CPU tensors only);
@@ -981,15 +971,7 @@ def rasterize_numba(
     and the outputs (and so the gradients) come back as float64.
 
     Args:
-        means: (N, 3) centres, scene frame, m.
-        log_scales: (N, 1) or (N, 3) log standard deviations, log m.
-        quats: (N, 4) rotations (w, x, y, z).
-        opacity_logits: (N,) opacity logits.
-        colors: (N, 3) RGB in [0, 1].
-        T_cam_scene: (4, 4) world-to-camera (OpenCV).
-        K: (3, 3) intrinsics, px.
-        width, height: image size, px.
-        near: near-plane cull, m.
+        gaussians: the splat's tensors (CPU). camera: the view.
         tile: tile edge, px (8 = one AVX2 vector per tile row).
 
     Returns:
@@ -1000,21 +982,20 @@ def rasterize_numba(
         ValueError: a tensor on a non-CPU device, or a tile other than 8 or 16.
 
     Example:
-        >>> out = rasterize_numba(means, log_scales, quats, logits, colors, T_cam_scene, K, 320, 180)
+        >>> out = rasterize_numba(Gaussians(means, log_scales, quats, logits, colors), RasterCamera(T, K, 320, 180))
         >>> out.rgb.shape, out.alpha.shape
         (torch.Size([180, 320, 3]), torch.Size([180, 320]))
     """
-    for name, x in (("means", means), ("log_scales", log_scales), ("quats", quats),
-                    ("opacity_logits", opacity_logits), ("colors", colors)):
+    for name, x in gaussians._asdict().items():
         if x.device.type != "cpu":
             raise ValueError(f"rasterize_numba: {name} must be a CPU tensor, got device {x.device}")
     if tile not in (8, 16):
         raise ValueError(f"rasterize_numba: tile must be 8 or 16 (whole AVX2 vectors per row), got {tile}")
-    dtype = means.dtype
-    f32 = [x.to(torch.float32) for x in (means, log_scales, quats, opacity_logits, colors)]
+    dtype, width, height = gaussians.means.dtype, camera.width, camera.height
+    f32 = [x.to(torch.float32) for x in gaussians]
     _sync_threads()
-    T = T_cam_scene.detach().cpu().to(torch.float32)
-    proj = Projected(*_Project.apply(*f32[:4], T, K, width, height, near))
+    T = camera.T_cam_scene.detach().cpu().to(torch.float32)
+    proj = Projected(*_Project.apply(*f32[:4], T, camera.K, width, height, camera.near))
     info: list[int] = []
     rgb, dep, alpha = _Composite.apply(proj.mean2d, proj.conic, proj.opacity, proj.depth, f32[4], proj.index,
                                        proj.radius, width, height, tile, info)

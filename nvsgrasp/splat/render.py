@@ -17,6 +17,7 @@ from nvsgrasp.config import SplatConfig
 from nvsgrasp.device import resolve_device as _resolve_device
 from nvsgrasp.geometry import as_pose, invert
 from nvsgrasp.splat.model import PARAM_KEYS, validate_params
+from nvsgrasp.splat.raster_types import Gaussians, RasterCamera
 from nvsgrasp.splat.rasterize import rasterize
 
 
@@ -107,18 +108,17 @@ def render_view(
     The numba rasterizer uses its own tile (``rasterize_numba.DEFAULT_TILE``) and keeps no per-element
     state for its backward, so ``cfg.tile_size`` and ``cfg.fit.backward_memory_mib`` apply to ``torch`` only.
     """
-    args = [tensors[k] for k in PARAM_KEYS]
+    gaussians, camera = Gaussians.of(tensors), RasterCamera(T_cam_scene, K, width, height, cfg.near_m)
     if backend == "gsplat":
         from nvsgrasp.splat.gsplat_backend import rasterize_gsplat
 
-        return rasterize_gsplat(*args, T_cam_scene, K, width, height, near=cfg.near_m)
+        return rasterize_gsplat(gaussians, camera)
     if backend == "numba":
         from nvsgrasp.splat.rasterize_numba import rasterize_numba
 
-        out = rasterize_numba(*args, T_cam_scene, K, width, height, near=cfg.near_m)
+        out = rasterize_numba(gaussians, camera)
         return out.rgb, out.depth, out.alpha
-    out = rasterize(*args, T_cam_scene, K, width, height, near=cfg.near_m, tile=cfg.tile_size,
-                    max_saved_elements=saved_elements(cfg))
+    out = rasterize(gaussians, camera, tile=cfg.tile_size, max_saved_elements=saved_elements(cfg))
     return out.rgb, out.depth, out.alpha
 
 

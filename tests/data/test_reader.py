@@ -286,7 +286,8 @@ def test_follow_outside_links_reaches_the_later_stages(tmp_path):
     from nvsgrasp.data.graspnet import DatasetError
     from storage import ArtifactStore, codecs
     from tasks.common import SceneInput
-    from tasks.stages import load_key, load_task
+    from tasks.keys import load_key
+    from tasks.stages import load_task
 
     root = tmp_path / "ds"
     write_scene(root)

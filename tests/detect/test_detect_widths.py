@@ -11,6 +11,7 @@ from nvsgrasp.config import ConfigError, ContactGraspNetConfig, DetectConfig, bu
 from nvsgrasp.detect import get_detector, prepare_view_cloud
 from nvsgrasp.detect.base import sample_points
 from nvsgrasp.detect.contact_graspnet import SA_CENTRES, WIDTH_CLAMP_M
+from tasks.keys import detect_key
 
 VIEW = 0
 
@@ -59,7 +60,7 @@ def _common(a, b) -> tuple[np.ndarray, np.ndarray]:
 
 def test_default_reading_is_reestimated_and_detect_agrees(view, both, synthetic_scene):
     assert ContactGraspNetConfig().widths == "reestimated"
-    assert DetectConfig().key_config()["contact_graspnet"]["widths"] == "reestimated"
+    assert detect_key(DetectConfig())["contact_graspnet"]["widths"] == "reestimated"
     pts, _, _ = view
     det = get_detector("contact_graspnet")
     for w in (None, "reestimated", "network"):  # detect() = the raw prediction read this way
@@ -127,4 +128,4 @@ def test_widths_option_is_validated():
     assert "bogus" in str(exc.value)
     cfg = build_config(sets=["detect.contact_graspnet.widths=network"])
     assert cfg.detect.contact_graspnet.widths == "network"
-    assert cfg.detect.key_config() != build_config().detect.key_config()  # a new detect artifact key
+    assert detect_key(cfg.detect) != detect_key(build_config().detect)  # a new detect artifact key

@@ -79,7 +79,7 @@ def test_flow_parameters_are_typed():
 
 
 def test_scene_selection_errors(smoke_dataset):
-    from flows.nvs_grasp import _select_scenes
+    from flows.common import select_scenes as _select_scenes
 
     assert _select_scenes(str(smoke_dataset), None, None) == [0, 1]
     assert _select_scenes(str(smoke_dataset), None, 1) == [0]
@@ -104,7 +104,7 @@ def test_a_file_path_entrypoint_gives_the_package_flow():
 def test_the_splat_and_render_keys_name_the_rasterizer_auto_resolves_to():
     """``auto`` on a CPU is the compiled rasterizer: its fits are keyed as such, apart from the torch one's."""
     from nvsgrasp.config import build_config
-    from tasks.stages import rasterizer_key
+    from tasks.keys import rasterizer_key
 
     def key(backend):
         return rasterizer_key(build_config("smoke", sets=[f"splat.backend={backend}", "splat.device=cpu"]).splat)

@@ -21,6 +21,7 @@ from nvsgrasp.postprocess import (
     postprocess,
     split_sets,
 )
+from tasks.keys import post_key
 
 
 def rot_about(axis, deg, base=None):
@@ -135,17 +136,17 @@ def test_nms30_branch_is_pose_nms_at_graspnetapis_30_degrees():
 
 def test_each_branch_keys_only_the_settings_it_uses():
     base = PostprocessConfig()
-    assert base.key_config("raw") == {}
-    assert base.key_config("nms30") == {"nms_translation_m": 0.03, "nms30_rotation_deg": 30.0}
+    assert post_key(base, "raw") == {}
+    assert post_key(base, "nms30") == {"nms_translation_m": 0.03, "nms30_rotation_deg": 30.0}
     tuned = PostprocessConfig(cluster_translation_m=0.08, nms30_rotation_deg=45)
-    assert tuned.key_config("nms") == base.key_config("nms")  # tuning others keeps nms's cached results
-    assert tuned.key_config("cluster") != base.key_config("cluster")
-    assert tuned.key_config("nms30") != base.key_config("nms30")
+    assert post_key(tuned, "nms") == post_key(base, "nms")  # tuning others keeps nms's cached results
+    assert post_key(tuned, "cluster") != post_key(base, "cluster")
+    assert post_key(tuned, "nms30") != post_key(base, "nms30")
     assert set(BRANCHES) == {"raw", "nms", "nms30", "cluster"}
     for b in BRANCHES:
-        base.key_config(b)
+        post_key(base, b)
     with pytest.raises(ValueError, match="no post-processing settings declared"):
-        base.key_config("bogus")
+        post_key(base, "bogus")
 
 
 def test_no_jaw_symmetry_folding():

@@ -15,6 +15,7 @@ from nvsgrasp.data.synthetic import generate_dataset
 from nvsgrasp.splat import fit_splat
 from nvsgrasp.splat import render as render_mod
 from nvsgrasp.splat._dense import rasterize_dense
+from nvsgrasp.splat.raster_types import Gaussians, RasterCamera
 from nvsgrasp.splat.rasterize import ALPHA_MAX, T_STOP, rasterize
 from nvsgrasp.splat.rasterize_numba import rasterize_numba
 
@@ -29,8 +30,8 @@ def test_images_match_dense_reference(aniso, stack, size):
     W, H, N = size
     params, T, K = random_scene(N, W, H, aniso, torch.float32, seed=1, stack=stack, behind=0.05)
     with torch.no_grad():
-        out = rasterize_numba(*params, T, K, W, H)
-        ref = rasterize_dense(*[p.double() for p in params], T, K, W, H)
+        out = rasterize_numba(Gaussians(*params), RasterCamera(T, K, W, H))
+        ref = rasterize_dense(Gaussians(*[p.double() for p in params]), RasterCamera(T, K, W, H))
     assert out.rgb.dtype == torch.float32 and out.rgb.shape == (H, W, 3)
     assert float(ref[..., 4].max()) > 0.9  # the scene covers the image
     if stack:  # the T early stop (T ≤ 1e-4 reached) and the 0.99 clamp (opacities above it) are exercised
@@ -43,12 +44,12 @@ def test_images_match_dense_reference(aniso, stack, size):
 def test_gradients_match_dense_reference(aniso, stack):
     W, H = 64, 48
     params, T, K = random_scene(500, W, H, aniso, torch.float64, seed=2, stack=stack, behind=0.05)
-    out = rasterize_numba(*params, T, K, W, H)
+    out = rasterize_numba(Gaussians(*params), RasterCamera(T, K, W, H))
     ours = image(out)
     assert ours.dtype == torch.float64
     weights = torch.randn(ours.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
     g_ours = torch.autograd.grad((ours * weights).sum(), params, allow_unused=True, materialize_grads=True)
-    ref = rasterize_dense(*params, T, K, W, H)
+    ref = rasterize_dense(Gaussians(*params), RasterCamera(T, K, W, H))
     g_ref = torch.autograd.grad((ref * weights).sum(), params, allow_unused=True, materialize_grads=True)
     for name, a, b in zip(NAMES, g_ours, g_ref):
         if not aniso and name == "quats":
@@ -71,8 +72,8 @@ def test_agrees_with_torch_rasterizer_at_320x180():
     """
     W, H = 320, 180
     params, T, K = random_scene(20_000, W, H, True, torch.float32, seed=4, behind=0.02)
-    ref = rasterize(*params, T, K, W, H)
-    out = rasterize_numba(*params, T, K, W, H)
+    ref = rasterize(Gaussians(*params), RasterCamera(T, K, W, H))
+    out = rasterize_numba(Gaussians(*params), RasterCamera(T, K, W, H))
     assert torch.equal(out.projected.index, ref.projected.index)
     assert torch.equal(out.projected.radius, ref.projected.radius)
     assert out.pairs == ref.pairs
@@ -92,8 +93,8 @@ def test_projected_takes_part_in_autograd():
     """``RasterOutput.projected`` is filled like the torch rasterizer's, and its tensors carry gradients."""
     W, H = 64, 48
     params, T, K = random_scene(300, W, H, True, torch.float32, seed=6)
-    out = rasterize_numba(*params, T, K, W, H)
-    ref = rasterize(*params, T, K, W, H)
+    out = rasterize_numba(Gaussians(*params), RasterCamera(T, K, W, H))
+    ref = rasterize(Gaussians(*params), RasterCamera(T, K, W, H))
     p, q = out.projected, ref.projected
     assert torch.equal(p.index, q.index)
     for a, b in [(p.mean2d, q.mean2d), (p.conic, q.conic), (p.cov2d, q.cov2d), (p.opacity, q.opacity),
@@ -112,7 +113,7 @@ def test_deterministic_and_independent_of_the_thread_count():
     try:
         for threads in (2, 1, 2):
             torch.set_num_threads(threads)
-            out = rasterize_numba(*params, T, K, W, H)
+            out = rasterize_numba(Gaussians(*params), RasterCamera(T, K, W, H))
             assert numba.get_num_threads() == min(threads, numba.config.NUMBA_NUM_THREADS)
             grads = torch.autograd.grad(image(out).square().sum(), params)
             results.append((image(out).detach(), grads))
@@ -129,7 +130,7 @@ def test_empty_view_renders_black():
     params, T, K = random_scene(50, W, H, False, torch.float32, seed=8)
     with torch.no_grad():
         params[0][:, 2] = -1.0  # everything behind the camera
-    out = rasterize_numba(*params, T, K, W, H)
+    out = rasterize_numba(Gaussians(*params), RasterCamera(T, K, W, H))
     assert out.pairs == 0 and out.projected.index.numel() == 0
     assert float(image(out).abs().max()) == 0.0
     grads = torch.autograd.grad(out.rgb.sum() + out.alpha.sum(), params, allow_unused=True, materialize_grads=True)
@@ -139,9 +140,9 @@ def test_empty_view_renders_black():
 def test_bad_tile_and_device_are_rejected():
     params, T, K = random_scene(10, 32, 24, False, torch.float32, seed=9)
     with pytest.raises(ValueError, match="tile"):
-        rasterize_numba(*params, T, K, 32, 24, tile=4)
+        rasterize_numba(Gaussians(*params), RasterCamera(T, K, 32, 24), tile=4)
     with pytest.raises(ValueError, match="CPU tensor"):
-        rasterize_numba(params[0].to("meta"), *params[1:], T, K, 32, 24)
+        rasterize_numba(Gaussians(params[0].to("meta"), *params[1:]), RasterCamera(T, K, 32, 24))
 
 
 def test_backend_selection(monkeypatch):

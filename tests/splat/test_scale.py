@@ -8,6 +8,7 @@ import pytest
 from nvsgrasp.config import ConfigError, build_config
 from nvsgrasp.geometry import project
 from nvsgrasp.splat.scale import ScaledCamera, downscale_depth, downscale_rgb, scaled_camera
+from tasks.keys import fit_key, splat_render_key
 
 K = np.array([[600.0, 0.0, 319.5], [0.0, 610.0, 241.0], [0.0, 0.0, 1.0]])
 
@@ -63,4 +64,4 @@ def test_image_scale_must_be_one_over_a_whole_number():
 
 def test_image_scale_is_in_both_the_fit_and_the_render_key():
     a, b = build_config("smoke").splat, build_config("smoke", sets=["splat.image_scale=0.5"]).splat
-    assert a.fit_key() != b.fit_key() and a.render_key() != b.render_key()
+    assert fit_key(a) != fit_key(b) and splat_render_key(a) != splat_render_key(b)

@@ -7,13 +7,13 @@ import pytest
 import torch
 
 from nvsgrasp.config import (
-    _SPLAT_SECTIONS,
     PROFILES,
     SplatConfig,
     SplatFitConfig,
     SplatRenderConfig,
     build_config,
 )
+from nvsgrasp.config.sections import _SPLAT_SECTIONS
 from nvsgrasp.data.graspnet import load_scene
 from nvsgrasp.data.synthetic import generate_dataset
 from nvsgrasp.splat import fit_splat, image_metrics, init_gaussians, render_splat

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from nvsgrasp.splat.gsplat_backend import gsplat_available
+from nvsgrasp.splat.raster_types import Gaussians, RasterCamera
 from nvsgrasp.splat.rasterize import rasterize
 
 pytestmark = [
@@ -30,10 +31,10 @@ def test_gsplat_matches_torch_rasterizer():
     # opacities below 0.99 so the two α clamps (0.99 vs 0.999) do not differ
     logits = torch.full((N,), math.log(0.6 / 0.4))
     colors = torch.rand(N, 3, generator=g)
-    cpu = rasterize(means, log_scales, quats, logits, colors, torch.eye(4, dtype=torch.float64), K, W, H)
+    cpu = rasterize(Gaussians(means, log_scales, quats, logits, colors), RasterCamera(torch.eye(4, dtype=torch.float64), K, W, H))
     dev = torch.device("cuda")
-    rgb, depth, alpha = rasterize_gsplat(*(t.to(dev) for t in (means, log_scales, quats, logits, colors)),
-                                         torch.eye(4, device=dev), K, W, H)
+    rgb, depth, alpha = rasterize_gsplat(Gaussians(*(t.to(dev) for t in (means, log_scales, quats, logits, colors))),
+                                         RasterCamera(torch.eye(4, device=dev), K, W, H))
     # gsplat caps the support at 3.33σ and bins 16-px tiles: per-pixel differences stay small.
     assert (rgb.cpu() - cpu.rgb).abs().max() < 2e-2
     assert (alpha.cpu() - cpu.alpha).abs().max() < 2e-2

@@ -10,6 +10,7 @@ import torch
 from splat_helpers import CASES, camera, image, random_scene
 
 from nvsgrasp.splat._dense import rasterize_dense
+from nvsgrasp.splat.raster_types import Gaussians, RasterCamera
 from nvsgrasp.splat.rasterize import ALPHA_MAX, EPS2D, project_gaussians, rasterize
 
 torch.set_num_threads(2)
@@ -21,8 +22,8 @@ def test_images_match_dense_reference(aniso, stack, tile):
     W, H = 48, 32
     params, T, K = random_scene(400, W, H, aniso, torch.float32, seed=1, stack=stack, spread=1.3)
     with torch.no_grad():
-        ours = image(rasterize(*params, T, K, W, H, tile=tile, chunk_elements=1 << 14))
-        ref = rasterize_dense(*[p.double() for p in params], T, K, W, H)
+        ours = image(rasterize(Gaussians(*params), RasterCamera(T, K, W, H), tile=tile, chunk_elements=1 << 14))
+        ref = rasterize_dense(Gaussians(*[p.double() for p in params]), RasterCamera(T, K, W, H))
     assert ref[..., 4].max() > 0.9  # the scene covers the image
     if stack:
         # the early stop and the 0.99 clamp are exercised
@@ -34,10 +35,10 @@ def test_images_match_dense_reference(aniso, stack, tile):
 def test_handwritten_backward_matches_autograd_on_dense(aniso, stack):
     W, H = 40, 30
     params, T, K = random_scene(250, W, H, aniso, torch.float64, seed=2, stack=stack, spread=1.3)
-    ours = image(rasterize(*params, T, K, W, H, chunk_elements=1 << 13))
+    ours = image(rasterize(Gaussians(*params), RasterCamera(T, K, W, H), chunk_elements=1 << 13))
     weights = torch.randn(ours.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
     g_ours = torch.autograd.grad((ours * weights).sum(), params, allow_unused=True, materialize_grads=True)
-    ref = rasterize_dense(*params, T, K, W, H)
+    ref = rasterize_dense(Gaussians(*params), RasterCamera(T, K, W, H))
     g_ref = torch.autograd.grad((ref * weights).sum(), params, allow_unused=True, materialize_grads=True)
     names = ["means", "log_scales", "quats", "opacity_logits", "colors"]
     for name, a, b in zip(names, g_ours, g_ref):
@@ -59,7 +60,7 @@ def test_single_gaussian_known_answer():
     quats = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64)
     logits = torch.tensor([math.log(o / (1 - o))], dtype=torch.float64)
     colors = torch.tensor([[1.0, 0.5, 0.25]], dtype=torch.float64)
-    out = rasterize(means, log_scales, quats, logits, colors, torch.eye(4, dtype=torch.float64), K, W, H)
+    out = rasterize(Gaussians(means, log_scales, quats, logits, colors), RasterCamera(torch.eye(4, dtype=torch.float64), K, W, H))
     u0, v0 = f * X / Z + float(K[0, 2]), f * Y / Z + float(K[1, 2])
     # Full EWA Jacobian: Σ₂ = σ² J Jᵀ + 0.3 I with J = [[f/Z, 0, −fX/Z²], [0, f/Z, −fY/Z²]].
     J = np.array([[f / Z, 0, -f * X / Z**2], [0, f / Z, -f * Y / Z**2]])
@@ -90,7 +91,8 @@ def test_fronto_parallel_plane_depth():
     quats = torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1).double()
     logits = torch.zeros(n, dtype=torch.float64)
     colors = torch.rand(n, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-    out = rasterize(means, log_scales.double(), quats, logits, colors, torch.eye(4, dtype=torch.float64), K, W, H)
+    out = rasterize(Gaussians(means, log_scales.double(), quats, logits, colors),
+                    RasterCamera(torch.eye(4, dtype=torch.float64), K, W, H))
     alpha = out.alpha.numpy()
     assert alpha.min() > 0.99  # the plane covers every pixel
     np.testing.assert_allclose(out.depth.numpy() / alpha, z, atol=1e-9)
@@ -101,8 +103,9 @@ def test_projection_culls_behind_and_offimage():
     means = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [5.0, 0.0, 1.0], [0.0, 0.0, 0.005]])
     n = len(means)
     proj = project_gaussians(
-        means, torch.full((n, 1), math.log(0.01)), torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
-        torch.zeros(n), torch.eye(4), K, 32, 24, near=0.01,
+        Gaussians(means, torch.full((n, 1), math.log(0.01)), torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+                  torch.zeros(n), torch.ones(n, 3)),
+        RasterCamera(torch.eye(4), K, 32, 24, near=0.01),
     )
     assert proj.index.tolist() == [0]
 
@@ -111,8 +114,8 @@ def test_empty_view_renders_black():
     K = camera(16, 12, 10.0)
     means = torch.tensor([[0.0, 0.0, -1.0]], requires_grad=True)
     out = rasterize(
-        means, torch.zeros(1, 1), torch.tensor([[1.0, 0, 0, 0]]), torch.zeros(1), torch.ones(1, 3),
-        torch.eye(4), K, 16, 12,
+        Gaussians(means, torch.zeros(1, 1), torch.tensor([[1.0, 0, 0, 0]]), torch.zeros(1), torch.ones(1, 3)),
+        RasterCamera(torch.eye(4), K, 16, 12),
     )
     assert out.rgb.shape == (12, 16, 3) and float(out.alpha.abs().max()) == 0.0
 
@@ -133,7 +136,7 @@ def test_a_backward_memory_budget_gives_identical_gradients(aniso, stack):
     weights = torch.randn(H, W, 5, generator=torch.Generator().manual_seed(5))
     results = {}
     for budget in (None, 20_000, 0):
-        out = rasterize(*params, T, K, W, H, chunk_elements=1 << 12, max_saved_elements=budget)
+        out = rasterize(Gaussians(*params), RasterCamera(T, K, W, H), chunk_elements=1 << 12, max_saved_elements=budget)
         kept = _saved_elements(out)
         grads = torch.autograd.grad((image(out) * weights).sum(), params, allow_unused=True, materialize_grads=True)
         results[budget] = (image(out).detach(), grads, kept, out.elements)

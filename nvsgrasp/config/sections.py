@@ -1,21 +1,11 @@
-"""Typed, frozen configuration: one pydantic model per stage, composed into :class:`PipelineConfig`.
-
-Defaults are the paper's settings (Kashyap, Andreasson, Stoyanov, RSS 2024 workshop; the table in
-docs/architecture.md, "The paper's settings") unless a field says otherwise. Every field has its
-unit in its name or docstring. A typo in a YAML file or a ``--set`` override fails at load with the
-field's dotted name (``extra="forbid"``).
-
-Profiles (``paper``, ``demo``, ``smoke``) are sets of overrides on these defaults; see
-:data:`PROFILES` and :func:`load_config`.
-"""
+"""The stage models: one frozen pydantic model per stage (``extra="forbid"``), composed into
+:class:`PipelineConfig`; every field has its unit in its name or docstring and its source."""
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any, Literal
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 
 class _Stage(BaseModel):
@@ -85,29 +75,6 @@ class ViewsConfig(_Stage):
     docs/dataset.md) by more than this, m."""
     coverage_image_scale: float = Field(0.5, gt=0, le=1)
     """``coverage``: depth maps for choosing are rendered at this fraction of the splat's render size."""
-
-    def real_key(self) -> dict[str, Any]:
-        """What decides the M real views, as plain data (the ``real`` stage's key, and so the splat's)."""
-        return self.model_dump(mode="json", include={"num_real", "real_center", "real_spacing"})
-
-    def key_config(self) -> dict[str, Any]:
-        """What decides the novel views, as plain data (the ``views`` stage's key): only the fields the
-        strategy reads, so N = 0 is one artifact whatever the strategy, and tuning one strategy leaves
-        the others' cached results valid."""
-        used = {"num_real", "real_center", "real_spacing", "num_novel"}
-        if self.num_novel > 0:
-            used |= {"novel_strategy", "novel_max_angle_deg"}
-            if self.novel_strategy in ("synthesized", "random"):
-                used |= {"seed"} | ({"synth_spread_deg"} if self.novel_strategy == "synthesized" else set())
-            if self.novel_strategy == "coverage":
-                used |= {f for f in type(self).model_fields if f.startswith("coverage_")}
-                if self.coverage_candidates == "synthesized":
-                    used |= {"seed", "synth_spread_deg"}
-                else:
-                    used -= {"coverage_num_candidates"}
-            if self.novel_strategy == "synthesized":
-                used -= {"novel_max_angle_deg"}
-        return self.model_dump(mode="json", include=used)
 
 
 class SplatFitConfig(_Stage):
@@ -204,8 +171,8 @@ class SplatConfig(_Stage):
 
     ``splat.<field>`` sets the rasterizer (backend, device, near plane, tile size), ``splat.fit.<field>``
     the fit, ``splat.render.<field>`` the renders. The splat stage's key hashes the rasterizer and
-    the fit (:meth:`fit_key`), the render stage's the rasterizer and the render section
-    (:meth:`render_key`); the render key also chains through the splat's.
+    the fit, the render stage's the rasterizer and the render section (tasks.keys); the render key
+    also chains through the splat's.
     """
 
     backend: Literal["auto", "torch", "numba", "gsplat"] = "auto"
@@ -244,14 +211,6 @@ class SplatConfig(_Stage):
         if abs(k * v - 1.0) > 1e-6:
             raise ValueError(f"expected 1/k for a whole k (1, 0.5, 0.25, ...), got {v}")
         return 1.0 / k
-
-    def fit_key(self) -> dict[str, Any]:
-        """What decides the fitted splat, as plain data (the splat stage's key hashes this)."""
-        return self.model_dump(mode="json", exclude={"render"})
-
-    def render_key(self) -> dict[str, Any]:
-        """What decides the renders given the splat, as plain data (the render stage's key hashes this)."""
-        return self.model_dump(mode="json", exclude={"fit"})
 
 
 class ContactGraspNetConfig(_Stage):
@@ -314,7 +273,7 @@ class GraspNetBaselineConfig(_Stage):
 class DetectConfig(_Stage):
     """6-DoF grasp detection per rendered view: the settings every detector shares, and one section
     per detector. Only the active detector's section is part of the detect stage's artifact key
-    (:meth:`key_config`), so tuning one detector leaves another's cached results valid."""
+    (tasks.keys.detect_key), so tuning one detector leaves another's cached results valid."""
 
     detector: str = "contact_graspnet"
     """Registered detector name: ``contact_graspnet`` (pretrained), ``antipodal`` (analytic), ``graspnet_baseline``."""
@@ -372,13 +331,6 @@ class DetectConfig(_Stage):
     ``random`` and dataset-candidate ``coverage`` strategies): the set G_oracle, what a real camera at
     those poses would have given (docs/evaluate.md, The real-view upper bound)."""
 
-    def key_config(self) -> dict[str, Any]:
-        """The settings that decide this detector's output, as plain data: the shared ones and the
-        active detector's section (the detect stage's artifact key hashes this)."""
-        sections = {"contact_graspnet", "antipodal", "graspnet_baseline"}
-        data = self.model_dump(mode="json", exclude=sections - {self.detector})
-        return data
-
 
 class PostprocessConfig(_Stage):
     """The post-processing branches (raw, nms at 15°, nms30 at 30°, cluster)."""
@@ -397,23 +349,6 @@ class PostprocessConfig(_Stage):
     """Cluster branch: translation radius of a cluster, m (paper: 0.05)."""
     cluster_rotation_deg: float = Field(10.0, gt=0, le=180)
     """Cluster branch: rotation radius of a cluster, degrees (paper: 10)."""
-
-    def key_config(self, branch: str) -> dict[str, Any]:
-        """The settings branch ``branch`` uses, as plain data (its post stage's key hashes only these, so
-        tuning one branch keeps the others' cached results)."""
-        used = _BRANCH_FIELDS.get(branch)
-        if used is None:
-            raise ValueError(f"branch {branch!r}: no post-processing settings declared (known: {sorted(_BRANCH_FIELDS)})")
-        return self.model_dump(mode="json", include=set(used))
-
-
-#: The PostprocessConfig fields each post-processing branch reads (nvsgrasp.postprocess.BRANCHES).
-_BRANCH_FIELDS: dict[str, tuple[str, ...]] = {
-    "raw": (),
-    "nms": ("nms_translation_m", "nms_rotation_deg"),
-    "nms30": ("nms_translation_m", "nms30_rotation_deg"),
-    "cluster": ("cluster_top_fraction", "cluster_translation_m", "cluster_rotation_deg"),
-}
 
 
 class EvaluateConfig(_Stage):
@@ -526,146 +461,3 @@ class PipelineConfig(_Stage):
         if self.run.task_runner == "dask" and not self.run.dask_address:
             raise ValueError("run.dask_address is required when run.task_runner = 'dask'")
         return self
-
-
-#: The profiles' names (the flow's ``profile`` parameter and ``--profile`` offer these; = PROFILES' keys, tested).
-ProfileName = Literal["paper", "laptop", "demo", "smoke"]
-
-#: Overrides per profile, applied on top of the defaults (and under the user's own overrides).
-PROFILES: dict[str, dict[str, dict[str, Any]]] = {
-    # The paper's settings; the defaults are already the paper's.
-    "paper": {},
-    # The paper's settings with the splat fitted, rendered and scored at a quarter of the image size
-    # (splat.image_scale, docs/splat.md): a GraspNet-sized scene (1280x720, M = 3, N = 16) in under
-    # two minutes, all stages, on a 2-core laptop instead of ~25 min at full size (docs/cost.md,
-    # where the figures and what the reduction costs in reconstruction and FC counts are).
-    "laptop": {"splat": {"image_scale": 0.25}},
-    # The README demo on the synthetic dataset: minutes on a laptop.
-    "demo": {
-        "dataset": {"synthetic_scenes": 3},
-        # Joint mapping, one Gaussian per pixel, SplaTAM's learning rates x4, 75 iterations: chosen on
-        # bench_splat's fit curve (quality vs iterations and seconds) over the pixels some real view
-        # sees; the figures and the command that prints them: docs/splat.md, "Fit quality vs
-        # iterations and seconds". Then, measured in SplaTAM's terms on the real views (docs/splat.md,
-        # "Reconstruction in SplaTAM's terms"): the opacity logits' rate x4 (0.2), the log-scales'
-        # x20 (0.02, then x lr_scale) and the depth term x3: +0.9 dB and depth L1 0.125 -> 0.099 cm
-        # on the 3 demo scenes, at the same cost.
-        "splat": {"fit": {"iterations": 75, "init_stride": 1, "mapping": "joint", "lr_scale": 4.0,
-                          "lr_opacity_logits": 0.2, "lr_log_scales": 0.02, "weight_depth": 3.0}},
-    },
-    # Small images, few iterations, the pretrained detector: seconds per scene, and still FC grasps
-    # and covered objects in every scene, branch and set (tested; the figures are in docs/flow.md).
-    "smoke": {
-        "dataset": {"synthetic_scenes": 2, "synthetic_width": 160, "synthetic_height": 90},
-        "views": {"num_novel": 4},
-        "splat": {"fit": {"iterations": 20, "init_stride": 2, "mapping": "joint", "lr_scale": 4.0}},
-        "detect": {"num_points": 4096, "max_grasps_per_view": 200},
-        "run": {"readings": False},
-    },
-}
-
-
-class ConfigError(ValueError):
-    """A configuration value was rejected; the message names the dotted field."""
-
-
-def merge_overrides(base: dict, over: dict) -> dict:
-    """``over`` merged into ``base`` section by section (nested dicts merged, other values replaced); new dicts."""
-    out = dict(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = merge_overrides(out[k], v)
-        else:
-            out[k] = v
-    return out
-
-
-def parse_override(text: str) -> dict[str, Any]:
-    """Turn ``section.field=value`` into a nested dict; the value is parsed as YAML (numbers, lists, ...)."""
-    if "=" not in text:
-        raise ConfigError(f"--set {text!r}: expected section.field=value")
-    key, raw = text.split("=", 1)
-    parts = [p for p in key.strip().split(".") if p]
-    if len(parts) < 2:
-        raise ConfigError(f"--set {text!r}: the key must be section.field (e.g. views.num_novel)")
-    try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"--set {text!r}: value is not valid YAML: {exc}") from None
-    if isinstance(value, list):
-        value = tuple(value)
-    nested: dict[str, Any] = {parts[-1]: value}
-    for p in reversed(parts[:-1]):
-        nested = {p: nested}
-    return nested
-
-
-def _format_error(exc: ValidationError, source: str) -> str:
-    msgs = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "<root>"
-        msg = err["msg"]
-        if err["type"] == "extra_forbidden":
-            msg = "unknown field"
-        msgs.append(f"{loc}: {msg} (got {err.get('input')!r})" if err["type"] != "missing" else f"{loc}: {msg}")
-    return f"{source}: " + "; ".join(msgs)
-
-
-def build_config(
-    profile: str = "paper",
-    overrides: dict[str, Any] | None = None,
-    sets: list[str] | tuple[str, ...] = (),
-    source: str = "config",
-) -> PipelineConfig:
-    """Defaults ← profile ← ``overrides`` (nested dict, e.g. from YAML) ← ``sets`` (``section.field=value``).
-
-    Raises:
-        ConfigError: unknown profile, unknown field, or a rejected value, naming the dotted field.
-    """
-    if profile not in PROFILES:
-        raise ConfigError(f"unknown profile {profile!r}; choose one of {sorted(PROFILES)}")
-    data: dict[str, Any] = merge_overrides({}, PROFILES[profile])
-    if overrides:
-        if not isinstance(overrides, dict):
-            raise ConfigError(f"{source}: expected a mapping of sections, got {type(overrides).__name__}")
-        data = merge_overrides(data, overrides)
-    for s in sets:
-        data = merge_overrides(data, parse_override(s))
-    try:
-        return PipelineConfig.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(_format_error(exc, source)) from None
-
-
-def read_overrides(path: str | Path | None = None, sets: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
-    """The user's overrides as one nested dict: a YAML file (read once) under ``--set`` values.
-
-    What a run records and passes on (the flow's ``config`` parameter); :func:`build_config` turns
-    it into a validated config.
-    """
-    overrides: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"{p}: config file not found")
-        try:
-            overrides = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{p}: not valid YAML: {exc}") from None
-        if not isinstance(overrides, dict):
-            raise ConfigError(f"{p}: expected a mapping of sections, got {type(overrides).__name__}")
-    for s in sets:
-        overrides = merge_overrides(overrides, parse_override(s))
-    return overrides
-
-
-def load_config(
-    profile: str = "paper", path: str | Path | None = None, sets: list[str] | tuple[str, ...] = ()
-) -> PipelineConfig:
-    """Build a config from a profile, an optional YAML file and ``--set`` overrides."""
-    return build_config(profile, read_overrides(path, sets), source=str(path) if path is not None else "config")
-
-
-def config_to_dict(cfg: BaseModel) -> dict[str, Any]:
-    """Plain JSON-able data of a config (tuples become lists); what manifests store."""
-    return cfg.model_dump(mode="json")

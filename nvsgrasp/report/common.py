@@ -1,0 +1,107 @@
+"""Shared helpers of the run and sweep reports: the Report bundle, markdown tables, PNG bytes of a
+matplotlib figure, and the data-URI thumbnails the Prefect UI shows."""
+
+from __future__ import annotations
+
+import base64
+import io
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+
+@dataclass(frozen=True)
+class Report:
+    """Tables (Parquet-able), figures (PNG bytes, by file name) and the markdown text."""
+
+    tables: dict[str, pd.DataFrame]
+    figures: dict[str, bytes]
+    markdown: str
+
+
+def png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, metadata={"Software": None})
+    return buf.getvalue()
+
+
+def _fmt(v) -> str:
+    if v is None or (isinstance(v, float) and np.isnan(v)):
+        return "–"
+    if isinstance(v, (float, np.floating)):
+        return f"{v:.3f}"
+    return str(v)
+
+
+def markdown_table(df: pd.DataFrame) -> str:
+    """A DataFrame as a GitHub-flavoured markdown table (floats to 3 decimals, NaN as –)."""
+    if df.empty:
+        return "_(none)_\n"
+    head = "| " + " | ".join(map(str, df.columns)) + " |"
+    sep = "|" + "|".join("---" for _ in df.columns) + "|"
+    rows = ["| " + " | ".join(_fmt(v) for v in row) + " |" for row in df.itertuples(index=False)]
+    return "\n".join([head, sep, *rows]) + "\n"
+
+
+def n_scenes(n: int) -> str:
+    return f"{n} scene" if n == 1 else f"{n} scenes"
+
+
+def data_uri(png: bytes) -> str:
+    """PNG bytes as a ``data:image/png;base64,...`` URI (Prefect's UI shows such images in markdown)."""
+    return "data:image/png;base64," + base64.b64encode(png).decode()
+
+
+def thumbnail_png(png: bytes, max_width: int = 800) -> bytes:
+    """The picture at most ``max_width`` px wide as a 256-colour PNG, or the input when that is not smaller.
+
+    Pictures wider than ``max_width`` are downscaled (Lanczos); colours are reduced with PIL's
+    fast-octree quantizer, which keeps small areas of a distinct colour (the legend's patches).
+    Bytes that do not decode as an image are returned unchanged.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        img = Image.open(io.BytesIO(png))
+        img.load()
+    except (UnidentifiedImageError, OSError, ValueError):
+        return png
+    img = img.convert("RGB")
+    resized = img.width > max_width
+    if resized:
+        img = img.resize((max_width, max(1, round(img.height * max_width / img.width))), Image.Resampling.LANCZOS)
+    buf = io.BytesIO()
+    img.quantize(colors=256, method=Image.Quantize.FASTOCTREE).save(buf, format="PNG", optimize=True)
+    out = buf.getvalue()
+    return out if resized or len(out) < len(png) else png
+
+
+_PICTURE = re.compile(r"!?\[([^\]]*)\]\(([^()\s]+\.png)\)")
+
+
+_FILE_LINK = re.compile(r"(?<!!)\[([^\]]*)\]\(([^()\s:]+\.glb)\)")
+
+
+def inline_pictures(markdown: str, pictures: Mapping[str, bytes], max_width: int = 800) -> str:
+    """Markdown with every link or image to one of ``pictures`` (by relative name) embedded as a data URI.
+
+    Both ``[text](name.png)`` and ``![text](name.png)`` become ``![text](data:image/png;base64,...)``
+    of a thumbnail at most ``max_width`` px wide (:func:`thumbnail_png`); links to other files stay.
+    This is the report as the Prefect UI shows it: the UI has no file server for relative links, so
+    links to the report's 3D scenes (``.glb``) become their names in the report folder, as code.
+    """
+    cache: dict[str, str] = {}
+
+    def sub(m: re.Match) -> str:
+        name = m.group(2)
+        if name not in pictures:
+            return m.group(0)
+        if name not in cache:
+            cache[name] = data_uri(thumbnail_png(pictures[name], max_width))
+        return f"![{m.group(1)}]({cache[name]})"
+
+    embedded = _PICTURE.sub(sub, markdown)
+    return _FILE_LINK.sub(lambda m: f"`{m.group(2)}` (in the run's report folder)", embedded)
