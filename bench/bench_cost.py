@@ -131,6 +131,25 @@ def _fmt(s: float) -> str:
     return f"{s:.0f}" if s >= 10 else f"{s:.1f}"
 
 
+def _print_means(rows: list, workers: list[int]) -> None:
+    """The mean per scene of every (size, noise, profile, scale), with the 190-scene projection per worker count."""
+    print("\nmean per scene:")
+    print("| size | depth noise | profile | image_scale | " + " | ".join(COLUMNS) + " | total s | Gaussians | "
+          "peak RSS MiB | real PSNR dB | FC nms real / nvs / real+nvs | "
+          + " | ".join(f"190 scenes, {k} worker{'s' if k > 1 else ''}" for k in workers) + " |")
+    print("|" + "---|" * (13 + len(COLUMNS) + len(workers) - 4))
+    for size, noise, profile, scale, results in rows:
+        def mean(f, results=results):
+            return statistics.fmean(f(r) for r in results)
+        total = mean(lambda r: sum(r["times"].values()))
+        fc = " / ".join(f"{mean(lambda r, k=k: r['n_fc_nms'][k]):.0f}" for k in ("real", "nvs", "real+nvs"))
+        proj = [PAPER_SCENES * total / k / 3600.0 for k in workers]
+        print(f"| {size} | {noise} | {profile} | {scale:g} | "
+              + " | ".join(_fmt(mean(lambda r, c=c: r["times"][c])) for c in COLUMNS)
+              + f" | {_fmt(total)} | {mean(lambda r: r['gaussians']):,.0f} | {max(r['peak_rss_mib'] for r in results):.0f} | "
+              f"{mean(lambda r: r['psnr_real']):.2f} | {fc} | " + " | ".join(f"{x:.1f} h" for x in proj) + " |")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", nargs="+", default=["320x180", "640x360", "1280x720"])
@@ -187,21 +206,7 @@ def main(argv: list[str] | None = None) -> None:
                         rows.append((size, noise, profile, scale, results))
     if not rows:
         return
-    print("\nmean per scene:")
-    print("| size | depth noise | profile | image_scale | " + " | ".join(COLUMNS) + " | total s | Gaussians | "
-          "peak RSS MiB | real PSNR dB | FC nms real / nvs / real+nvs | "
-          + " | ".join(f"190 scenes, {k} worker{'s' if k > 1 else ''}" for k in args.workers) + " |")
-    print("|" + "---|" * (13 + len(COLUMNS) + len(args.workers) - 4))
-    for size, noise, profile, scale, results in rows:
-        def mean(f, results=results):
-            return statistics.fmean(f(r) for r in results)
-        total = mean(lambda r: sum(r["times"].values()))
-        fc = " / ".join(f"{mean(lambda r, k=k: r['n_fc_nms'][k]):.0f}" for k in ("real", "nvs", "real+nvs"))
-        proj = [PAPER_SCENES * total / k / 3600.0 for k in args.workers]
-        print(f"| {size} | {noise} | {profile} | {scale:g} | "
-              + " | ".join(_fmt(mean(lambda r, c=c: r["times"][c])) for c in COLUMNS)
-              + f" | {_fmt(total)} | {mean(lambda r: r['gaussians']):,.0f} | {max(r['peak_rss_mib'] for r in results):.0f} | "
-              f"{mean(lambda r: r['psnr_real']):.2f} | {fc} | " + " | ".join(f"{x:.1f} h" for x in proj) + " |")
+    _print_means(rows, args.workers)
 
 
 if __name__ == "__main__":

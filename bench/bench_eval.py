@@ -99,6 +99,27 @@ def surface_grasps(n: int, rng: np.random.Generator) -> GraspSet:
     return GraspSet.create(rotation=R, translation=t, score=rng.random(n), view_kind="real")
 
 
+def _nms_timings(objects: list, n_grasps: int, repeats: int, rng: np.random.Generator) -> None:
+    """Pose-NMS at the paper's and graspnetAPI's angles on surface grasps, then on the evaluation scene's."""
+    pcfg = PostprocessConfig()
+    for label, cfg_deg in (("paper 0.03 m / 15 deg", pcfg.nms_rotation_deg), ("graspnetAPI 0.03 m / 30 deg", 30.0)):
+        big = surface_grasps(n_grasps, rng)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            keep = nms_indices(big.translation, big.rotation, big.score, pcfg.nms_translation_m, math.radians(cfg_deg))
+            times.append(time.perf_counter() - t0)
+        print(
+            f"pose-NMS ({label}): {len(big)} surface grasps -> {len(keep)} kept; "
+            f"best {min(times):.3f} s, median {np.median(times):.3f} s of {repeats}"
+        )
+    big = random_grasps(objects, n_grasps, rng)
+    t0 = time.perf_counter()
+    kept = pose_nms(big, pcfg)
+    print(f"pose-NMS (paper) on {len(big)} grasps of the evaluation scene -> {len(kept)} kept: {time.perf_counter() - t0:.3f} s")
+
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--grasps", type=int, default=20000, help="grasps evaluated per repeat")
@@ -107,7 +128,6 @@ def main() -> None:
     args = p.parse_args()
     rng = np.random.default_rng(0)
     print(describe())
-    print("note: shared machine (other engineers' jobs running); see the load average above")
 
     objects = eight_objects(rng)
     g = random_grasps(objects, args.grasps, rng)
@@ -145,23 +165,7 @@ def main() -> None:
                if check else "")
         )
 
-    pcfg = PostprocessConfig()
-    for label, cfg_deg in (("paper 0.03 m / 15 deg", pcfg.nms_rotation_deg), ("graspnetAPI 0.03 m / 30 deg", 30.0)):
-        big = surface_grasps(args.nms_grasps, rng)
-        times = []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            keep = nms_indices(big.translation, big.rotation, big.score, pcfg.nms_translation_m, math.radians(cfg_deg))
-            times.append(time.perf_counter() - t0)
-        print(
-            f"pose-NMS ({label}): {len(big)} surface grasps -> {len(keep)} kept; "
-            f"best {min(times):.3f} s, median {np.median(times):.3f} s of {args.repeats}"
-        )
-    big = random_grasps(objects, args.nms_grasps, rng)
-    t0 = time.perf_counter()
-    kept = pose_nms(big, pcfg)
-    print(f"pose-NMS (paper) on {len(big)} grasps of the evaluation scene -> {len(kept)} kept: {time.perf_counter() - t0:.3f} s")
-
+    _nms_timings(objects, args.nms_grasps, args.repeats, rng)
 
 if __name__ == "__main__":
     main()

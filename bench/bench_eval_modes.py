@@ -74,6 +74,50 @@ def compare(strict, api, empty, mu_beyond: float) -> dict[str, int]:
     }
 
 
+def _configs(doc: dict, args: argparse.Namespace) -> tuple[EvaluateConfig, EvaluateConfig]:
+    """The run's evaluate config (strict) and its graspnetapi twin with the command line's changes."""
+    strict_cfg = eval_config(doc)
+    api_cfg = strict_cfg.model_copy(update={"mode": "graspnetapi"})
+    if args.api_mu:
+        mu = tuple(sorted(float(x) for x in args.api_mu.split(",")))
+        api_cfg = EvaluateConfig(**{**api_cfg.model_dump(), "graspnetapi_friction_coefficients": mu})
+    if args.model_seed is not None:
+        api_cfg = api_cfg.model_copy(update={"model_sample_seed": args.model_seed})
+    return strict_cfg, api_cfg
+
+
+def _print_comparison(totals: dict, branches: list[str]) -> None:
+    """The agreement table per (branch, set), then why the two modes disagree."""
+    print("confusion rows = strict, columns = graspnetapi: [[FC&FC, FC&not], [not&FC, not&not]]")
+    head = (f"{'branch':8} {'set':9} {'n':>6} {'FC strict':>9} {'FC&free strict':>14} {'FC gapi':>7} "
+            f"{'agree fc':>8} {'confusion fc':>24} {'agree fc&free':>13} {'confusion fc&free':>24}")
+    print(head)
+    for branch in branches:
+        for name in SETS:
+            c = totals[(branch, name)]
+            n = max(c["n"], 1)
+            agree = 100.0 * (c["ss"] + c["nn"]) / n
+            agree_f = 100.0 * (c["fss"] + c["fnn"]) / n
+            conf = f"[[{c['ss']}, {c['sn']}], [{c['ns']}, {c['nn']}]]"
+            conf_f = f"[[{c['fss']}, {c['fsn']}], [{c['fns']}, {c['fnn']}]]"
+            print(f"{branch:8} {name:9} {c['n']:6d} {c['s']:9d} {c['sf']:14d} {c['a']:7d} {agree:7.1f}% "
+                  f"{conf:>24} {agree_f:12.1f}% {conf_f:>24}")
+    print("strict FC but graspnetapi not, first reason (owner differs / point collision / empty / no "
+          "contacts on the owner / mu):")
+    for branch in branches:
+        for name in SETS:
+            c = totals[(branch, name)]
+            print(f"  {branch:8} {name:9} {c['sn']:5d} = owner {c['rej_owner']}, collision {c['rej_collision']}, "
+                  f"empty {c['rej_empty']}, no contacts {c['rej_contacts']}, mu {c['rej_mu']}")
+    print("graspnetapi FC but strict not, first reason (score's mu beyond the strict list / strict contacts "
+          "not both on one object / other):")
+    for branch in branches:
+        for name in SETS:
+            c = totals[(branch, name)]
+            print(f"  {branch:8} {name:9} {c['ns']:5d} = mu {c['gain_mu']}, strict contacts {c['gain_contacts']}, "
+                  f"other {c['gain_other']}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--artifacts", default="./artifacts", help="artifact root of a finished run (default: make demo's)")
@@ -92,13 +136,7 @@ def main() -> None:
         if not runs:
             raise SystemExit(f"{store.root}: no runs (no runs/<key>/run.json)")
         doc = runs[-1]
-    strict_cfg = eval_config(doc)
-    api_cfg = strict_cfg.model_copy(update={"mode": "graspnetapi"})
-    if args.api_mu:
-        mu = tuple(sorted(float(x) for x in args.api_mu.split(",")))
-        api_cfg = EvaluateConfig(**{**api_cfg.model_dump(), "graspnetapi_friction_coefficients": mu})
-    if args.model_seed is not None:
-        api_cfg = api_cfg.model_copy(update={"model_sample_seed": args.model_seed})
+    strict_cfg, api_cfg = _configs(doc, args)
     print(f"run {doc['run_key']} (profile {doc['profile']}, dataset {doc['dataset']})")
     print(f"strict mu list {list(strict_cfg.friction_coefficients)}; graspnetapi mu list "
           f"{list(api_cfg.graspnetapi_friction_coefficients)}, voxel {api_cfg.model_voxel_size_m} m, "
@@ -138,34 +176,7 @@ def main() -> None:
 
     print(f"{scenes} scenes; evaluation time: strict {seconds['strict']:.2f} s, "
           f"graspnetapi {seconds['graspnetapi']:.2f} s (all branches)")
-    print("confusion rows = strict, columns = graspnetapi: [[FC&FC, FC&not], [not&FC, not&not]]")
-    head = (f"{'branch':8} {'set':9} {'n':>6} {'FC strict':>9} {'FC&free strict':>14} {'FC gapi':>7} "
-            f"{'agree fc':>8} {'confusion fc':>24} {'agree fc&free':>13} {'confusion fc&free':>24}")
-    print(head)
-    for branch in branches:
-        for name in SETS:
-            c = totals[(branch, name)]
-            n = max(c["n"], 1)
-            agree = 100.0 * (c["ss"] + c["nn"]) / n
-            agree_f = 100.0 * (c["fss"] + c["fnn"]) / n
-            conf = f"[[{c['ss']}, {c['sn']}], [{c['ns']}, {c['nn']}]]"
-            conf_f = f"[[{c['fss']}, {c['fsn']}], [{c['fns']}, {c['fnn']}]]"
-            print(f"{branch:8} {name:9} {c['n']:6d} {c['s']:9d} {c['sf']:14d} {c['a']:7d} {agree:7.1f}% "
-                  f"{conf:>24} {agree_f:12.1f}% {conf_f:>24}")
-    print("strict FC but graspnetapi not, first reason (owner differs / point collision / empty / no "
-          "contacts on the owner / mu):")
-    for branch in branches:
-        for name in SETS:
-            c = totals[(branch, name)]
-            print(f"  {branch:8} {name:9} {c['sn']:5d} = owner {c['rej_owner']}, collision {c['rej_collision']}, "
-                  f"empty {c['rej_empty']}, no contacts {c['rej_contacts']}, mu {c['rej_mu']}")
-    print("graspnetapi FC but strict not, first reason (score's mu beyond the strict list / strict contacts "
-          "not both on one object / other):")
-    for branch in branches:
-        for name in SETS:
-            c = totals[(branch, name)]
-            print(f"  {branch:8} {name:9} {c['ns']:5d} = mu {c['gain_mu']}, strict contacts {c['gain_contacts']}, "
-                  f"other {c['gain_other']}")
+    _print_comparison(totals, branches)
     print(describe())
 
 

@@ -98,6 +98,29 @@ def _fwd(tensors, T, K, W, H):
     return run
 
 
+def _print_fit_curve(rows: list, h: dict, nid: np.ndarray) -> None:
+    """The novel views' figures at each evaluated iteration, the iteration times and the final figures per view."""
+    print("iterations | fit s | gaussians | all: PSNR dB | MS-SSIM | depth L1 mm | seen: PSNR dB | depth L1 mm "
+          "| seen fraction | rendered fraction")
+    for it, n, ms in rows:
+        el = 0.0 if it == 0 else float(h["elapsed_s"][it - 1])
+        print(
+            f"{it:10d} | {el:5.1f} | {n:9d} | {np.mean([m['psnr'] for m in ms]):12.2f} | "
+            f"{np.mean([m['ms_ssim'] for m in ms]):7.4f} | {1000 * np.mean([m['depth_l1'] for m in ms]):11.2f} | "
+            f"{np.mean([m['psnr_seen'] for m in ms]):13.2f} | {1000 * np.mean([m['depth_l1_seen'] for m in ms]):11.2f} | "
+            f"{np.mean([m['seen_fraction'] for m in ms]):13.3f} | {np.mean([m['rendered'] for m in ms]):.3f}"
+        )
+    it_t = h["iter_time_s"]
+    if len(it_t):
+        print(f"iteration time: median {np.median(it_t):.3f} s, mean {it_t.mean():.3f} s; "
+              f"fit total {h['elapsed_s'][-1]:.1f} s (init {h['init_time_s'][0]:.2f} s); "
+              f"Gaussians added per view {h['num_added'].tolist()}")
+    print("per novel view (final): view_id | PSNR dB | MS-SSIM | depth L1 mm | seen PSNR dB | seen depth L1 mm | seen fraction")
+    for vid, m in zip(nid, rows[-1][2]):
+        print(f"{vid:7d} | {m['psnr']:7.2f} | {m['ms_ssim']:7.4f} | {1000 * m['depth_l1']:11.2f} | "
+              f"{m['psnr_seen']:12.2f} | {1000 * m['depth_l1_seen']:16.2f} | {m['seen_fraction']:.3f}")
+
+
 def section_fit(sc, profile: str, every: int, sets: list[str]) -> None:
     cfg = build_config(profile, sets=sets).splat.model_copy(update={"device": "cpu"})
     vc = build_config(profile, sets=sets).views.model_copy(update={"num_novel": 16})
@@ -136,27 +159,8 @@ def section_fit(sc, profile: str, every: int, sets: list[str]) -> None:
 
     t0, c0 = time.perf_counter(), time.process_time()
     fit = fit_splat(rgbs, deps, sc.poses[rid], sc.K, cfg, callback=cb, callback_every=every)
-    h = fit.history
     print(f"(wall incl. evaluation {time.perf_counter() - t0:.1f} s, process CPU {time.process_time() - c0:.1f} s)")
-    print("iterations | fit s | gaussians | all: PSNR dB | MS-SSIM | depth L1 mm | seen: PSNR dB | depth L1 mm "
-          "| seen fraction | rendered fraction")
-    for it, n, ms in rows:
-        el = 0.0 if it == 0 else float(h["elapsed_s"][it - 1])
-        print(
-            f"{it:10d} | {el:5.1f} | {n:9d} | {np.mean([m['psnr'] for m in ms]):12.2f} | "
-            f"{np.mean([m['ms_ssim'] for m in ms]):7.4f} | {1000 * np.mean([m['depth_l1'] for m in ms]):11.2f} | "
-            f"{np.mean([m['psnr_seen'] for m in ms]):13.2f} | {1000 * np.mean([m['depth_l1_seen'] for m in ms]):11.2f} | "
-            f"{np.mean([m['seen_fraction'] for m in ms]):13.3f} | {np.mean([m['rendered'] for m in ms]):.3f}"
-        )
-    it_t = h["iter_time_s"]
-    if len(it_t):
-        print(f"iteration time: median {np.median(it_t):.3f} s, mean {it_t.mean():.3f} s; "
-              f"fit total {h['elapsed_s'][-1]:.1f} s (init {h['init_time_s'][0]:.2f} s); "
-              f"Gaussians added per view {h['num_added'].tolist()}")
-    print("per novel view (final): view_id | PSNR dB | MS-SSIM | depth L1 mm | seen PSNR dB | seen depth L1 mm | seen fraction")
-    for vid, m in zip(nid, rows[-1][2]):
-        print(f"{vid:7d} | {m['psnr']:7.2f} | {m['ms_ssim']:7.4f} | {1000 * m['depth_l1']:11.2f} | "
-              f"{m['psnr_seen']:12.2f} | {1000 * m['depth_l1_seen']:16.2f} | {m['seen_fraction']:.3f}")
+    _print_fit_curve(rows, fit.history, nid)
     print(f"peak RSS of this process after the fit: {_peak_rss_mb():.0f} MB")
     print(describe())
 

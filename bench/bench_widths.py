@@ -37,6 +37,31 @@ def _mm(x) -> str:
     return f"{1000 * float(np.median(x)):6.1f}" if len(x) else "     -"
 
 
+def _print_per_view(out: dict, view_ids: np.ndarray, kinds: np.ndarray) -> None:
+    """Per view and in total: grasps, median openings of both readings and how far they differ."""
+    print(f"{'view':>5} {'kind':>6} | {'grasps':>6} {'grasps':>6} | {'med w mm':>8} {'med w mm':>8} | "
+          f"{'common':>6} {'mean|dw| mm':>11}")
+    print(f"{'':>5} {'':>6} | {'reest':>6} {'netw':>6} | {'reest':>8} {'netw':>8} | {'':>6} {'':>11}")
+    dws = []
+    for v, k in zip(view_ids, kinds):
+        a, b = (out[w].subset(np.flatnonzero(out[w].view_id == v)) for w in READINGS)
+        _, ia, ib = np.intersect1d(a.score, b.score, return_indices=True)
+        dw = np.abs(a.width[ia] - b.width[ib])
+        dws.append(dw)
+        print(f"{v:5d} {k:>6} | {len(a):6d} {len(b):6d} | {_mm(a.width):>8} {_mm(b.width):>8} | {len(ia):6d} "
+              f"{1000 * dw.mean() if len(dw) else float('nan'):11.1f}")
+    dw = np.concatenate(dws)
+    a, b = out["reestimated"], out["network"]
+    print(f"{'total':>5} {'':>6} | {len(a):6d} {len(b):6d} | {_mm(a.width):>8} {_mm(b.width):>8} | {len(dw):6d} "
+          f"{1000 * dw.mean() if len(dw) else float('nan'):11.1f}")
+    if len(a) and len(b):
+        pos = b.width[b.width > 0]
+        print(f"network reading: {np.mean(b.width == 0):.0%} of openings 0 (width head <= 0), median of the "
+              f"others {_mm(pos).strip()} mm, {np.mean(b.width > 0.04):.1%} above 40 mm (inference()'s clamp), "
+              f"max {1000 * b.width.max():.1f} mm; re-estimated: min {1000 * a.width.min():.1f} mm, "
+              f"max {1000 * a.width.max():.1f} mm")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--artifacts", default="./artifacts", help="artifact root of a finished run, read only (default: make demo's)")
@@ -79,27 +104,7 @@ def main() -> None:
         and np.allclose(stored.translation, out["reestimated"].translation)
     print(f"re-estimated reading reproduces the stored detect artifact ({len(stored)} grasps): {'yes' if same else 'NO'}")
 
-    print(f"{'view':>5} {'kind':>6} | {'grasps':>6} {'grasps':>6} | {'med w mm':>8} {'med w mm':>8} | "
-          f"{'common':>6} {'mean|dw| mm':>11}")
-    print(f"{'':>5} {'':>6} | {'reest':>6} {'netw':>6} | {'reest':>8} {'netw':>8} | {'':>6} {'':>11}")
-    dws = []
-    for v, k in zip(view_ids, kinds):
-        a, b = (out[w].subset(np.flatnonzero(out[w].view_id == v)) for w in READINGS)
-        _, ia, ib = np.intersect1d(a.score, b.score, return_indices=True)
-        dw = np.abs(a.width[ia] - b.width[ib])
-        dws.append(dw)
-        print(f"{v:5d} {k:>6} | {len(a):6d} {len(b):6d} | {_mm(a.width):>8} {_mm(b.width):>8} | {len(ia):6d} "
-              f"{1000 * dw.mean() if len(dw) else float('nan'):11.1f}")
-    dw = np.concatenate(dws)
-    a, b = out["reestimated"], out["network"]
-    print(f"{'total':>5} {'':>6} | {len(a):6d} {len(b):6d} | {_mm(a.width):>8} {_mm(b.width):>8} | {len(dw):6d} "
-          f"{1000 * dw.mean() if len(dw) else float('nan'):11.1f}")
-    if len(a) and len(b):
-        pos = b.width[b.width > 0]
-        print(f"network reading: {np.mean(b.width == 0):.0%} of openings 0 (width head <= 0), median of the "
-              f"others {_mm(pos).strip()} mm, {np.mean(b.width > 0.04):.1%} above 40 mm (inference()'s clamp), "
-              f"max {1000 * b.width.max():.1f} mm; re-estimated: min {1000 * a.width.min():.1f} mm, "
-              f"max {1000 * a.width.max():.1f} mm")
+    _print_per_view(out, view_ids, kinds)
     print(describe())
 
 

@@ -447,6 +447,34 @@ def _check_int(name: str, value: object, lo: int, hi: int) -> int:
     return int(value)
 
 
+def _claim_root(root: Path, params: dict, mesh_info: dict | None) -> None:
+    """Check that ``root`` is this dataset's folder (its synthetic.json holds ``params``) or a new one,
+    and record ``params`` there if new; a folder made with other parameters or holding other data is refused."""
+    meta_path = root / SYNTHETIC_JSON
+    if meta_path.is_file():
+        try:
+            old = json.loads(meta_path.read_text())["params"]
+        except (ValueError, KeyError, TypeError):
+            raise DatasetError(f"{meta_path}: unreadable synthetic-dataset parameter file") from None
+        diff = [f"{k}: {old.get(k)!r} there, {params.get(k)!r} asked" for k in params if old.get(k) != params.get(k)]
+        if diff:
+            raise DatasetError(
+                f"{meta_path}: the dataset there was generated with other parameters ({'; '.join(diff)}); "
+                "choose another output folder or delete this one"
+            )
+    else:
+        if (root / "scenes").exists() or (root / "models").exists():
+            raise DatasetError(
+                f"{meta_path}: missing, but {root} already holds scenes/ or models/; "
+                "not writing a synthetic dataset over it"
+            )
+        root.mkdir(parents=True, exist_ok=True)
+        tmp = root / f".{SYNTHETIC_JSON}.tmp-{os.getpid()}"
+        tmp.write_text(json.dumps({"params": params, "meshes_dir": None if mesh_info is None else mesh_info["dir"]},
+                                  indent=2) + "\n")
+        os.replace(tmp, meta_path)
+
+
 def generate_dataset(
     out: str | Path,
     num_scenes: int = 2,
@@ -519,29 +547,7 @@ def generate_dataset(
         "user_meshes_sha256": None if mesh_info is None else mesh_info["sha256"],
         "objects": [o.name for o in library],
     }
-    meta_path = root / SYNTHETIC_JSON
-    if meta_path.is_file():
-        try:
-            old = json.loads(meta_path.read_text())["params"]
-        except (ValueError, KeyError, TypeError):
-            raise DatasetError(f"{meta_path}: unreadable synthetic-dataset parameter file") from None
-        diff = [f"{k}: {old.get(k)!r} there, {params.get(k)!r} asked" for k in params if old.get(k) != params.get(k)]
-        if diff:
-            raise DatasetError(
-                f"{meta_path}: the dataset there was generated with other parameters ({'; '.join(diff)}); "
-                "choose another output folder or delete this one"
-            )
-    else:
-        if (root / "scenes").exists() or (root / "models").exists():
-            raise DatasetError(
-                f"{meta_path}: missing, but {root} already holds scenes/ or models/; "
-                "not writing a synthetic dataset over it"
-            )
-        root.mkdir(parents=True, exist_ok=True)
-        tmp = root / f".{SYNTHETIC_JSON}.tmp-{os.getpid()}"
-        tmp.write_text(json.dumps({"params": params, "meshes_dir": None if mesh_info is None else mesh_info["dir"]},
-                                  indent=2) + "\n")
-        os.replace(tmp, meta_path)
+    _claim_root(root, params, mesh_info)
 
     ids = list(range(num_scenes))
     todo = [s for s in ids if not (root / "scenes" / f"scene_{s:04d}").is_dir()]

@@ -89,61 +89,19 @@ class AntipodalDetector:
 
     def detect(self, points: np.ndarray, colors: np.ndarray | None, cfg, T_scene_cam: np.ndarray | None = None) -> GraspSet:
         """Grasps on ``points`` (N, 3) float32 m, z-up frame; ``colors`` and ``T_scene_cam`` unused."""
-        from scipy.spatial import cKDTree
-
-        from nvsgrasp.detect.base import check_points, neighbour_batches
+        from nvsgrasp.detect.base import check_points
 
         pts = check_points(points)
         if len(pts) < 10:
             return GraspSet.empty()
-        P, Nrm = estimate_normals(pts, cfg.antipodal.voxel_m, cfg.antipodal.normal_radius_m,
-                                  max_points=cfg.antipodal.max_points, seed=cfg.seed)
-        ok_n = np.linalg.norm(Nrm, axis=1) > 0.5
-        P, Nrm = P[ok_n], Nrm[ok_n]
-        if len(P) < 11:
+        surface = _flat_surface(pts, cfg)
+        if surface is None:
             return GraspSet.empty()
-        tree = cKDTree(P)
-        # Normals are blurred across edges and corners: keep only points whose normal agrees with
-        # its neighbours' (mean |n·n_j| over the 10 nearest).
-        _, knn = tree.query(P, k=11)
-        consistency = np.abs(np.einsum("nkj,nj->nk", Nrm[knn[:, 1:]], Nrm)).mean(1)
-        flat = consistency >= cfg.antipodal.min_normal_consistency
-        if flat.sum() < 2:
-            return GraspSet.empty()
-        piece = _connected_pieces(P, 2.5 * max(cfg.antipodal.voxel_m, 1e-3))
-        P, Nrm, piece = P[flat], Nrm[flat], piece[flat]
+        P, Nrm, piece = surface
         rng = np.random.default_rng(cfg.seed)
         seeds = rng.choice(len(P), size=min(cfg.antipodal.num_seeds, len(P)), replace=False)
         seeds.sort()  # deterministic processing order
-        max_span = cfg.max_width_m - 2 * cfg.width_margin_m
-        cos_t = np.cos(np.deg2rad(cfg.antipodal.cone_deg))
-        tree = cKDTree(P)
-        counts = tree.query_ball_point(P[seeds], max_span, return_length=True)
-        nbrs = (  # seeds in batches of about neighbour_batch_pairs neighbours
-            nb
-            for i0, i1 in neighbour_batches(counts, cfg.neighbour_batch_pairs)
-            for nb in tree.query_ball_point(P[seeds[i0:i1]], max_span, return_sorted=True)
-        )
-        pi_l, qi_l, sc_l = [], [], []
-        for s, nb in zip(seeds, nbrs):
-            nb = np.asarray(nb, dtype=np.int64)
-            v = P[nb] - P[s]
-            dist = np.linalg.norm(v, axis=1)
-            good = (dist >= max(cfg.antipodal.min_width_m, 1e-9)) & (piece[nb] == piece[s]) & (piece[s] >= 0)
-            if not np.any(good):
-                continue
-            nb, v, dist = nb[good], v[good], dist[good]
-            d = v / dist[:, None]
-            align = np.minimum(np.abs(d @ Nrm[s]), np.abs((d * Nrm[nb]).sum(1)))
-            cand = align >= cos_t
-            if not np.any(cand):
-                continue
-            score = align * (1.0 - 0.5 * dist / cfg.max_width_m)
-            score[~cand] = -1.0
-            j = int(np.argmax(score))
-            pi_l.append(s)
-            qi_l.append(nb[j])
-            sc_l.append(score[j])
+        pi_l, qi_l, sc_l = _best_partners(P, Nrm, piece, seeds, cfg)
         if not pi_l:
             return GraspSet.empty()
         p, q, score = P[np.array(pi_l)], P[np.array(qi_l)], np.array(sc_l)
@@ -166,3 +124,66 @@ class AntipodalDetector:
             score=score[keep], depth=cfg.grasp_depth_m, height=0.02, detector=self.name,
         )
         return gs.sorted_by_score().subset(np.arange(min(len(gs), cfg.max_grasps_per_view)))
+
+
+def _flat_surface(pts: np.ndarray, cfg) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(points, unit normals, connected-piece label) of the voxelised cloud where the normal agrees with
+    its neighbours'; None when fewer than two such points remain."""
+    from scipy.spatial import cKDTree
+
+    P, Nrm = estimate_normals(pts, cfg.antipodal.voxel_m, cfg.antipodal.normal_radius_m,
+                              max_points=cfg.antipodal.max_points, seed=cfg.seed)
+    ok_n = np.linalg.norm(Nrm, axis=1) > 0.5
+    P, Nrm = P[ok_n], Nrm[ok_n]
+    if len(P) < 11:
+        return None
+    tree = cKDTree(P)
+    # Normals are blurred across edges and corners: keep only points whose normal agrees with
+    # its neighbours' (mean |n·n_j| over the 10 nearest).
+    _, knn = tree.query(P, k=11)
+    consistency = np.abs(np.einsum("nkj,nj->nk", Nrm[knn[:, 1:]], Nrm)).mean(1)
+    flat = consistency >= cfg.antipodal.min_normal_consistency
+    if flat.sum() < 2:
+        return None
+    piece = _connected_pieces(P, 2.5 * max(cfg.antipodal.voxel_m, 1e-3))
+    return P[flat], Nrm[flat], piece[flat]
+
+
+def _best_partners(P: np.ndarray, Nrm: np.ndarray, piece: np.ndarray, seeds: np.ndarray, cfg
+                   ) -> tuple[list[int], list[int], list[float]]:
+    """Per seed point, its best antipodal partner on the same piece within the opening: (seed indices,
+    partner indices, scores), seeds without one left out."""
+    from scipy.spatial import cKDTree
+
+    from nvsgrasp.detect.base import neighbour_batches
+
+    max_span = cfg.max_width_m - 2 * cfg.width_margin_m
+    cos_t = np.cos(np.deg2rad(cfg.antipodal.cone_deg))
+    tree = cKDTree(P)
+    counts = tree.query_ball_point(P[seeds], max_span, return_length=True)
+    nbrs = (  # seeds in batches of about neighbour_batch_pairs neighbours
+        nb
+        for i0, i1 in neighbour_batches(counts, cfg.neighbour_batch_pairs)
+        for nb in tree.query_ball_point(P[seeds[i0:i1]], max_span, return_sorted=True)
+    )
+    pi_l, qi_l, sc_l = [], [], []
+    for s, nb in zip(seeds, nbrs):
+        nb = np.asarray(nb, dtype=np.int64)
+        v = P[nb] - P[s]
+        dist = np.linalg.norm(v, axis=1)
+        good = (dist >= max(cfg.antipodal.min_width_m, 1e-9)) & (piece[nb] == piece[s]) & (piece[s] >= 0)
+        if not np.any(good):
+            continue
+        nb, v, dist = nb[good], v[good], dist[good]
+        d = v / dist[:, None]
+        align = np.minimum(np.abs(d @ Nrm[s]), np.abs((d * Nrm[nb]).sum(1)))
+        cand = align >= cos_t
+        if not np.any(cand):
+            continue
+        score = align * (1.0 - 0.5 * dist / cfg.max_width_m)
+        score[~cand] = -1.0
+        j = int(np.argmax(score))
+        pi_l.append(s)
+        qi_l.append(nb[j])
+        sc_l.append(score[j])
+    return pi_l, qi_l, sc_l

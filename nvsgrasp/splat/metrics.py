@@ -147,6 +147,26 @@ def seen_mask(
     return out
 
 
+def _checked_images(rgb_pred, rgb_gt, depth_pred, depth_gt) -> tuple[np.ndarray, ...]:
+    """(rgb_pred, rgb_gt) as float RGB in [0, 1] and (depth_pred, depth_gt) as float64, shapes checked."""
+    p = _as_unit_rgb(rgb_pred, "rgb_pred")
+    g = _as_unit_rgb(rgb_gt, "rgb_gt")
+    if p.shape != g.shape:
+        raise ValueError(f"rgb_pred {p.shape} and rgb_gt {g.shape} differ in shape")
+    dp = np.asarray(depth_pred, dtype=np.float64)
+    dg = np.asarray(depth_gt, dtype=np.float64)
+    for name, d in (("depth_pred", dp), ("depth_gt", dg)):
+        if d.shape != p.shape[:2]:
+            raise ValueError(f"{name}: expected shape {p.shape[:2]} (the images' H, W), got {d.shape}")
+    return p, g, dp, dg
+
+
+def _same_shape(name: str, a: np.ndarray, like: np.ndarray) -> np.ndarray:
+    if a.shape != like.shape:
+        raise ValueError(f"{name}: expected shape {like.shape} (the images' H, W), got {a.shape}")
+    return a
+
+
 def image_metrics(
     rgb_pred: np.ndarray,
     depth_pred: np.ndarray,
@@ -188,23 +208,12 @@ def image_metrics(
         >>> sorted(m)
         ['depth_l1', 'hole_fraction', 'lpips', 'ms_ssim', 'ms_ssim_levels', 'psnr', 'valid_fraction']
     """
-    p = _as_unit_rgb(rgb_pred, "rgb_pred")
-    g = _as_unit_rgb(rgb_gt, "rgb_gt")
-    if p.shape != g.shape:
-        raise ValueError(f"rgb_pred {p.shape} and rgb_gt {g.shape} differ in shape")
-    dp = np.asarray(depth_pred, dtype=np.float64)
-    dg = np.asarray(depth_gt, dtype=np.float64)
-    for name, d in (("depth_pred", dp), ("depth_gt", dg)):
-        if d.shape != p.shape[:2]:
-            raise ValueError(f"{name}: expected shape {p.shape[:2]} (the images' H, W), got {d.shape}")
+    p, g, dp, dg = _checked_images(rgb_pred, rgb_gt, depth_pred, depth_gt)
     valid = np.isfinite(dg) & (dg > 0)
     if seen is not None:
-        seen = np.asarray(seen, bool)
-        if seen.shape != valid.shape:
-            raise ValueError(f"seen: expected shape {valid.shape} (the images' H, W), got {seen.shape}")
-    rendered = np.nan_to_num(dp) > 0 if valid_pred is None else np.asarray(valid_pred, bool)
-    if rendered.shape != valid.shape:
-        raise ValueError(f"valid_pred: expected shape {valid.shape} (the images' H, W), got {rendered.shape}")
+        seen = _same_shape("seen", np.asarray(seen, bool), valid)
+    rendered = _same_shape("valid_pred", np.nan_to_num(dp) > 0 if valid_pred is None else np.asarray(valid_pred, bool),
+                           valid)
     m = valid[..., None].astype(np.float64)
     pm, gm = p * m, g * m
     dpm = np.nan_to_num(dp) * valid
@@ -230,9 +239,7 @@ def image_metrics(
         "hole_fraction": int((valid & ~rendered).sum()) / valid.size,
     }
     if depth_acc is not None:
-        da = np.nan_to_num(np.asarray(depth_acc, dtype=np.float64))
-        if da.shape != valid.shape:
-            raise ValueError(f"depth_acc: expected shape {valid.shape} (the images' H, W), got {da.shape}")
+        da = _same_shape("depth_acc", np.nan_to_num(np.asarray(depth_acc, dtype=np.float64)), valid)
         out["depth_l1_acc"] = float(np.abs(da - dg)[valid].sum() / n_valid) if n_valid else None
     if seen is not None:
         sv = seen & valid
