@@ -19,16 +19,18 @@ demo: setup
 sweep: setup
 	$(BIN)/nvsgrasp sweep --dataset synthetic --profile demo --num-scenes 2 --grid demo --artifacts $(ARTIFACTS)
 
-## The default test suite (what CI runs), after the linter.
+## The default test suite (what CI runs), after the linter: every test, one pytest-xdist worker per
+## logical CPU, each test file on one worker (its module fixtures, e.g. a shared server, run once).
+PYTEST_PARALLEL ?= -n logical --dist loadfile
 test: setup
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(PYTEST_PARALLEL)
 
 ## The development loop: the linter and every test except the end-to-end ones (marker e2e: a flow run
 ## on a real Prefect server; the worker, Dask cluster and PostgreSQL tests). CI runs `make test`.
 check: setup
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -m "not e2e"
+	$(BIN)/python -m pytest -q -m "not e2e" $(PYTEST_PARALLEL)
 
 ## Upgrade: re-resolve every dependency to the newest versions pyproject.toml allows and write them to
 ## constraints.txt (then run `make test` and commit the file). torch stays at the pinned CPU wheel.
