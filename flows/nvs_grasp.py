@@ -140,9 +140,9 @@ def _reduce(plan: RunPlan, sched: Scheduler) -> dict:
     """The report over the finished scenes, with every reading's (the base reading first)."""
     completed = _completed(plan, sched)
     readings: list[dict[str, Any]] = [{"fc_mode": plan.base.fc_mode, "widths": plan.base.widths,
-                                       "scenes": completed}]
+                                       "real_source": plan.base.real_source, "scenes": completed}]
     for r in plan.readings:
-        readings.append({"fc_mode": r.fc_mode, "widths": r.widths,
+        readings.append({"fc_mode": r.fc_mode, "widths": r.widths, "real_source": r.real_source,
                          "scenes": {s: sched.refs[_reading_item(s, r)] for s in completed
                                     if _reading_item(s, r) in sched.completed}})
     failed = {s: e for s, e in sched.failed.items() if s in plan.inputs}
@@ -153,7 +153,7 @@ def _run_doc(plan: RunPlan, sched: Scheduler, report_path: str | None) -> dict:
     """run.json: the run's facts and config, every scene's and reading's status and artifacts."""
     ids = sorted(item for item in sched.items if sched.items[item][0] == item)  # the base items: the scenes
     scenes = {s: sched.entry(s) for s in ids}
-    alt = [{"fc_mode": r.fc_mode, "widths": r.widths, "overrides": dict(r.overrides),
+    alt = [{"fc_mode": r.fc_mode, "widths": r.widths, "real_source": r.real_source, "overrides": dict(r.overrides),
             "scenes": {s: sched.entry(_reading_item(s, r)) for s in ids if _reading_item(s, r) in sched.items}}
            for r in plan.readings]
     return {"run_key": plan.run_key, "created": datetime.now(UTC).isoformat(timespec="seconds"),
@@ -274,8 +274,8 @@ def rebuild_report(artifacts: str = "./artifacts", run_key: str | None = None) -
     completed = finished(doc["scenes"])
     failed = {sid: e["error"] for sid, e in doc["scenes"].items() if e["status"] != "completed"}
     base = base_reading(doc["config"])
-    readings = [{"fc_mode": base.fc_mode, "widths": base.widths, "scenes": completed}]
-    readings += [{"fc_mode": r["fc_mode"], "widths": r["widths"],
+    readings = [{"fc_mode": base.fc_mode, "widths": base.widths, "real_source": base.real_source, "scenes": completed}]
+    readings += [{"fc_mode": r["fc_mode"], "widths": r["widths"], "real_source": r.get("real_source", "render"),
                   "scenes": {s: refs for s, refs in finished(r["scenes"]).items() if s in completed}}
                  for r in doc.get("readings", [])]
     meta = {"run": doc["run_key"], "dataset": doc["dataset"], "profile": doc["profile"]}

@@ -132,6 +132,7 @@ class RunReading(_Strict):
 
     fc_mode: str
     widths: str
+    real_source: str = "render"  # absent in run.json files written before detect.real_source existed
     overrides: dict[str, Any]
     scenes: dict[SceneId, RunScene]
 

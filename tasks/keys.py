@@ -104,9 +104,20 @@ def render_key(cfg: SplatConfig) -> dict[str, Any]:
 
 
 def detect_key(cfg: DetectConfig) -> dict[str, Any]:
-    """The settings every detector shares and the active detector's section (the detect stage's key,
-    and each per-view detection's)."""
-    return cfg.model_dump(mode="json", exclude=DETECTOR_SECTIONS - {cfg.detector})
+    """The settings every detector shares and the active detector's section (the detect stage's key).
+    ``real_source`` is keyed only when it is not the default ``render``, so default keys stay what
+    they were before it existed."""
+    key = view_detect_key(cfg)
+    if cfg.real_source != "render":
+        key["real_source"] = cfg.real_source
+    return key
+
+
+def view_detect_key(cfg: DetectConfig) -> dict[str, Any]:
+    """The detector settings of one view's detection: :func:`detect_key` without ``real_source``,
+    which only decides which image a real view's detection gets, and that image's source is
+    in the per-view key itself (so the novel views' detections are shared by both sources)."""
+    return cfg.model_dump(mode="json", exclude=(DETECTOR_SECTIONS - {cfg.detector}) | {"real_source"})
 
 
 def post_key(cfg: PostprocessConfig, branch: str) -> dict[str, Any]:

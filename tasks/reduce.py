@@ -29,7 +29,7 @@ VISUAL_BRANCH = "nms"
 #: Cloud points in each scene's .glb in the report (every k-th of the fused real views): ~1.5 MB a scene.
 VISUAL_GLB_POINTS = 50_000
 #: Bump when the report's content or layout changes, so that current reports are rebuilt.
-REPORT_VERSION = 5
+REPORT_VERSION = 6
 
 
 def write_report(
@@ -68,7 +68,7 @@ def write_report(
         "version": REPORT_VERSION, "branches": list(branches), "meta": dict(meta or {}), "failed": dict(failed),
         "completed": {s: {st: r.key for st, r in refs.items()} for s, refs in completed.items()},
         "visual": [rp.CHECK_VIEWS, VISUAL_BRANCH, rp.MAX_DRAWN, VISUAL_GLB_POINTS],
-        "readings": [{"fc_mode": r["fc_mode"], "widths": r["widths"],
+        "readings": [{"fc_mode": r["fc_mode"], "widths": r["widths"], **_source_key(r),
                       "scenes": {s: {st: ref.key for st, ref in refs.items()} for s, refs in r["scenes"].items()}}
                      for r in readings],
     })
@@ -92,17 +92,29 @@ def write_report(
     by_reading = {}
     for i, r in enumerate(readings):
         res = results if i == 0 else [
-            rp.SceneResult(sc, {b: codecs.read_eval(store, refs[f"eval-{b}"])[1] for b in branches})
+            rp.scene_result(sc, {b: codecs.read_eval(store, refs[f"eval-{b}"]) for b in branches})
             for sc, refs in sorted(r["scenes"].items())]
-        by_reading[(r["fc_mode"], r["widths"])] = res
+        by_reading[reading_key(r)] = res
+    base = reading_key(readings[0]) if readings else ("strict", "reestimated", "render")
     report = rp.build_report(results, failed, branches, meta=meta, scene_figures=scene_figs,
-                             primary=VISUAL_BRANCH, readings=by_reading or None)
+                             primary=VISUAL_BRANCH, readings=by_reading or None, base=base)
     files: dict[str, bytes] = {f"{name}.parquet": codecs.encode_table(df) for name, df in report.tables.items()}
     files.update(report.figures)
     files.update(visuals)
     files["report.md"] = report.markdown.encode()
     write_report_files(store, run_key, files, report_key=report_key)
     return _result(store, run_key, files)
+
+
+def reading_key(r: Mapping[str, Any]) -> tuple[str, str, str]:
+    """(fc_mode, widths, real_source) of a reading's entry (real_source ``render`` where it is absent)."""
+    return r["fc_mode"], r["widths"], r.get("real_source", "render")
+
+
+def _source_key(r: Mapping[str, Any]) -> dict[str, str]:
+    """The reading's G_real source for the report key, only when it is not the default (so the keys of
+    reports made before it existed stay)."""
+    return {} if r.get("real_source", "render") == "render" else {"real_source": r["real_source"]}
 
 
 def _result(store: ArtifactStore, run_key: str, files: Mapping[str, bytes]) -> dict[str, Any]:

@@ -36,7 +36,16 @@ from tasks.common import (
     set_torch_threads,
 )
 from tasks.graph import STAGES
-from tasks.keys import detect_key, load_key, post_key, real_key, render_key, splat_key, views_key
+from tasks.keys import (
+    detect_key,
+    load_key,
+    post_key,
+    real_key,
+    render_key,
+    splat_key,
+    view_detect_key,
+    views_key,
+)
 
 _OPTS = {**STAGE_TASK_OPTIONS, **RETRY_OPTIONS}
 
@@ -235,35 +244,41 @@ DETECT_VIEW = "detect-view"
 
 
 def _detect_jobs(store: ArtifactStore, load_ref: ArtifactRef, views: pd.DataFrame, render_ref: ArtifactRef,
-                 r: dict[str, np.ndarray], oracle: bool) -> list[dict[str, Any]]:
-    """One entry per image the detector sees: every rendered view (kind real / novel) and, with
-    ``detect.oracle``, the dataset image of every novel view that has one (kind ``oracle``). Each
-    names its image's source (``source``, part of the per-view key) and how to get it (``image``)."""
+                 r: dict[str, np.ndarray], cfg: DetectConfig) -> list[dict[str, Any]]:
+    """One entry per image the detector sees: every view (kind real / novel) rendered, or for the real
+    views with ``detect.real_source = dataset`` their dataset image, and, with ``detect.oracle``, the
+    dataset image of every novel view that has one (kind ``oracle``). Each names its image's source
+    (``source``, part of the per-view key) and how to get it (``image``)."""
     rmani = store.manifest(render_ref)
     render_src = {"image": "render", "splat": rmani["inputs"]["upstream"]["splat"], "render": rmani["config"],
                   "K": np.asarray(r["K"]).round(9).tolist(), "size": list(r["depth"].shape[1:])}
+    scale = rmani["config"].get("image_scale", 1.0)
+    dataset_src = {"image": "dataset", "load": load_ref.key, "image_scale": scale}
+    loaded = []
+
+    def dataset_image(v: int):
+        from nvsgrasp.splat.scale import ScaledCamera
+
+        if not loaded:
+            loaded.append(codecs.read_loaded_scene(store, load_ref))
+        sc = loaded[0]
+        cam = ScaledCamera.of(scale, sc.K, sc.width, sc.height)  # the renders' size and intrinsics
+        return cam.rgb(sc.rgb(v)), cam.depth(sc.depth(v)), None
+
     poses = codecs.column_to_poses(views["pose"])
     jobs = []
     for i, row in enumerate(views.itertuples(index=False)):
+        if row.kind == "real" and cfg.real_source == "dataset":
+            jobs.append({"view_id": int(row.view_id), "kind": "real", "pose": poses[i], "source": dataset_src,
+                         "image": lambda v=int(row.view_id): dataset_image(v)})
+            continue
         jobs.append({"view_id": int(row.view_id), "kind": row.kind, "pose": poses[i], "source": render_src,
                      "image": lambda i=i: (r["rgb"][i], r["depth"][i], None if r.get("valid") is None else r["valid"][i])})
-    if oracle:
-        sc = None
-        scale = rmani["config"].get("image_scale", 1.0)
+    if cfg.oracle:
         for i, row in enumerate(views.itertuples(index=False)):
-            if row.kind != "novel" or not row.has_gt:
-                continue
-
-            def image(v=int(row.view_id)):
-                nonlocal sc
-                from nvsgrasp.splat.scale import ScaledCamera
-
-                sc = sc or codecs.read_loaded_scene(store, load_ref)
-                cam = ScaledCamera.of(scale, sc.K, sc.width, sc.height)
-                return cam.rgb(sc.rgb(v)), cam.depth(sc.depth(v)), None
-
-            jobs.append({"view_id": int(row.view_id), "kind": "oracle", "pose": poses[i],
-                         "source": {"image": "dataset", "load": load_ref.key, "image_scale": scale}, "image": image})
+            if row.kind == "novel" and row.has_gt:
+                jobs.append({"view_id": int(row.view_id), "kind": "oracle", "pose": poses[i], "source": dataset_src,
+                             "image": lambda v=int(row.view_id): dataset_image(v)})
     return jobs
 
 
@@ -287,7 +302,7 @@ def detect_task(
         if not np.array_equal(r["view_ids"], views["view_id"].to_numpy(np.int64)):
             raise ValueError(f"{render_ref.uri}: render view ids do not match the views table {views_ref.uri}")
         parts, seconds, reused, view_keys = [], {"real": 0.0, "novel": 0.0, "oracle": 0.0}, 0, []
-        for job in _detect_jobs(store, load_ref, views, render_ref, r, cfg.oracle):
+        for job in _detect_jobs(store, load_ref, views, render_ref, r, cfg):
             def one(job=job):
                 set_torch_threads(torch_threads)
                 rgb, depth, valid = job["image"]()
@@ -296,7 +311,7 @@ def detect_task(
                                  [job["kind"]], cfg, valids=None if valid is None else valid[None])
                 return codecs.encode_grasps(g), {"n_grasps": len(g)}
 
-            key = {"detect": detect_key(cfg), "source": job["source"], "view_id": job["view_id"],
+            key = {"detect": view_detect_key(cfg), "source": job["source"], "view_id": job["view_id"],
                    "kind": job["kind"], "pose": job["pose"].reshape(16).tolist()}
             status = store.check(DETECT_VIEW, scene, _view_key(key))
             ref = run_stage(store, DETECT_VIEW, scene, key, {}, one, log_level=logging.DEBUG)

@@ -60,24 +60,28 @@ def test_counts_and_contributions():
 
 
 def test_sensitivity_table_crosses_every_reading():
-    from nvsgrasp.readings import SENSITIVITY_COLUMNS, sensitivity_table
+    from nvsgrasp.readings import INCONCLUSIVE, NOT_TESTABLE, SENSITIVITY_COLUMNS, sensitivity_table
 
     base = rp.contributions_table(rp.counts_table(_results()))
     # another reading of the stage-computed choices in which nms adds nothing in either scene
     other = base.copy()
     other.loc[other["branch"] == "nms", ["fc_gain", "covered_gain", "fc_novel", "covered_novel_only"]] = 0
     sens = sensitivity_table({("strict", "reestimated"): base, ("graspnetapi", "reestimated"): other}, ["raw", "nms"])
-    assert list(sens.columns) == SENSITIVITY_COLUMNS and len(sens) == 2 * 2 * 4
+    assert list(sens.columns) == SENSITIVITY_COLUMNS and len(sens) == 2 * 2 * 4  # no newly-covered columns given
+    assert set(sens["real_source"]) == {"render"}  # a 2-tuple key is a reading with G_real from renders
     row = sens.set_index(["fc_mode", "branch", "collisions", "contribution"]).sort_index()
     r = row.loc[("strict", "nms", False, "difference")]
     assert (r.fc_added_mean, r.fc_added_median, r.fc_added_positive) == (0.5, 0.5, 0.5)  # gains 1 and 0
     assert (r.objects_added_mean, r.objects_added_positive) == (0.0, 0.0) and not r.holds
+    assert r.testable and r.verdict == INCONCLUSIVE and r.scenes_needed == 5  # 2 scenes cannot reach 5 %
     p = row.loc[("strict", "nms", False, "provenance")]
     assert (p.fc_added_mean, p.fc_added_positive) == (1.5, 1.0) and p.objects_added_mean == 0 and not p.holds
-    assert row.loc[("strict", "raw", False, "difference")].holds  # +5.5 FC, +1 object on average
-    assert not row.loc[("graspnetapi", "nms", False, "provenance")].holds
+    raw = row.loc[("strict", "raw", False, "difference")]  # +5.5 FC, +2 objects on average, but ≥ 0 by construction
+    assert (raw.fc_added_mean, raw.objects_added_mean) == (5.5, 2.0)
+    assert not raw.testable and raw.verdict == NOT_TESTABLE and not raw.holds
+    assert (sens["verdict"] == NOT_TESTABLE).sum() == 2 * (2 * 2 + 2)  # raw by difference, provenance: both readings
     md = "\n".join(rp.sensitivity_markdown(sens, ["raw", "nms"]))
-    assert f"Under **{int(sens.holds.sum())} of 16 readings**" in md and "It does not hold under:" in md
+    assert "Testable readings: 4; hold: 0, do not hold: 0, inconclusive: 4." in md
 
 
 def test_counts_reject_incomplete_summary():
@@ -197,7 +201,8 @@ def test_report_opens_with_the_answer_before_any_table():
     md = rp.build_report(_results(), {}, ["raw", "nms"], meta={"run": "abc"}).markdown
     body = [line for line in md.splitlines() if line.strip()]
     assert body[0] == "# nvsgrasp report"
-    assert body[1] == rp.headline(rp.counts_table(_results()), ["raw", "nms"])
+    assert body[1].startswith("**Verdict over 2 scenes: the paper's conclusion holds under 0 of 2 testable readings")
+    assert body[2] == rp.headline(rp.counts_table(_results()), ["raw", "nms"])  # then the numbers
     assert md.index("Coverage grew in") < md.index("|")
 
 
@@ -229,14 +234,16 @@ def test_alternative_readings_and_their_order():
     cfg = build_config("paper")
     assert (base_reading(cfg).fc_mode, base_reading(cfg).widths) == ("strict", "reestimated")
     alt = alternative_readings(cfg)
-    assert [r.name for r in alt] == ["graspnetapi", "network widths", "graspnetapi, network widths"]
-    assert alt[2].overrides == {"evaluate": {"mode": "graspnetapi"},
+    assert [r.name for r in alt] == ["graspnetapi", "paper", "network widths", "graspnetapi, network widths",
+                                     "paper, network widths", "G_real from the camera"]
+    assert alt[3].overrides == {"evaluate": {"mode": "graspnetapi",
+                                             "graspnetapi_friction_coefficients": [0.2, 0.4, 0.6, 0.8, 1.0, 1.2]},
                                 "detect": {"contact_graspnet": {"widths": "network"}, "oracle": False}}
     # the combined reading waits for both single ones, which share its evaluations' and detections' inputs
-    assert prerequisites(alt[2], alt) == alt[:2] and prerequisites(alt[0], alt) == []
-    # the analytic detector has no network widths: one other reading
+    assert prerequisites(alt[3], alt) == [alt[0], alt[2]] and prerequisites(alt[0], alt) == []
+    # the analytic detector has no network widths: the other FC modes and the camera's images
     assert [r.name for r in alternative_readings(build_config("paper", sets=["detect.detector=antipodal"]))] == [
-        "graspnetapi"]
+        "graspnetapi", "paper", "G_real from the camera"]
     # a run.json's config as plain data, older than the readings fields, reads as the default reading
     assert base_reading({"detect": {"detector": "contact_graspnet"}, "evaluate": {}}).name == ""
 
@@ -332,11 +339,11 @@ def test_report_has_the_upper_bound_section_only_with_oracle_sets():
             "same poses adds (+0.0 against +1.0 per scene on average), and an undefined share of the covered "
             "objects a real camera at the same poses adds, as on average it adds none (+0.00 against +0.00).") in md
     pd.testing.assert_frame_equal(rep.tables["upper_bound"], rp.upper_bound_table(rp.counts_table(_oracle_results())))
-    assert rep.markdown.split("\n")[2] == rp.headline(rp.counts_table(_oracle_results()), ["raw", "nms"])
+    assert rep.markdown.split("\n")[4] == rp.headline(rp.counts_table(_oracle_results()), ["raw", "nms"])
     plain = rp.build_report(_results(), {}, ["raw", "nms"])
     assert "upper bound" not in plain.markdown and plain.tables["upper_bound"].empty
     assert set(plain.tables) == {"counts", "contributions", "reconstruction", "reconstruction_per_scene",
-                                 "sensitivity", "upper_bound"}
+                                 "sensitivity", "upper_bound", "per_view_yield"}
 
 
 def test_grasp_panels_show_the_papers_sets_when_oracle_sets_exist():

@@ -330,6 +330,10 @@ class DetectConfig(_Stage):
     """Also detect on the dataset's own images at the novel viewpoints that have one (``dataset``,
     ``random`` and dataset-candidate ``coverage`` strategies): the set G_oracle, what a real camera at
     those poses would have given (docs/evaluate.md, The real-view upper bound)."""
+    real_source: Literal["render", "dataset"] = "render"
+    """The images G_real is detected on: ``render``, the splat's renders at the real viewpoints (the
+    paper, Sec. IV-C), or ``dataset``, the camera's own images there (what a robot would use; the
+    ``G_real from the camera`` reading, docs/evaluate.md, Readings). Novel views are renders either way."""
 
 
 class PostprocessConfig(_Stage):

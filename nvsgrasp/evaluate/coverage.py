@@ -85,3 +85,26 @@ def summarize(table: pd.DataFrame, object_ids: Sequence[int], sets: Sequence[str
         out[c] = out[c].astype("Int64")
     out["set"] = out["set"].astype(str)
     return out
+
+
+def newly_covered(table: pd.DataFrame, base: str = "real", extended: str = "real+nvs") -> tuple[int, object]:
+    """Objects the ``extended`` set covers that ``base`` does not: |C(extended) \\ C(base)|, where C(set)
+    is the objects owning at least one FC grasp of the set (as ``n_covered``); then the same with FC
+    and collision-free grasps (<NA> when collision was not checked).
+
+    Unlike ``n_covered_novel_only`` (objects whose FC grasps in the extended set all come from novel
+    views), this compares the two sets as post-processed: an object a real-view grasp covers in
+    ``real`` but whose real-view grasps NMS suppressed in ``real+nvs`` in favour of a novel one counts
+    there, not here (docs/evaluate.md, Contributions).
+    """
+    set_col = table["set"].to_numpy()
+    owner = table["owner_object_id"].to_numpy()
+    checked = not table["fc_collision_free"].isna().any()
+
+    def covered(name: str, col: str) -> set:
+        sel = set_col == name
+        return set(np.unique(owner[sel][table[col].to_numpy(bool)[sel]]).tolist())
+
+    n = len(covered(extended, "fc") - covered(base, "fc"))
+    n_free = len(covered(extended, "fc_collision_free") - covered(base, "fc_collision_free")) if checked else pd.NA
+    return n, n_free

@@ -50,7 +50,6 @@ from nvsgrasp.report.markdown import (
     build_report,
     headline,
     reconstruction_markdown,
-    sensitivity_markdown,
     upper_bound_markdown,
 )
 from nvsgrasp.report.tables import (
@@ -61,17 +60,21 @@ from nvsgrasp.report.tables import (
     SceneResult,
     contributions_table,
     counts_table,
+    newly_covered_table,
+    per_view_yield_table,
     reconstruction_table,
     recovered_fraction,
+    scene_result,
     upper_bound_means,
     upper_bound_table,
 )
+from nvsgrasp.report.verdict import sensitivity_markdown, verdict_sentence
 
 __all__ = [
     "CHECK_VIEWS", "CONTRIBUTION_READINGS", "COUNT_COLUMNS", "GRASP_PICTURE_LEGEND", "HISTOGRAMS", "MAX_DRAWN",
     "UPPER_BOUND_COLUMNS", "UPPER_BOUND_MEAN_COLUMNS", "GraspPanel", "Report", "SceneResult", "build_report",
     "contributions_table", "counts_table", "data_uri", "grasp_panels", "grasp_sets_png", "headline",
-    "histogram_png", "inline_pictures", "markdown_table", "png", "reconstruction_markdown", "reconstruction_table",
-    "recovered_fraction", "render_check_png", "sensitivity_markdown", "shown_views", "spread_by_object",
-    "thumbnail_png", "upper_bound_markdown", "upper_bound_means", "upper_bound_table",
+    "histogram_png", "inline_pictures", "markdown_table", "newly_covered_table", "per_view_yield_table", "png", "reconstruction_markdown", "reconstruction_table",
+    "recovered_fraction", "render_check_png", "scene_result", "sensitivity_markdown", "shown_views", "spread_by_object",
+    "thumbnail_png", "upper_bound_markdown", "upper_bound_means", "upper_bound_table", "verdict_sentence",
 ]

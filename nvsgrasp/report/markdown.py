@@ -17,10 +17,13 @@ from nvsgrasp.report.tables import (
     SceneResult,
     contributions_table,
     counts_table,
+    newly_covered_table,
+    per_view_yield_table,
     reconstruction_table,
     upper_bound_means,
     upper_bound_table,
 )
+from nvsgrasp.report.verdict import sensitivity_markdown, verdict_sentence
 
 #: The paper's reconstruction figures (Sec. IV-A, mean over 190 GraspNet scenes): PSNR dB, MS-SSIM,
 #: LPIPS, depth L1 read as cm (SplaTAM prints its metres × 100 as "cm"; docs/splat.md, Metrics).
@@ -131,20 +134,20 @@ HISTOGRAMS = (
      "covered(real+nvs) − covered(real)"),
     ("fig4_covered_novel_only", "covered_novel_only", "objects added to coverage, by provenance",
      "objects of real+nvs covered only by novel-view grasps"),
+    ("fig4_covered_new", "covered_new", "objects newly covered with the novel views",
+     "|C(real+nvs) \\ C(real)|"),
 )
 
 
 CONTRIBUTION_LEGEND = (
-    "Two readings of \"contributed by the novel views\" (docs/evaluate.md, Contributions). *By difference* "
+    "Three readings of \"contributed by the novel views\" (docs/evaluate.md, Contributions). *By difference* "
     "(the paper's histograms): real+nvs minus real, `fc_gain`, `covered_gain`; after NMS or clustering a novel "
     "grasp can displace a real one, so it can be negative. *By provenance*: in real+nvs, the FC grasps detected "
     "in a novel view (`fc_novel`) and the objects only novel-view grasps cover (`covered_novel_only`); never "
-    "negative. `*_collision_free_*`: the same counting only FC grasps whose gripper is collision-free.")
-
-
-def _cell(row: pd.Series) -> str:
-    return (f"{row.fc_added_mean:+.1f} ({row.fc_added_positive:.0%}) / {row.objects_added_mean:+.2f} "
-            f"({row.objects_added_positive:.0%}) {'✓' if row.holds else '✗'}")
+    "negative. *Newly covered*: the objects real+nvs covers that real does not, |C(real+nvs) \\ C(real)| "
+    "(`covered_new`; never negative, and unlike `covered_novel_only` it does not credit an object whose "
+    "real-view grasps a novel grasp suppressed under NMS). `*_collision_free_*`: the same counting only FC "
+    "grasps whose gripper is collision-free.")
 
 
 UPPER_BOUND_LEGEND = (
@@ -186,39 +189,6 @@ def upper_bound_markdown(upper: pd.DataFrame, branches: Sequence[str]) -> list[s
     return lines
 
 
-def sensitivity_markdown(sens: pd.DataFrame, branches: Sequence[str]) -> list[str]:
-    """report.md's sensitivity section: the verdict over every reading, then one row per reading of the
-    FC mode, widths, collisions and contribution, one column per branch (the NMS angle is a branch)."""
-    out = ["## How much the answer depends on the paper's open choices", ""]
-    if sens.empty:
-        return [*out, "_(no finished scenes)_", ""]
-    n, held = len(sens), int(sens["holds"].sum())
-    out.append(f"Under **{held} of {n} readings** the paper's conclusion holds — on average the novel views add "
-               "force-closure grasps *and* covered objects (both means > 0). Readings: force-closure mode "
-               "(strict / graspnetapi), grasp widths (re-estimated / network), branch (nms = pose-NMS at 15°, "
-               "nms30 = at 30°, cluster, raw), collisions counted or not, contribution by difference or by "
-               "provenance (docs/evaluate.md, Readings). Each cell: mean FC grasps added (share of scenes with "
-               "more than 0) / mean objects added (share of scenes) ✓ holds, ✗ does not. Medians: "
-               "sensitivity.parquet.")
-    fails = sens[~sens["holds"]]
-    if len(fails):
-        named = "; ".join(f"{r.fc_mode}, {r.widths} widths, {r.branch}, "
-                          f"{'collision-free' if r.collisions else 'collisions not counted'}, by {r.contribution}"
-                          for r in fails.head(8).itertuples())
-        out.append("")
-        out.append(f"It does not hold under: {named}" + (f"; and {len(fails) - 8} more" if len(fails) > 8 else "")
-                   + ".")
-    out.append("")
-    keys = ["fc_mode", "widths", "collisions", "contribution"]
-    rows = []
-    for key, g in sens.groupby(keys, sort=False):
-        row = dict(zip(["FC mode", "widths", "collisions counted", "contribution"], key))
-        cells = {r.branch: _cell(r) for _, r in g.iterrows()}
-        rows.append({**row, **{b: cells.get(b, "") for b in branches}})
-    out += [markdown_table(pd.DataFrame(rows)), ""]
-    return out
-
-
 def _header_lines(meta: Mapping[str, str] | None, n_finished: int, failed: Mapping[str, str]) -> list[str]:
     """The lines under the headline: the run's facts, the scene counts and the failed scenes' errors."""
     lines = [f"- {k}: `{v}`" for k, v in (meta or {}).items()]
@@ -231,11 +201,11 @@ def _header_lines(meta: Mapping[str, str] | None, n_finished: int, failed: Mappi
 
 
 def _contributions_lines(contrib: pd.DataFrame, branches: Sequence[str]) -> list[str]:
-    """The section of the contributions' means per branch, in both readings."""
+    """The section of the contributions' means per branch, in every reading."""
     lines = ["## Novel-view contributions per branch (mean over scenes)", "", CONTRIBUTION_LEGEND, ""]
     if contrib.empty:
         return [*lines, "_(no finished scenes)_\n"]
-    cols = [c for pair in CONTRIBUTION_READINGS.values() for c in pair]
+    cols = [c for c in dict.fromkeys(c for pair in CONTRIBUTION_READINGS.values() for c in pair) if c in contrib.columns]
     mean = contrib.groupby("branch", sort=False)[cols].mean()
     mean = mean.reindex([b for b in branches if b in mean.index]).reset_index()
     return [*lines, markdown_table(mean)]
@@ -264,7 +234,8 @@ def build_report(
     meta: Mapping[str, str] | None = None,
     scene_figures: Mapping[str, Sequence[str]] | None = None,
     primary: str = "nms",
-    readings: Mapping[tuple[str, str], Sequence[SceneResult]] | None = None,
+    readings: Mapping[tuple[str, ...], Sequence[SceneResult]] | None = None,
+    base: tuple[str, str, str] = ("strict", "reestimated", "render"),
 ) -> Report:
     """Tables, histogram PNGs and report.md for the finished scenes; failed scenes are named.
 
@@ -275,34 +246,75 @@ def build_report(
         scene_figures: scene -> relative names of its visual checks, in that order: PNGs (shown) and
             .glb 3D scenes (linked).
         primary: the branch the opening sentences speak of first (:func:`headline`).
-        readings: (fc_mode, widths) -> the finished scenes under that reading (nvsgrasp.readings), the
-            base reading (``results``) included; None = ``results`` alone, as (strict, reestimated).
+        readings: (fc_mode, widths, real_source) -> the finished scenes under that reading
+            (nvsgrasp.readings), the base reading (``results``) included; None = ``results`` alone.
+        base: the reading ``results`` are (its key in ``readings``).
     """
     counts = counts_table(results)
-    contrib = contributions_table(counts)
+    contrib = contributions_table(counts, newly_covered_table(results))
     upper = upper_bound_table(counts)
     recon_scene, recon = reconstruction_table(results)
-    sens = sensitivity_table({k: contributions_table(counts_table(v)) for k, v in
-                              (readings or {("strict", "reestimated"): results}).items()}, branches)
-    figures: dict[str, bytes] = {}
-    for b in branches:
-        cb = contrib[contrib["branch"] == b]
-        for fig, col, what, xlabel in HISTOGRAMS:
-            figures[f"{fig}_{b}.png"] = histogram_png(cb[col].tolist(), f"{what} ({b})", xlabel)
+    by_reading = dict(readings or {base: results})
+    sens = sensitivity_table({k: contributions_table(counts_table(v), newly_covered_table(v))
+                              for k, v in by_reading.items()}, branches)
+    camera = (base[0], base[1], "dataset")
+    camera_upper = upper_bound_table(counts_table(by_reading[camera])) if camera in by_reading and camera != base \
+        else None
+    yields = per_view_yield_table(results, counts)
+    figures = _histograms(contrib, branches)
 
-    lines = [f"# {title}", "", headline(counts, branches, primary), ""]
+    lines = [f"# {title}", "", verdict_sentence(sens, primary, base), "", headline(counts, branches, primary), ""]
     lines += _header_lines(meta, len(results), failed)
     lines += _contributions_lines(contrib, branches)
+    lines += _yield_lines(yields, branches)
     lines += upper_bound_markdown(upper, branches)
+    if camera_upper is not None and len(camera_upper):
+        lines += ["### With G_real from the camera's images (`detect.real_source = dataset`)", "",
+                  ("The same upper bound when the real views' grasps come from the camera's own images, as a "
+                   "robot would detect them, instead of the splat's renders there (the paper's G_real):"), "",
+                  markdown_table(upper_bound_means(camera_upper, branches)), ""]
     lines += sensitivity_markdown(sens, branches)
-    lines += ["## Histograms (paper Figs. 3 and 4), by difference and by provenance", ""]
+    lines += ["## Histograms (paper Figs. 3 and 4): by difference, by provenance, newly covered", ""]
     for b in branches:
-        lines.append(" ".join(f"![{what}, {b}]({fig}_{b}.png)" for fig, _, what, _ in HISTOGRAMS))
+        lines.append(" ".join(f"![{what}, {b}]({fig}_{b}.png)" for fig, col, what, _ in HISTOGRAMS
+                              if f"{fig}_{b}.png" in figures))
     lines.append("")
     lines += ["", *reconstruction_markdown(results, recon)]
     lines += ["## Contributions per scene", "", markdown_table(contrib)]
     lines += ["## Counts per scene, branch and set", "", markdown_table(counts)]
     lines += _visual_checks_lines(scene_figures or {})
     tables = {"counts": counts, "contributions": contrib, "reconstruction": recon,
-              "reconstruction_per_scene": recon_scene, "sensitivity": sens, "upper_bound": upper}
+              "reconstruction_per_scene": recon_scene, "sensitivity": sens, "upper_bound": upper,
+              "per_view_yield": yields}
+    if camera_upper is not None:
+        tables["upper_bound_camera"] = camera_upper
     return Report(tables=tables, figures=figures, markdown="\n".join(lines))
+
+
+def _histograms(contrib: pd.DataFrame, branches: Sequence[str]) -> dict[str, bytes]:
+    """The histograms of :data:`HISTOGRAMS` per branch (those whose column the contributions table has)."""
+    figures: dict[str, bytes] = {}
+    for b in branches:
+        cb = contrib[contrib["branch"] == b]
+        for fig, col, what, xlabel in HISTOGRAMS:
+            if col in contrib.columns:
+                figures[f"{fig}_{b}.png"] = histogram_png(cb[col].tolist(), f"{what} ({b})", xlabel)
+    return figures
+
+
+YIELD_LEGEND = (
+    "FC grasps per view, per scene and then averaged over scenes: a set's force-closure grasps over its number "
+    "of views (real: the M real views' grasps, detected on the splat's renders; novel: the N novel views'; "
+    "oracle: the dataset's images at the novel poses, where they exist), so one novel view can be set against "
+    "one real view whatever M and N are. Per scene: `per_view_yield.parquet`.")
+
+
+def _yield_lines(yields: pd.DataFrame, branches: Sequence[str]) -> list[str]:
+    if yields.empty:
+        return []
+    cols = ["fc_per_real_view", "fc_per_novel_view", "fc_per_oracle_view"]
+    g = yields.groupby("branch", sort=False)
+    mean = g[cols].mean()
+    mean.insert(0, "n_scenes", g.size())
+    mean = mean.reindex([b for b in branches if b in mean.index]).reset_index()
+    return ["## What one view yields", "", YIELD_LEGEND, "", markdown_table(mean), ""]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -26,6 +27,8 @@ CONTRIBUTION_READINGS = {
     "difference, collision-free": ("fc_collision_free_gain", "covered_collision_free_gain"),
     "provenance": ("fc_novel", "covered_novel_only"),
     "provenance, collision-free": ("fc_collision_free_novel", "covered_collision_free_novel_only"),
+    "newly covered": ("fc_novel", "covered_new"),
+    "newly covered, collision-free": ("fc_collision_free_novel", "covered_collision_free_new"),
 }
 
 
@@ -42,6 +45,25 @@ class SceneResult:
     scene: str
     summaries: Mapping[str, pd.DataFrame]
     metrics: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=["view_id", "kind", *METRIC_COLUMNS]))
+    newly_covered: Mapping[str, tuple[int, Any]] | None = None
+    view_counts: Mapping[str, int] | None = None
+
+
+def scene_result(scene: str, evals: Mapping[str, tuple[pd.DataFrame, pd.DataFrame]], metrics: pd.DataFrame | None = None,
+                 views: pd.DataFrame | None = None) -> SceneResult:
+    """A :class:`SceneResult` from a scene's eval artifacts (branch -> (table, summary)): its summaries,
+    the objects newly covered per branch (nvsgrasp.evaluate.coverage.newly_covered) and, given the
+    views table, the views per kind (``real``, ``novel``, ``oracle`` = novel views with a dataset image)."""
+    from nvsgrasp.evaluate.coverage import newly_covered
+
+    counts = None
+    if views is not None:
+        novel = views["kind"] == "novel"
+        counts = {"real": int((views["kind"] == "real").sum()), "novel": int(novel.sum()),
+                  "oracle": int((novel & views["has_gt"].astype(bool)).sum())}
+    kw = {} if metrics is None else {"metrics": metrics}
+    return SceneResult(scene, {b: s for b, (_, s) in evals.items()}, newly_covered={
+        b: newly_covered(t) for b, (t, _) in evals.items()}, view_counts=counts, **kw)
 
 
 _DTYPES = {"scene": "object", "branch": "object", "set": "object", "kind": "object", "coverage": "float64",
@@ -79,7 +101,20 @@ def counts_table(results: Sequence[SceneResult]) -> pd.DataFrame:
                            ignore_index=True)
 
 
-def contributions_table(counts: pd.DataFrame) -> pd.DataFrame:
+def newly_covered_table(results: Sequence[SceneResult]) -> pd.DataFrame | None:
+    """Per (scene, branch): ``covered_new`` = |C(real+nvs) \\ C(real)| and its collision-free twin;
+    None when some result does not carry them (a SceneResult built from summaries alone)."""
+    if any(r.newly_covered is None for r in results):
+        return None
+    rows = [{"scene": r.scene, "branch": b, "covered_new": n, "covered_collision_free_new": nf}
+            for r in results for b, (n, nf) in r.newly_covered.items()]
+    out = pd.DataFrame(rows, columns=["scene", "branch", "covered_new", "covered_collision_free_new"])
+    out["covered_new"] = out["covered_new"].astype("int64")
+    out["covered_collision_free_new"] = out["covered_collision_free_new"].astype("Int64")
+    return out
+
+
+def contributions_table(counts: pd.DataFrame, newly: pd.DataFrame | None = None) -> pd.DataFrame:
     """Per (scene, branch): what adding the novel views changes, in both readings of
     :data:`CONTRIBUTION_READINGS` (by difference: real+nvs minus real; by provenance: in real+nvs,
     the FC grasps from novel views and the objects only they cover)."""
@@ -88,7 +123,9 @@ def contributions_table(counts: pd.DataFrame) -> pd.DataFrame:
             "fc_novel", "covered_novel_only", "fc_collision_free_novel", "covered_collision_free_novel_only",
             "n_objects"]
     if counts.empty:
-        return _empty(cols)
+        out = _empty(cols)
+        return out if newly is None else out.assign(covered_new=pd.Series(dtype="int64"),
+                                                    covered_collision_free_new=pd.Series(dtype="Int64"))
     values = ["n_fc", "n_fc_collision_free", "n_covered", "n_covered_collision_free", "n_objects", "n_fc_novel",
               "n_covered_novel_only", "n_fc_collision_free_novel", "n_covered_collision_free_novel_only"]
     wide = counts.pivot_table(index=["scene", "branch"], columns="set", values=values, aggfunc="first")
@@ -110,7 +147,10 @@ def contributions_table(counts: pd.DataFrame) -> pd.DataFrame:
     }).reset_index()
     for c in cols[2:]:
         out[c] = out[c].astype("int64")
-    return out[cols].sort_values(["scene", "branch"], ignore_index=True)
+    out = out[cols].sort_values(["scene", "branch"], ignore_index=True)
+    if newly is None:
+        return out
+    return out.merge(newly, on=["scene", "branch"], how="left", validate="one_to_one")
 
 
 #: Columns of :func:`upper_bound_table` (``upper_bound.parquet``); the ``*_recovered`` ones are float64.
@@ -234,3 +274,39 @@ def reconstruction_table(results: Sequence[SceneResult]) -> tuple[pd.DataFrame, 
         return out.reset_index()
 
     return agg(m_all, ["scene", "kind"]), agg(m_all, ["kind"])
+
+
+#: Columns of :func:`per_view_yield_table` (``per_view_yield.parquet``).
+PER_VIEW_YIELD_COLUMNS = ["scene", "branch", "n_real_views", "n_novel_views", "n_oracle_views", "n_fc_real",
+                          "n_fc_nvs", "n_fc_oracle", "fc_per_real_view", "fc_per_novel_view", "fc_per_oracle_view"]
+
+
+def per_view_yield_table(results: Sequence[SceneResult], counts: pd.DataFrame) -> pd.DataFrame:
+    """Per (scene, branch): FC grasps per real view, per novel view and per oracle view (the dataset's
+    image at a novel pose), each set's FC count over its number of views (NaN without views or, for
+    the oracle, without the oracle set), so one novel view can be set against one real view whatever
+    M and N are. Scenes without view counts are left out."""
+    views = {r.scene: r.view_counts for r in results if r.view_counts is not None}
+    rows = []
+    if len(counts):
+        fc = counts.pivot_table(index=["scene", "branch"], columns="set", values="n_fc", aggfunc="first")
+        for (scene, branch), row in fc.iterrows():
+            if scene not in views:
+                continue
+            n = views[scene]
+            got = {k: row.get(s) for k, s in (("real", "real"), ("nvs", "nvs"), ("oracle", "oracle"))}
+            n_oracle = n["oracle"] if pd.notna(got["oracle"]) else 0
+
+            def per(count, n_views):
+                return float(count) / n_views if n_views and pd.notna(count) else np.nan
+
+            rows.append({"scene": scene, "branch": branch, "n_real_views": n["real"], "n_novel_views": n["novel"],
+                         "n_oracle_views": n_oracle, "n_fc_real": got["real"], "n_fc_nvs": got["nvs"],
+                         "n_fc_oracle": got["oracle"] if pd.notna(got["oracle"]) else pd.NA,
+                         "fc_per_real_view": per(got["real"], n["real"]),
+                         "fc_per_novel_view": per(got["nvs"], n["novel"]),
+                         "fc_per_oracle_view": per(got["oracle"], n_oracle)})
+    out = pd.DataFrame(rows, columns=PER_VIEW_YIELD_COLUMNS)
+    ints = {c: "int64" for c in ("n_real_views", "n_novel_views", "n_oracle_views", "n_fc_real", "n_fc_nvs")}
+    floats = {c: "float64" for c in ("fc_per_real_view", "fc_per_novel_view", "fc_per_oracle_view")}
+    return out.astype({**ints, "n_fc_oracle": "Int64", **floats}).sort_values(["scene", "branch"], ignore_index=True)

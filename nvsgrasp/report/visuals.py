@@ -16,7 +16,7 @@ import pandas as pd
 
 from nvsgrasp.grasps import GraspSet
 from nvsgrasp.report.figures import grasp_panels, grasp_sets_png, render_check_png, shown_views
-from nvsgrasp.report.tables import SceneResult
+from nvsgrasp.report.tables import SceneResult, scene_result
 from nvsgrasp.views import poses_from_column
 
 
@@ -53,8 +53,8 @@ class SceneArtifacts:
     problem: str = ""
 
     def result(self) -> SceneResult:
-        """The scene's counts and metrics for the report's tables."""
-        return SceneResult(self.scene, {b: s for b, (_, s) in self.evals.items()}, self.metrics)
+        """The scene's counts, objects newly covered, views per kind and metrics for the report's tables."""
+        return scene_result(self.scene, self.evals, self.metrics, self.views)
 
     def dataset_images(self, view_ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray] | None:
         """(rgb, depth) stacks of ``view_ids``' dataset images, None unless all of them are there."""

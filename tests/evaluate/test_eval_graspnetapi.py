@@ -222,3 +222,17 @@ def test_mode_is_validated_by_build_config():
         build_config(sets=["evaluate.graspnetapi_friction_coefficients=[0, 1.2]"])
     c = build_config(sets=["evaluate.graspnetapi_friction_coefficients=[1.2, 0.2]"])
     assert c.evaluate.graspnetapi_friction_coefficients == (0.2, 1.2)
+
+
+def test_the_paper_reading_is_graspnetapi_rules_with_the_paper_mu_list():
+    """A grasp force-closed only at μ = 1.2 passes graspnetAPI's own list and fails the paper's (μ ≤ 1.0)."""
+    from nvsgrasp.readings import PAPER_FRICTION_COEFFICIENTS
+
+    paper = EvaluateConfig(mode="graspnetapi", graspnetapi_friction_coefficients=PAPER_FRICTION_COEFFICIENTS)
+    cyl = cylinder(object_id=2, radius=0.03, height=0.1, center=(0, 0, 0.05))
+    for chord_deg, api_fc, paper_fc in ((48.0, True, False), (30.0, True, True)):
+        off = 0.03 * math.sin(math.radians(chord_deg))
+        g = grasps(TOP, [off, 0, 0.11], width=0.08, depth=0.04)
+        assert row(g, [cyl]).fc == api_fc
+        r = row(g, [cyl], paper)
+        assert r.fc == paper_fc and (r.min_mu == pytest.approx(0.6) if paper_fc else np.isnan(r.min_mu))

@@ -226,3 +226,26 @@ def test_empty_oracle_set_still_gets_its_zero_row():
         evaluate_grasps(post, two_boxes(), EvaluateConfig(), sets=["real", "gt"])
     with pytest.raises(ValueError, match=r"sets: expected distinct names"):
         evaluate_grasps(post, two_boxes(), EvaluateConfig(), sets=["real", "real"])
+
+
+def test_newly_covered_compares_the_post_processed_sets():
+    """Object 1 is covered by a real-view grasp in real, but in real+nvs NMS kept a novel grasp on it
+    instead: by provenance it counts as covered only by novel views, newly covered it does not. Object 2
+    is covered only in real+nvs: newly covered. Object 3 has only a non-FC grasp."""
+    import pandas as pd
+
+    from nvsgrasp.evaluate.coverage import newly_covered, summarize
+
+    table = pd.DataFrame({
+        "set": ["real", "real", "real+nvs", "real+nvs", "real+nvs"],
+        "owner_object_id": [1, 3, 1, 2, 3],
+        "fc": [True, False, True, True, False],
+        "fc_collision_free": [True, False, False, True, False],
+    })
+    kind = ["real", "real", "novel", "novel", "novel"]
+    s = summarize(table, [1, 2, 3], ["real", "real+nvs"], view_kind=kind).set_index("set")
+    assert s.loc["real+nvs", "n_covered_novel_only"] == 2  # objects 1 and 2
+    assert newly_covered(table) == (1, 1)  # object 2 only, with or without counting collisions
+    unchecked = table.assign(fc_collision_free=pd.NA)
+    n, n_free = newly_covered(unchecked)
+    assert n == 1 and n_free is pd.NA

@@ -232,38 +232,59 @@ def test_the_report_reads_no_dataset_image(run, tmp_path):
 
 
 def test_readings_share_the_cache_and_fill_the_sensitivity_table(run):
-    from nvsgrasp.readings import SENSITIVITY_COLUMNS
+    from nvsgrasp.readings import SENSITIVITY_COLUMNS, verdict_counts
 
     doc = run["doc"]
     base = doc["scenes"]["0000"]["artifacts"]
-    got = {(r["fc_mode"], r["widths"]): r["scenes"]["0000"]["artifacts"] for r in doc["readings"]}
-    assert set(got) == {("graspnetapi", "reestimated"), ("strict", "network"), ("graspnetapi", "network")}
+    got = {(r["fc_mode"], r["widths"], r["real_source"]): r["scenes"]["0000"]["artifacts"] for r in doc["readings"]}
+    assert set(got) == {(m, w, "render") for m in ("strict", "graspnetapi", "paper") for w in ("reestimated", "network")
+                        } - {("strict", "reestimated", "render")} | {("strict", "reestimated", "dataset")}
 
     def keys(arts, prefix):
         return {st: a["key"] for st, a in arts.items() if st.startswith(prefix)}
 
-    for (mode, widths), arts in got.items():
+    for (mode, widths, source), arts in got.items():
         same = [st for st in arts if arts[st]["key"] == base[st]["key"]]
         assert {"load", "views", "splat", "render"} <= set(same)  # fitted and rendered once for all readings
-        assert (keys(arts, "detect") == keys(base, "detect")) == (widths == "reestimated")
-        assert (keys(arts, "post-") == keys(base, "post-")) == (widths == "reestimated")
+        detects_again = widths != "reestimated" or source != "render"
+        assert (keys(arts, "detect") != keys(base, "detect")) == detects_again
+        assert (keys(arts, "post-") != keys(base, "post-")) == detects_again
         assert not set(keys(arts, "eval-").items()) & set(keys(base, "eval-").items())
-    # the graspnetapi readings' FC counts are that mode's, computed on the same grasps
+    # the graspnetapi and paper readings' FC counts are those modes', computed on the same grasps
     store = ArtifactStore(run["root"])
-    api = got[("graspnetapi", "reestimated")]
-    _, s_api = codecs.read_eval(store, store.ref("eval-nms", "0000", api["eval-nms"]["key"]))
-    _, s_str = codecs.read_eval(store, store.ref("eval-nms", "0000", base["eval-nms"]["key"]))
+
+    def summary(arts):
+        return codecs.read_eval(store, store.ref("eval-nms", "0000", arts["eval-nms"]["key"]))[1]
+
+    s_api, s_paper, s_str = (summary(a) for a in (got[("graspnetapi", "reestimated", "render")],
+                                                  got[("paper", "reestimated", "render")], base))
     assert (s_api["n_grasps"] == s_str["n_grasps"]).all() and not s_api["n_fc"].equals(s_str["n_fc"])
+    assert (s_paper["n_fc"] <= s_api["n_fc"]).all()  # the paper's μ list stops at 1.0, graspnetAPI's at 1.2
+    # G_real from the camera: the real views detected again on the dataset's images, every novel view's
+    # detection shared with the base reading
+    cam = got[("strict", "reestimated", "dataset")]
+    m_cam = store.manifest(store.ref("detect", "0000", cam["detect"]["key"]))
+    m_base = store.manifest(store.ref("detect", "0000", base["detect"]["key"]))
+    kinds = [store.manifest(store.ref("detect-view", "0000", k))["config"]["kind"] for k in m_base["summary"]["view_keys"]]
+    pairs = list(zip(kinds, m_base["summary"]["view_keys"], m_cam["summary"]["view_keys"]))
+    assert all((a == b) == (kind != "real") for kind, a, b in pairs) and "real" in kinds
+    assert m_cam["summary"]["views_reused"] == sum(kind != "real" for kind in kinds)
 
     sens = pd.read_parquet(run["report"] / "sensitivity.parquet")
     assert list(sens.columns) == SENSITIVITY_COLUMNS
-    assert len(sens) == 4 * len(BRANCHES) * 4  # (mode, widths) x branch x (collisions, contribution)
-    nms = sens[(sens.fc_mode == "strict") & (sens.widths == "reestimated") & (sens.branch == "nms")
-               & ~sens.collisions & (sens.contribution == "difference")].iloc[0]
+    assert len(sens) == 7 * len(BRANCHES) * 6  # reading x branch x (collisions, contribution)
+    nms = sens[(sens.fc_mode == "strict") & (sens.widths == "reestimated") & (sens.real_source == "render")
+               & (sens.branch == "nms") & ~sens.collisions & (sens.contribution == "difference")].iloc[0]
     contrib = pd.read_parquet(run["report"] / "contributions.parquet").set_index("branch")
     assert nms.fc_added_mean == contrib.loc["nms", "fc_gain"] and nms.n_scenes == 1
+    assert set(sens.loc[sens.testable, "verdict"]) == {"inconclusive"}  # one scene cannot decide anything
+    c = verdict_counts(sens)
     md = (run["report"] / "report.md").read_text()
-    assert f"Under **{int(sens.holds.sum())} of {len(sens)} readings**" in md
+    assert (f"**Verdict over 1 scene: the paper's conclusion holds under 0 of {c['testable']} testable readings, does "
+            f"not hold under 0 and is inconclusive under {c['testable']}**") in md
+    assert (run["report"] / "upper_bound_camera.parquet").is_file() and "With G_real from the camera's images" in md
+    yields = pd.read_parquet(run["report"] / "per_view_yield.parquet")
+    assert set(yields["branch"]) == set(BRANCHES) and (yields["n_real_views"] == 3).all()
     # rebuilt from run.json alone, the table is the same
     import shutil
 
