@@ -24,6 +24,7 @@ from nvsgrasp.stats import MIN_SCENES
 MARKS = {HOLDS: "✓", DOES_NOT_HOLD: "✗", INCONCLUSIVE: "?"}
 FC_MODE_LABELS = {"strict": "strict FC", "graspnetapi": "graspnetAPI's FC (μ ≤ 1.2)",
                   "paper": "the paper's FC (graspnetAPI's rules, μ ≤ 1.0)"}
+WIDTH_LABELS = {"reestimated": "re-estimated widths", "network": "the network's widths"}
 SENSITIVITY_LEGEND = (
     "Each reading is judged over the scenes by a paired test on the per-scene gain (real+nvs minus real): "
     "it **holds** (✓) when, for force-closure grasps and for covered objects, the seeded bootstrap 95 % "
@@ -66,7 +67,7 @@ def base_row(sens: pd.DataFrame, base: tuple[str, str, str], primary: str) -> pd
 
 def describe_reading(fc_mode: str, widths: str, real_source: str, branch: str) -> str:
     g_real = "G_real from the splat's renders" if real_source == REAL_SOURCES[0] else "G_real from the camera's images"
-    return (f"{FC_MODE_LABELS.get(fc_mode, fc_mode)}, {widths} widths, {g_real}, branch {branch}, "
+    return (f"{FC_MODE_LABELS.get(fc_mode, fc_mode)}, {WIDTH_LABELS.get(widths, widths)}, {g_real}, branch {branch}, "
             "collisions not counted, by difference")
 
 
