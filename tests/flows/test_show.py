@@ -85,8 +85,8 @@ def test_the_report_has_a_3d_scene_for_every_finished_scene(run):
 def test_report_opens_with_the_answer_from_the_counts(run):
     md = (run["report"] / "report.md").read_text()
     counts = pd.read_parquet(run["report"] / "counts.parquet")
-    first = [line for line in md.splitlines() if line.strip()][1]
-    assert md.index(first) < md.index("|")  # before any table
+    verdict, first = [line for line in md.splitlines() if line.strip()][1:3]
+    assert verdict.startswith("**Verdict over 1 scene:") and md.index(first) < md.index("|")  # before any table
     assert first == rp.headline(counts, list(BRANCHES), "nms")
     wide = counts.pivot_table(index=["scene", "branch"], columns="set", values=["n_fc", "n_covered"])
     for b in BRANCHES:
