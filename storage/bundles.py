@@ -37,7 +37,7 @@ def read_scene_artifacts(store: ArtifactStore, scene: str, refs: Mapping[str, Ar
             problem = str(exc)
     shown = {} if images is None else {v: (images[0][i], images[1][i]) for i, v in enumerate(ids)}
     # Intrinsics of the render's images (splat.image_scale); an older render artifact without K is full size.
-    K = render["K"] if "K" in render else codecs.read_scene(store, refs["load"])[0]["K"]
+    K = render["K"] if "K" in render else loaded.K  # noqa: SIM401 (loaded is None when render has K and objects=False)
     have = [b for b in branches if f"post-{b}" in refs and f"eval-{b}" in refs]
     return SceneArtifacts(
         scene=scene, views=views, render=render, K=K, metrics=codecs.read_metrics(store, refs["render"]),
