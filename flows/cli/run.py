@@ -133,39 +133,35 @@ def _print_run_table(report_dir: str | None) -> None:
               f"{r.n_covered:>4.1f}/{r.n_objects:<3.0f} {r.coverage:>9.1%}")
 
 
-def add_parsers(sub) -> None:
-    """Register ``run`` and ``sweep`` on the ``nvsgrasp`` sub-command parsers."""
+def _flow_options(p, num_scenes_help: str, quiet_help: str) -> None:
+    """The options ``run`` and ``sweep`` share: dataset, scenes, artifact root, profile, overrides, quiet."""
     from nvsgrasp.config import PROFILES
 
+    p.add_argument("--dataset", default="synthetic", help="GraspNet-layout dataset root, or 'synthetic' (default)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--scenes", default=None, help="comma-separated scene ids")
+    g.add_argument("--num-scenes", type=int, default=None, help=num_scenes_help)
+    p.add_argument("--artifacts", default="./artifacts", help="artifact root, path or fsspec URL (default ./artifacts)")
+    p.add_argument("--profile", default="demo", choices=list(PROFILES), help="settings profile (default demo)")
+    p.add_argument("--config", default=None, help="YAML file of overrides (sections as in PipelineConfig)")
+    p.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="override one field (repeatable)")
+    p.add_argument("--quiet", action="store_true", help=quiet_help)
+
+
+def add_parsers(sub) -> None:
+    """Register ``run`` and ``sweep`` on the ``nvsgrasp`` sub-command parsers."""
     r = sub.add_parser("run", help="run the pipeline in-process (ephemeral Prefect API)",
                        description="Run the nvs-grasp flow in this process and print where run.json and the report are.")
-    r.add_argument("--dataset", default="synthetic", help="GraspNet-layout dataset root, or 'synthetic' (default)")
-    g = r.add_mutually_exclusive_group()
-    g.add_argument("--scenes", default=None, help="comma-separated scene ids")
-    g.add_argument("--num-scenes", type=int, default=None, help="the first N scenes")
-    r.add_argument("--artifacts", default="./artifacts", help="artifact root, path or fsspec URL (default ./artifacts)")
-    r.add_argument("--profile", default="demo", choices=list(PROFILES), help="settings profile (default demo)")
-    r.add_argument("--config", default=None, help="YAML file of overrides (sections as in PipelineConfig)")
-    r.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="override one field (repeatable)")
-    r.add_argument("--quiet", action="store_true",
-                   help="no progress display (Prefect's log lines and the final table stay)")
+    _flow_options(r, "the first N scenes", "no progress display (Prefect's log lines and the final table stay)")
     r.set_defaults(func=cmd_run)
 
     w = sub.add_parser("sweep", help="run the sweep over M, N and view strategies in-process (docs/sweep.md)",
                        description="Run the nvs-grasp-sweep flow in this process: the stage graph at every grid "
                                    "point on each scene, sharing the artifact store; then the sweep's report.")
-    w.add_argument("--dataset", default="synthetic", help="GraspNet-layout dataset root, or 'synthetic' (default)")
-    g = w.add_mutually_exclusive_group()
-    g.add_argument("--scenes", default=None, help="comma-separated scene ids")
-    g.add_argument("--num-scenes", type=int, default=None, help="the first N scenes (default: the profile's)")
+    _flow_options(w, "the first N scenes (default: the profile's)", "no progress display")
     w.add_argument("--grid", default="demo",
                    help="demo (M=1,3 N=0,4,16, all strategies; default), full (M=1,2,3,5 N=0,2,4,8,16,32), JSON, "
                         "or e.g. 'M=1,3 N=0,4,16 strategies=dataset,synthesized,random,coverage'")
     w.add_argument("--camera-move-s", type=float, default=2.0, help="seconds one real camera move takes (default 2)")
     w.add_argument("--branch", default="nms", help="branch the report's curves show (default nms)")
-    w.add_argument("--artifacts", default="./artifacts", help="artifact root, path or fsspec URL (default ./artifacts)")
-    w.add_argument("--profile", default="demo", choices=list(PROFILES), help="settings profile (default demo)")
-    w.add_argument("--config", default=None, help="YAML file of overrides (sections as in PipelineConfig)")
-    w.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="override one field (repeatable)")
-    w.add_argument("--quiet", action="store_true", help="no progress display")
     w.set_defaults(func=cmd_sweep)
