@@ -20,8 +20,9 @@ sweep: setup
 	$(BIN)/nvsgrasp sweep --dataset synthetic --profile demo --num-scenes 2 --grid demo --artifacts $(ARTIFACTS)
 
 ## The default test suite (what CI runs), after the linter: every test, one pytest-xdist worker per
-## logical CPU, each test file on one worker (its module fixtures, e.g. a shared server, run once).
-PYTEST_PARALLEL ?= -n logical --dist loadfile
+## logical CPU, each test file on one worker (its module fixtures, e.g. a shared server, run once), the
+## files handed out longest first (tests/conftest.py; xdist's own reorder, by test count, is off).
+PYTEST_PARALLEL ?= -n logical --dist loadfile --no-loadscope-reorder
 test: setup
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q $(PYTEST_PARALLEL)

@@ -99,7 +99,7 @@ def child(spec: dict) -> dict:
                 times[column_of(node)] += time.perf_counter() - t0
             return refs
 
-        names = {"load": "views", "views": "views", "splat": "fit", "render": "render", "detect": "detect",
+        names = {"load": "views", "real": "views", "views": "views", "splat": "fit", "render": "render", "detect": "detect",
                  "post": "post", "eval": "eval"}
         refs = run(cfg, lambda n: names[n.stage.name])
         if full.run.readings:

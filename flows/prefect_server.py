@@ -78,13 +78,28 @@ def server_env() -> dict[str, str]:
     return env
 
 
-def _healthy(api_url: str, timeout: float = 2.0) -> bool:
-    import httpx
+def _health(api_url: str, timeout: float) -> str:
+    """``ok`` (``/health`` answered 200), ``refused`` (nothing listens there) or ``silent``.
+
+    With the standard library's urllib: a probe costs a fraction of a millisecond of CPU, where
+    ``httpx.get`` builds a TLS context per call (about 57 ms of CPU on the 2-core test machine,
+    docs/measurements.md), which a start polling 4 times a second took from the starting server."""
+    import urllib.error
+    import urllib.request
 
     try:
-        return httpx.get(f"{api_url}/health", timeout=timeout).status_code == 200
-    except httpx.HTTPError:
-        return False
+        with urllib.request.urlopen(f"{api_url}/health", timeout=timeout) as r:
+            return "ok" if r.status == 200 else "silent"
+    except urllib.error.URLError as exc:
+        return "refused" if isinstance(exc.reason, ConnectionRefusedError) else "silent"
+    except ConnectionRefusedError:
+        return "refused"
+    except (OSError, ValueError):  # timeouts, resets, an unparsable answer
+        return "silent"
+
+
+def _healthy(api_url: str, timeout: float = 2.0) -> bool:
+    return _health(api_url, timeout) == "ok"
 
 
 def _free_port() -> int:
@@ -129,6 +144,53 @@ def _alive(pid: int) -> bool:
     return True
 
 
+#: Where a migrated, empty copy of a first start's database is kept (docs/flow.md, "The temporary
+#: Prefect server"): ``$NVSGRASP_PREFECT_DB_CACHE``, else ``$XDG_CACHE_HOME/nvsgrasp`` or ``~/.cache/nvsgrasp``.
+DB_CACHE_ENV = "NVSGRASP_PREFECT_DB_CACHE"
+
+
+def _sqlite_db() -> Path | None:
+    """The SQLite file of the server's database (``None`` for another database, e.g. PostgreSQL)."""
+    from prefect.settings import get_current_settings
+
+    url = get_current_settings().server.database.connection_url
+    url = url.get_secret_value() if url is not None else ""
+    prefix = "sqlite+aiosqlite:///"
+    if not url.startswith(prefix) or ":memory:" in url:
+        return None
+    return Path(url[len(prefix):].split("?", 1)[0]).expanduser()
+
+
+def _db_template() -> Path:
+    """The empty, migrated database of this Prefect version (migrations differ between versions)."""
+    import prefect
+
+    base = os.environ.get(DB_CACHE_ENV) or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache"), "nvsgrasp")
+    return Path(base) / f"prefect-{prefect.__version__}.db"
+
+
+def _sqlite_copy(src: Path, dst: Path) -> bool:
+    """Copy a SQLite database consistently (the backup API: safe while a server writes it in WAL
+    mode), through a temporary file and an atomic rename. False (and no ``dst``) when it fails."""
+    import sqlite3
+
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
+    try:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        with contextlib.closing(sqlite3.connect(f"file:{src}?mode=ro", uri=True)) as a, \
+                contextlib.closing(sqlite3.connect(tmp)) as b:
+            a.backup(b)
+            if b.execute("select count(*) from alembic_version").fetchone()[0] != 1:
+                raise sqlite3.DatabaseError("no alembic version")
+        os.replace(tmp, dst)
+        return True
+    except (OSError, sqlite3.Error):
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        return False
+
+
 class TemporaryServer:
     """A Prefect server subprocess on a free loopback port that dies with this process."""
 
@@ -155,8 +217,24 @@ class TemporaryServer:
             )
 
     def start(self, timeout: float) -> str:
-        """Start the server and wait until it answers; returns the API URL."""
+        """Start the server and wait until it answers; returns the API URL.
+
+        A first start on a new home migrates an empty database (about 9 s of a 14 s start on the
+        2-core test machine, docs/measurements.md). The first one on this machine keeps a copy of
+        its database, migrated and still empty, as this Prefect version's template; later first
+        starts begin from a copy of it, and Prefect's own check at start finds nothing to migrate.
+        """
+        db = _sqlite_db()
+        fresh = db is not None and not db.exists()
+        template = _db_template()
+        seeded = fresh and template.is_file() and _sqlite_copy(template, db)
         self._spawn()
+        api = self._wait(timeout)
+        if fresh and not seeded and db.is_file() and not template.exists():
+            _sqlite_copy(db, template)  # answered, so migrated; nothing has used it yet
+        return api
+
+    def _wait(self, timeout: float) -> str:
         t0 = time.monotonic()
         said = False
         while True:
@@ -273,15 +351,8 @@ def is_connection_error(exc: BaseException) -> bool:
 
 
 def _probe(api_url: str) -> str:
-    """``ok`` (the health check answered 200), ``refused`` (nothing listens there) or ``silent``."""
-    import httpx
-
-    try:
-        return "ok" if httpx.get(f"{api_url}/health", timeout=_PROBE_TIMEOUT_S).status_code == 200 else "silent"
-    except httpx.ConnectError as exc:
-        return "refused" if "refused" in str(exc).lower() else "silent"
-    except httpx.HTTPError:
-        return "silent"
+    """One probe of the watch: :func:`_health` with the watch's timeout."""
+    return _health(api_url, _PROBE_TIMEOUT_S)
 
 
 class ServerWatch:

@@ -1,8 +1,21 @@
-"""Test-session order: the files with end-to-end tests (marker ``e2e``: minutes each) first, so that
-with pytest-xdist (``make test``) the short files fill the workers' time at the end instead of one
-long file running alone after the others. Each file stays in one piece (its module fixtures run once)."""
+"""Test-session order, for pytest-xdist (``make test``: ``--dist loadfile --no-loadscope-reorder``, so
+each file stays on one worker and the files are handed out in this order): the longest files first,
+so that the short ones fill the workers' time at the end instead of one long file running alone
+after the others. Longest: the end-to-end files (marker ``e2e``: minutes each), then the files whose
+tests run flows (they use the ``prefect_api`` fixture), then the files marked ``slow`` (tens of
+seconds without a server), then the rest; within each group the collection order is kept."""
+
+
+def _rank(item) -> int:
+    if item.get_closest_marker("e2e") is not None:
+        return 0
+    if "prefect_api" in getattr(item, "fixturenames", ()):
+        return 1
+    return 2 if item.get_closest_marker("slow") is not None else 3
 
 
 def pytest_collection_modifyitems(session, config, items):
-    slow = {item.path for item in items if item.get_closest_marker("e2e") is not None}
-    items.sort(key=lambda item: item.path not in slow)  # stable: the order within each group is kept
+    rank: dict = {}
+    for item in items:  # a file's rank: its highest-ranked test's
+        rank[item.path] = min(rank.get(item.path, 3), _rank(item))
+    items.sort(key=lambda item: rank[item.path])  # stable: the order within each group is kept

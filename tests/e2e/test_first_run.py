@@ -4,12 +4,16 @@
   loops held both cores that took longer than Prefect's 20 s ephemeral-server wait, and the run
   died with "Timed out while attempting to connect to ephemeral Prefect API server" and a
   "database is locked" traceback. It must finish.
+* The first start on a machine keeps its migrated, empty database as a template; a later first start
+  on another new home begins from a copy of it.
 * A run killed with SIGKILL or SIGTERM must not leave its temporary Prefect server running (it did
   in 7 of 7 tries, ~200 MB each), and that server must have Prefect's analytics off.
 """
 
+import contextlib
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -18,16 +22,21 @@ from pathlib import Path
 import psutil
 import pytest
 
+from flows.prefect_server import DB_CACHE_ENV, TemporaryServer, _db_template
+
 pytestmark = pytest.mark.e2e
 
 ROOT = Path(__file__).resolve().parents[2]
 NVSGRASP = [sys.executable, "-m", "flows.cli"]
 
 
-def _fresh_env(home: Path) -> dict[str, str]:
-    """The user's environment without any Prefect setting, and a new, empty Prefect home."""
+def _fresh_env(home: Path, db_cache: Path | None = None) -> dict[str, str]:
+    """The user's environment without any Prefect setting, and a new, empty Prefect home (and, with
+    ``db_cache``, that folder as the database templates' cache)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
     env.update(PREFECT_HOME=str(home), PYTHONUNBUFFERED="1")
+    if db_cache is not None:
+        env[DB_CACHE_ENV] = str(db_cache)
     return env
 
 
@@ -54,13 +63,14 @@ def _wait_for(text: str, log: Path, proc: subprocess.Popen, timeout: float = 150
 
 def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores):
     """Both cores are busy from the start until the flow's first stage runs, past the server's start and
-    database migration (what timed out); then the loops stop, so the rest of the run costs what it costs."""
-    home = tmp_path / "prefect-home"
+    database migration (what timed out); then the loops stop, so the rest of the run costs what it costs.
+    An empty template cache: the worst case, the first start on a machine, which migrates."""
+    home, cache = tmp_path / "prefect-home", tmp_path / "db-cache"
     assert not home.exists()
     out_log, err_log = tmp_path / "stdout.log", tmp_path / "stderr.log"
     with out_log.open("w") as out_fh, err_log.open("w") as err_fh:
         proc = subprocess.Popen([*NVSGRASP, "run", "--profile", "smoke", "--num-scenes", "1", "--artifacts",
-                                 str(tmp_path / "artifacts")], cwd=ROOT, env=_fresh_env(home), stdout=out_fh,
+                                 str(tmp_path / "artifacts")], cwd=ROOT, env=_fresh_env(home, cache), stdout=out_fh,
                                 stderr=err_fh, text=True)
     try:
         _wait_for("scene 0000: splat", err_log, proc)
@@ -79,6 +89,40 @@ def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores):
     # stderr is a file here, so the progress comes as plain lines
     stderr = err_log.read_text()
     assert "scene 0000: splat" in stderr and "scene 0000 finished — scenes 1/1 finished" in stderr, stderr[-3000:]
+    assert [p.name for p in cache.iterdir()] == [_db_template().name]  # kept for the next new home
+
+
+def test_a_new_home_starts_from_the_template(tmp_path, monkeypatch):
+    """A first start writes the template; a first start on another home copies it (a table added to
+    the template shows up in the new home's database) and answers; an existing home is left alone."""
+    from prefect.settings import PREFECT_HOME, temporary_settings
+
+    monkeypatch.setenv(DB_CACHE_ENV, str(tmp_path / "db-cache"))
+    template = _db_template()
+
+    def start(home: Path) -> None:
+        with temporary_settings(updates={PREFECT_HOME: str(home)}):
+            server = TemporaryServer(home)
+            try:
+                server.start(600)
+            finally:
+                server.stop()
+
+    start(tmp_path / "a")
+    assert template.is_file() and (tmp_path / "a" / "prefect.db").is_file()
+    with contextlib.closing(sqlite3.connect(template)) as db:
+        assert db.execute("select count(*) from flow_run").fetchone() == (0,)  # migrated and empty
+        db.execute("create table copied_from_the_template (x)")
+        db.commit()
+
+    def tables(home: Path) -> set[str]:
+        with contextlib.closing(sqlite3.connect(home / "prefect.db")) as db:
+            return {r[0] for r in db.execute("select name from sqlite_master where type = 'table'")}
+
+    start(tmp_path / "b")
+    assert "copied_from_the_template" in tables(tmp_path / "b") and "flow_run" in tables(tmp_path / "b")
+    start(tmp_path / "a")  # an existing database is never replaced
+    assert "copied_from_the_template" not in tables(tmp_path / "a")
 
 
 def _descendants_when_flow_started(proc: subprocess.Popen, log: Path, timeout: float = 600) -> list[psutil.Process]:
@@ -113,8 +157,6 @@ def test_a_killed_run_leaves_no_server_behind(tmp_path, sig):
         # the server nvsgrasp started sends no telemetry (offline, it logs "Failed to send telemetry")
         assert set(analytics.values()) == {"false"}, analytics
         if sig == signal.SIGKILL:  # a killed run cannot remove its server's log; the next start does
-            from flows.prefect_server import TemporaryServer
-
             stale = tmp_path / "home" / f"nvsgrasp-server-{proc.pid}.log"
             assert stale.exists(), sorted(p.name for p in (tmp_path / "home").iterdir())
             nxt = TemporaryServer(tmp_path / "home")

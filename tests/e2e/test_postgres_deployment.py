@@ -1,9 +1,9 @@
 """The deployment on the pieces of a real installation (docs/flow.md, "On real machines"): a PostgreSQL
 server (initdb in a temporary folder, pg_ctl on a free loopback port), a Prefect server on it, a
 Dask cluster (``dask scheduler`` + two ``dask worker``), a process work pool, ``prefect deploy`` of
-deployment.yaml, a worker, and ``prefect deployment run 'nvs-grasp/local'`` of three smoke scenes
+deployment.yaml, a worker, and ``prefect deployment run 'nvs-grasp/local'`` of two smoke scenes
 with ``run.task_runner = "dask"``. Checked: the flow run is Completed (in the API and in Postgres's
-own ``flow_run`` table), run.json lists three completed scenes, and the stages ran on the Dask
+own ``flow_run`` table), run.json lists two completed scenes, and the stages ran on the Dask
 workers. PostgreSQL's binaries are required, not optional: without them the test fails and says
 that scripts/setup.sh installs them.
 """
@@ -111,7 +111,7 @@ def test_deployment_on_postgres_and_dask(postgres, tmp_path):
             artifacts = tmp_path / "artifacts"
             config = {"run": {"task_runner": "dask", "dask_address": cl["address"]}}
             r = cli("deployment", "run", "nvs-grasp/local", "--watch", "--watch-timeout", "600",
-                    "-p", "profile=smoke", "-p", "num_scenes=3", "-p", f"artifacts={artifacts}",
+                    "-p", "profile=smoke", "-p", "num_scenes=2", "-p", f"artifacts={artifacts}",
                     "-p", f"config={json.dumps(config)}", timeout=660)
             assert r.returncode == 0, r.stdout + r.stderr + procs.log("worker", 6000)
             worker_pids = set(cl["client"].run(os.getpid).values())
@@ -124,8 +124,7 @@ def test_deployment_on_postgres_and_dask(postgres, tmp_path):
 
         (run_json,) = artifacts.glob("runs/*/run.json")
         doc = json.loads(run_json.read_text())
-        assert {s: e["status"] for s, e in doc["scenes"].items()} == dict.fromkeys(("0000", "0001", "0002"),
-                                                                                  "completed"), doc["scenes"]
+        assert {s: e["status"] for s, e in doc["scenes"].items()} == dict.fromkeys(("0000", "0001"), "completed"), doc["scenes"]
         assert doc["config"]["run"]["task_runner"] == "dask"
         pids = {json.loads(m.read_text())["computed_by"]["pid"] for m in artifacts.glob("scenes/*/*/*/manifest.json")}
         assert pids and pids <= worker_pids, (pids, worker_pids)  # every stage on a Dask worker

@@ -21,6 +21,8 @@ from nvsgrasp.splat.rasterize_numba import rasterize_numba
 
 torch.set_num_threads(2)
 
+pytestmark = pytest.mark.slow  # about a minute (tests/conftest.py hands it out early)
+
 NAMES = ["means", "log_scales", "quats", "opacity_logits", "colors"]
 
 

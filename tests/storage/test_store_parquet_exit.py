@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from storage import codecs
 
@@ -29,6 +30,7 @@ tables = [codecs.decode_table(data, sys.argv[1]) for _ in range(60)]
 """
 
 
+@pytest.mark.slow  # 40 interpreters (tests/conftest.py hands it out early)
 def test_decoding_tables_then_exiting_never_aborts(tmp_path):
     # The size of a detect stage's grasps.parquet (~5,000 grasps x 20 columns): small tables rarely abort.
     rng = np.random.default_rng(0)
