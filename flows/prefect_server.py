@@ -230,7 +230,7 @@ class TemporaryServer:
         seeded = fresh and template.is_file() and _sqlite_copy(template, db)
         self._spawn()
         api = self._wait(timeout)
-        if fresh and not seeded and db.is_file() and not template.exists():
+        if fresh and not seeded and db.is_file():  # no template, or one that could not be read
             _sqlite_copy(db, template)  # answered, so migrated; nothing has used it yet
         return api
 

@@ -3,7 +3,16 @@ each file stays on one worker and the files are handed out in this order): the l
 so that the short ones fill the workers' time at the end instead of one long file running alone
 after the others. Longest: the end-to-end files (marker ``e2e``: minutes each), then the files whose
 tests run flows (they use the ``prefect_api`` fixture), then the files marked ``slow`` (tens of
-seconds without a server), then the rest; within each group the collection order is kept."""
+seconds without a server), then the rest; within each group the collection order is kept.
+
+OpenMP threads wait passively here (``OMP_WAIT_POLICY=PASSIVE``, read when torch loads its OpenMP
+runtime, so before any test module imports torch; subprocesses inherit it): two xdist workers each
+running torch with two threads on two cores otherwise spin-wait for each other's cores, which
+doubled the CPU time of tests/detect and tests/splat (docs/measurements.md, Flow and runners)."""
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def _rank(item) -> int:

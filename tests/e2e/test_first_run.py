@@ -62,7 +62,7 @@ def _wait_for(text: str, log: Path, proc: subprocess.Popen, timeout: float = 150
 
 
 def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores):
-    """Both cores are busy from the start until the flow's first stage runs, past the server's start and
+    """Both cores are busy from the start until the flow begins, past the server's start and
     database migration (what timed out); then the loops stop, so the rest of the run costs what it costs.
     An empty template cache: the worst case, the first start on a machine, which migrates."""
     home, cache = tmp_path / "prefect-home", tmp_path / "db-cache"
@@ -73,7 +73,7 @@ def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores):
                                  str(tmp_path / "artifacts")], cwd=ROOT, env=_fresh_env(home, cache), stdout=out_fh,
                                 stderr=err_fh, text=True)
     try:
-        _wait_for("scene 0000: splat", err_log, proc)
+        _wait_for("Beginning flow run", err_log, proc)
         assert all(p.poll() is None for p in busy_cores)  # the cores really were busy until then
         for p in busy_cores:
             p.kill()
