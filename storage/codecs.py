@@ -263,6 +263,23 @@ def read_grasps(store: ArtifactStore, ref: ArtifactRef) -> GraspSet:
 
 
 # ---------------------------------------------------------------------- eval-*
+#: A network pass's arrays (docs/formats.md, detect-net): the raw heads, the scores and the centring.
+NETWORK_PASS_ARRAYS = ["contact", "score_logit", "z1", "z2", "width_raw", "score", "mean"]
+
+
+def encode_network_pass(arrays: Mapping[str, np.ndarray]) -> dict[str, bytes]:
+    """One image's network pass as ``network.npz`` (the arrays as given: exact, so what is derived from it
+    is what the detector derives from the pass in memory)."""
+    missing = [n for n in NETWORK_PASS_ARRAYS if n not in arrays]
+    if missing:
+        raise ValueError(f"network pass: missing arrays {missing}")
+    return {"network.npz": encode_arrays({n: arrays[n] for n in NETWORK_PASS_ARRAYS})}
+
+
+def read_network_pass(store: ArtifactStore, ref: ArtifactRef) -> dict[str, np.ndarray]:
+    return read_arrays(store, ref, "network.npz", required=NETWORK_PASS_ARRAYS)
+
+
 def encode_eval(table: pd.DataFrame, summary: pd.DataFrame) -> dict[str, bytes]:
     """Payload of ``eval-*``: eval.parquet (one row per grasp) + summary.parquet (one row per set)."""
     for name, df, req in (("eval table", table, EVAL_COLUMNS), ("eval summary", summary, SUMMARY_COLUMNS)):

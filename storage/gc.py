@@ -92,8 +92,8 @@ def _scene_maps(runs: list[dict], sweeps: list[dict]) -> Iterator[dict]:
 
 
 def _kept_artifacts(store: ArtifactStore, scene_maps: Iterable[dict]) -> set[tuple[str, str, str]]:
-    """(scene, stage, key) of every artifact the entries name, and the per-view detections
-    (tasks.stages.DETECT_VIEW) of every kept detect artifact."""
+    """(scene, stage, key) of every artifact the entries name, and the per-view detections and
+    network passes (tasks.stages.DETECT_VIEW, DETECT_NET) of every kept detect artifact."""
     keep: set[tuple[str, str, str]] = set()
     for scenes in scene_maps:
         for sid, entry in scenes.items():
@@ -101,8 +101,9 @@ def _kept_artifacts(store: ArtifactStore, scene_maps: Iterable[dict]) -> set[tup
                 keep.add((sid, st, art["key"]))
     for sid, st, key in list(keep):
         if st == "detect" and store.check(st, sid, key, verify_hash=False).state == "valid":
-            for vkey in store.manifest(store.ref(st, sid, key)).get("summary", {}).get("view_keys", []):
-                keep.add((sid, "detect-view", vkey))
+            summary = store.manifest(store.ref(st, sid, key)).get("summary", {})
+            keep.update((sid, "detect-view", vkey) for vkey in summary.get("view_keys", []))
+            keep.update((sid, "detect-net", nkey) for nkey in summary.get("pass_keys", []))
     return keep
 
 

@@ -120,6 +120,28 @@ def view_detect_key(cfg: DetectConfig) -> dict[str, Any]:
     return cfg.model_dump(mode="json", exclude=(DETECTOR_SECTIONS - {cfg.detector}) | {"real_source"})
 
 
+#: Detect settings that do not change one image's network pass, so not in its key: those used only
+#: after the forward pass (by ``grasps_from_pass``: the score threshold, the widths rule, the table
+#: filter, the best-first cap) and ``oracle`` (which images are detected, not how).
+AFTER_NETWORK = ("min_score", "max_grasps_per_view", "table_height_m", "drop_table_contacts", "grasp_depth_m",
+                 "width_margin_m", "max_width_m", "neighbour_batch_pairs", "oracle")
+AFTER_NETWORK_CGN = ("threshold", "widths", "reestimate_max_points", "reestimate_max_pairs")
+
+
+def network_pass_key(cfg: DetectConfig) -> dict[str, Any]:
+    """The settings of one view's network pass (a per-view detection's :func:`view_detect_key` without
+    :data:`AFTER_NETWORK`): every reading that differs only after the network shares the pass."""
+    key = view_detect_key(cfg)
+    for name in AFTER_NETWORK:
+        key.pop(name, None)
+    section = dict(key.get(cfg.detector) or {})
+    for name in AFTER_NETWORK_CGN if cfg.detector == "contact_graspnet" else ():
+        section.pop(name, None)
+    if cfg.detector in key:
+        key[cfg.detector] = section
+    return key
+
+
 def post_key(cfg: PostprocessConfig, branch: str) -> dict[str, Any]:
     """The settings branch ``branch`` uses (its post stage's key)."""
     used = BRANCH_FIELDS.get(branch)

@@ -39,6 +39,7 @@ from tasks.graph import STAGES
 from tasks.keys import (
     detect_key,
     load_key,
+    network_pass_key,
     post_key,
     real_key,
     render_key,
@@ -241,6 +242,10 @@ def render_task(
 #: a view that recurs (the same image from the same source) is detected once, across N, strategies
 #: and runs (docs/flow.md, Per-view detections).
 DETECT_VIEW = "detect-view"
+#: The network's forward pass on one image (for a detector that has one: contact_graspnet), cached
+#: under this stage name and shared by every per-view detection that differs only after the network
+#: (the widths readings): one pass per distinct image (docs/flow.md, Per-view detections).
+DETECT_NET = "detect-net"
 
 
 def _detect_jobs(store: ArtifactStore, load_ref: ArtifactRef, views: pd.DataFrame, render_ref: ArtifactRef,
@@ -295,52 +300,96 @@ def detect_task(
     store = ArtifactStore(artifacts)
 
     def compute():
-        from nvsgrasp.detect import detect_views
+        from nvsgrasp.detect import has_network_pass
 
         views = codecs.read_views(store, views_ref)
         r = codecs.read_render(store, render_ref)
         if not np.array_equal(r["view_ids"], views["view_id"].to_numpy(np.int64)):
             raise ValueError(f"{render_ref.uri}: render view ids do not match the views table {views_ref.uri}")
-        parts, seconds, reused, view_keys = [], {"real": 0.0, "novel": 0.0, "oracle": 0.0}, 0, []
+        parts, seconds, reused, view_keys, pass_keys, passes = [], {"real": 0.0, "novel": 0.0, "oracle": 0.0}, 0, [], [], 0
+        split = has_network_pass(cfg)
         for job in _detect_jobs(store, load_ref, views, render_ref, r, cfg):
-            def one(job=job):
-                set_torch_threads(torch_threads)
-                rgb, depth, valid = job["image"]()
-                # The renders' own intrinsics (splat.image_scale); load's K is the dataset images'.
-                g = detect_views(rgb[None], depth[None], r["K"], job["pose"][None], np.array([job["view_id"]]),
-                                 [job["kind"]], cfg, valids=None if valid is None else valid[None])
-                return codecs.encode_grasps(g), {"n_grasps": len(g)}
-
             key = {"detect": view_detect_key(cfg), "source": job["source"], "view_id": job["view_id"],
                    "kind": job["kind"], "pose": job["pose"].reshape(16).tolist()}
             status = store.check(DETECT_VIEW, scene, _view_key(key))
-            ref = run_stage(store, DETECT_VIEW, scene, key, {}, one, log_level=logging.DEBUG)
+            net = None
+            if split and status.state != "valid":
+                net, computed = _network_pass(store, scene, job, r["K"], cfg, torch_threads)
+                passes += computed
+                pass_keys.append(net.key)
+                seconds[job["kind"]] += float(store.manifest(net).get("duration_s") or 0.0) if computed else 0.0
+            ref = run_stage(store, DETECT_VIEW, scene, key, {}, _view_detection(store, job, r["K"], cfg, torch_threads, net),
+                            log_level=logging.DEBUG)
             view_keys.append(ref.key)
             reused += status.state == "valid"
+            if net is None and split:  # reused: the pass it was made from, kept with it by nvsgrasp gc
+                pass_keys.extend(k for k in [store.manifest(ref).get("summary", {}).get("network_pass")] if k)
             parts.append(codecs.read_grasps(store, ref))
             seconds[job["kind"]] += float(store.manifest(ref).get("duration_s") or 0.0)
         set_torch_threads(torch_threads)
-        logger().info("%s/detect: %d image(s) detected, %d per-view detection(s) reused", scene,
-                      len(parts) - reused, reused)
+        logger().info("%s/detect: %d image(s) detected (%d network pass(es) run), %d per-view detection(s) reused",
+                      scene, len(parts) - reused, passes, reused)
         grasps = concat(parts)
         kinds = pd.Series(grasps.view_kind).value_counts().to_dict()
         n_oracle_views = int(((views["kind"] == "novel") & views["has_gt"]).sum()) if cfg.oracle else 0
         summary = {"n_grasps": len(grasps), **{f"n_{k}": int(kinds.get(k, 0)) for k in ("real", "novel", "oracle")},
                    "n_oracle_views": n_oracle_views, "views_detected": len(parts) - reused, "views_reused": reused,
                    "view_seconds": {k: round(v, 4) for k, v in seconds.items()},
-                   "view_keys": view_keys}  # nvsgrasp gc keeps these with the detect artifact
+                   "network_passes": passes, "view_keys": view_keys,
+                   "pass_keys": sorted(set(pass_keys))}  # nvsgrasp gc keeps view_keys and pass_keys with it
         return codecs.encode_grasps(grasps), summary
 
     return run_stage(store, "detect", scene, detect_key(cfg),  # the shared settings and the active detector's
                      {"load": load_ref, "views": views_ref, "render": render_ref}, compute)
 
 
-def _view_key(config: dict[str, Any]) -> str:
-    """The artifact key run_stage gives a per-view detection with this config (no upstream)."""
+def _network_pass(store: ArtifactStore, scene: str, job: dict[str, Any], K: np.ndarray, cfg: DetectConfig,
+                  torch_threads: int) -> tuple[ArtifactRef, bool]:
+    """The cached network pass on ``job``'s image (:data:`DETECT_NET`), computed if missing; returns it and
+    whether it was computed now. Keyed by the settings up to the network (tasks.keys.network_pass_key),
+    the image's source, the view id and the pose (not the view kind: the image is the same)."""
+    from nvsgrasp.detect import view_network_pass
+
+    def compute():
+        set_torch_threads(torch_threads)
+        rgb, depth, valid = job["image"]()
+        arrays = view_network_pass(rgb, depth, K, job["pose"], job["view_id"], cfg, valid)
+        return codecs.encode_network_pass(arrays), {"n_predictions": len(arrays["score"])}
+
+    config = {"detect": network_pass_key(cfg), "source": job["source"], "view_id": job["view_id"],
+              "pose": job["pose"].reshape(16).tolist()}
+    computed = store.check(DETECT_NET, scene, _view_key(config, DETECT_NET)).state != "valid"
+    return run_stage(store, DETECT_NET, scene, config, {}, compute, log_level=logging.DEBUG), computed
+
+
+def _view_detection(store: ArtifactStore, job: dict[str, Any], K: np.ndarray, cfg: DetectConfig, torch_threads: int,
+                    net: ArtifactRef | None):
+    """The compute function of one per-view detection: from its network pass ``net`` when there is one
+    (the detector's rule after the network), else the detector on the image."""
+    from nvsgrasp.detect import detect_views, grasps_from_network_pass
+    from nvsgrasp.grasps import concat
+
+    def compute():
+        set_torch_threads(torch_threads)
+        rgb, depth, valid = job["image"]()
+        if net is None:
+            # The renders' own intrinsics (splat.image_scale); load's K is the dataset images'.
+            g = detect_views(rgb[None], depth[None], K, job["pose"][None], np.array([job["view_id"]]), [job["kind"]],
+                             cfg, valids=None if valid is None else valid[None])
+            return codecs.encode_grasps(g), {"n_grasps": len(g)}
+        g = concat([grasps_from_network_pass(codecs.read_network_pass(store, net), rgb, depth, K, job["pose"],
+                                             job["view_id"], job["kind"], cfg, valid)])
+        return codecs.encode_grasps(g), {"n_grasps": len(g), "network_pass": net.key}
+
+    return compute
+
+
+def _view_key(config: dict[str, Any], stage: str = DETECT_VIEW) -> str:
+    """The artifact key run_stage gives a per-view artifact (detection or network pass) with this config (no upstream)."""
     from storage import artifact_key
     from tasks.graph import version_of
 
-    return artifact_key(DETECT_VIEW, version_of(DETECT_VIEW), config, {}, None)
+    return artifact_key(stage, version_of(stage), config, {}, None)
 
 
 # ---------------------------------------------------------------------- post-<branch>

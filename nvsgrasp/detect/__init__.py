@@ -16,7 +16,14 @@ A step that subsamples a cloud to stay within its memory bound warns with
 from __future__ import annotations
 
 from nvsgrasp.detect.base import CloudSubsampledWarning, Detector
-from nvsgrasp.detect.pipeline import detect_cloud, detect_views, prepare_view_cloud
+from nvsgrasp.detect.pipeline import (
+    detect_cloud,
+    detect_views,
+    grasps_from_network_pass,
+    has_network_pass,
+    prepare_view_cloud,
+    view_network_pass,
+)
 from nvsgrasp.detect.registry import DETECTORS, get_detector
 
 __all__ = [
@@ -26,5 +33,8 @@ __all__ = [
     "detect_cloud",
     "detect_views",
     "get_detector",
+    "grasps_from_network_pass",
+    "has_network_pass",
     "prepare_view_cloud",
+    "view_network_pass",
 ]

@@ -25,7 +25,8 @@ from nvsgrasp.detect.registry import get_detector
 from nvsgrasp.geometry import as_pose, backproject, crop_workspace, transform_points
 from nvsgrasp.grasps import GraspSet, concat
 
-__all__ = ["detect_cloud", "detect_views", "prepare_view_cloud"]
+__all__ = ["detect_cloud", "detect_views", "grasps_from_network_pass", "has_network_pass",
+           "prepare_view_cloud", "view_network_pass"]
 
 
 def prepare_view_cloud(
@@ -122,13 +123,52 @@ def detect_views(
     det = get_detector(cfg.detector)
     out = []
     for v in range(V):
-        vcfg = cfg.model_copy(update={"seed": view_seed(cfg.seed, int(view_ids[v]))})
-        pts, cols = prepare_view_cloud(
-            rgbs[v], depths[v], K, poses[v], vcfg, None if valids is None else np.asarray(valids)[v]
-        )
+        valid = None if valids is None else np.asarray(valids)[v]
+        if has_network_pass(cfg):  # the same two steps the detect stage caches one by one
+            npass = view_network_pass(rgbs[v], depths[v], K, poses[v], int(view_ids[v]), cfg, valid)
+            out.append(grasps_from_network_pass(npass, rgbs[v], depths[v], K, poses[v], int(view_ids[v]), kinds[v],
+                                                cfg, valid))
+            continue
+        vcfg = _view_cfg(cfg, int(view_ids[v]))
+        pts, cols = prepare_view_cloud(rgbs[v], depths[v], K, poses[v], vcfg, valid)
         gs = det.detect(pts, cols, vcfg, T_scene_cam=poses[v]) if len(pts) else GraspSet.empty()
         out.append(with_provenance(gs, int(view_ids[v]), kinds[v], det.name))
     return concat(out)
+
+
+def _view_cfg(cfg, view_id: int):
+    """The config one view is detected with: its own seed (:func:`view_seed`)."""
+    return cfg.model_copy(update={"seed": view_seed(cfg.seed, view_id)})
+
+
+def has_network_pass(cfg) -> bool:
+    """Whether the configured detector splits into a forward pass and a rule after it
+    (``network_pass`` and ``grasps_from_pass``: contact_graspnet), so readings that differ only
+    after the network share one pass per image."""
+    det = get_detector(cfg.detector)
+    return callable(getattr(det, "network_pass", None)) and callable(getattr(det, "grasps_from_pass", None))
+
+
+def view_network_pass(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T_scene_cam: np.ndarray, view_id: int,
+                      cfg, valid: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The network's forward pass on one view's detector input (:func:`prepare_view_cloud` with the
+    view's seed), as the detector's arrays. Depends on the settings up to the network's input, not
+    on what :func:`grasps_from_network_pass` does with its output (threshold, widths, caps)."""
+    det = get_detector(cfg.detector)
+    vcfg = _view_cfg(cfg, view_id)
+    pts, _ = prepare_view_cloud(rgb, depth, K, T_scene_cam, vcfg, valid)
+    return det.network_pass(pts, vcfg)
+
+
+def grasps_from_network_pass(npass: dict[str, np.ndarray], rgb: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                             T_scene_cam: np.ndarray, view_id: int, view_kind: str, cfg,
+                             valid: np.ndarray | None = None) -> GraspSet:
+    """One view's grasps from its network pass: the detector's rule after the network on the same
+    input cloud, prepared again from the image (seeded, so identical), with the view's provenance."""
+    det = get_detector(cfg.detector)
+    vcfg = _view_cfg(cfg, view_id)
+    pts, _ = prepare_view_cloud(rgb, depth, K, T_scene_cam, vcfg, valid)
+    return with_provenance(det.grasps_from_pass(npass, pts, vcfg), view_id, view_kind, det.name)
 
 
 def detect_cloud(

@@ -84,6 +84,12 @@ def _first_of_identical(raw: RawPrediction) -> np.ndarray:
     return first
 
 
+def _scores(raw: RawPrediction) -> np.ndarray:
+    """(M,) float64 grasp scores: the sigmoid of the score logits (on the tensor as the network gave it:
+    torch's contiguous and strided kernels may differ in the last bit)."""
+    return torch.sigmoid(raw.score_logit).cpu().numpy().astype(np.float64)
+
+
 def _canonical_closing(closing: np.ndarray) -> np.ndarray:
     """Flip closing axes to a fixed half-space (the sign from the network is a coin flip)."""
     ref = np.array([0.8017837, 0.5345225, 0.2672612])  # a fixed, generic direction
@@ -91,6 +97,10 @@ def _canonical_closing(closing: np.ndarray) -> np.ndarray:
     out = closing.copy()
     out[flip] *= -1
     return out
+
+
+#: The raw heads a network pass keeps per level-1 point (RawPrediction's tensors), in the centred frame.
+PASS_ARRAYS = ("contact", "score_logit", "z1", "z2", "width_raw")
 
 
 class ContactGraspNetDetector:
@@ -112,6 +122,18 @@ class ContactGraspNetDetector:
         pass, score threshold, Panda → GraspNet conversion, width/centre re-estimation (or the
         network's own, ``detect.contact_graspnet.widths``), table filter, best ``cfg.max_grasps_per_view``.
         """
+        from nvsgrasp.detect.base import check_points
+
+        pts = check_points(points)
+        out = self.forward(pts, cfg)
+        return GraspSet.empty() if out is None else self.grasps_from_raw(out[0], out[1], pts, cfg)
+
+    def forward(self, points: np.ndarray, cfg) -> tuple[RawPrediction, np.ndarray] | None:
+        """The network's part of :meth:`detect`: seeded subsample, mean-centre, forward pass. Returns the
+        raw prediction and the mean (centred frame + mean = input frame), or None (with a warning) for
+        a cloud the network cannot take. What follows (:meth:`grasps_from_raw`: threshold, widths, table
+        filter, best-first cap) does not touch the network, so readings that differ only there share
+        one forward pass per image (docs/flow.md, Per-view detections)."""
         from nvsgrasp.detect.base import check_points, sample_points
         from nvsgrasp.device import resolve_device
 
@@ -119,22 +141,46 @@ class ContactGraspNetDetector:
         n_distinct = len(np.unique(pts, axis=0)) if len(pts) else 0
         if n_distinct < MIN_DISTINCT_POINTS:
             warnings.warn(f"contact_graspnet: the cloud has {n_distinct} distinct point(s), fewer than the "
-                          f"{MIN_DISTINCT_POINTS} the network needs; no grasps", stacklevel=2)
-            return GraspSet.empty()
+                          f"{MIN_DISTINCT_POINTS} the network needs; no grasps", stacklevel=3)
+            return None
         rng = np.random.default_rng(cfg.seed)
         # At least the 2048 level-1 centres the heads are defined on.
         idx = sample_points(len(pts), max(cfg.num_points, SA_CENTRES[0]), rng, min_points=SA_CENTRES[0])
         x = pts[idx]
         if len(x) == 0:
-            return GraspSet.empty()
+            return None
         mean = x.astype(np.float64).mean(0)
         _, fast = load_model(resolve_device(cfg.device, "detect.device"))
-        raw = fast(torch.from_numpy((x - mean).astype(np.float32)), rng=rng)
-        return self.grasps_from_raw(raw, mean, pts, cfg)
+        return fast(torch.from_numpy((x - mean).astype(np.float32)), rng=rng), mean
+
+    def network_pass(self, points: np.ndarray, cfg) -> dict[str, np.ndarray]:
+        """:meth:`forward` as plain arrays, the form the detect stage caches per image: the raw heads
+        (:data:`PASS_ARRAYS`, float32), ``score`` (the sigmoid of the score logits, float64, computed
+        here on the network's own output so that it is bit for bit what :meth:`detect` computes) and
+        ``mean`` (float64); every array empty when the network got no input."""
+        out = self.forward(points, cfg)
+        if out is None:
+            return {name: np.zeros((0, 3) if name in ("contact", "z1", "z2") else 0, np.float32)
+                    for name in (*PASS_ARRAYS, "score", "mean")}
+        raw, mean = out
+        arrays = {name: getattr(raw, name).detach().cpu().numpy().astype(np.float32, copy=False) for name in PASS_ARRAYS}
+        return {**arrays, "score": _scores(raw), "mean": np.asarray(mean, np.float64)}
+
+    def grasps_from_pass(self, npass: dict[str, np.ndarray], points: np.ndarray, cfg) -> GraspSet:
+        """The rule after the network (:meth:`grasps_from_raw`) on a pass from :meth:`network_pass`
+        and the cloud it was made from: the same grasps :meth:`detect` gives on that cloud."""
+        from nvsgrasp.detect.base import check_points
+
+        if npass["mean"].size == 0:
+            return GraspSet.empty()
+        raw = RawPrediction(*(torch.from_numpy(np.ascontiguousarray(npass[n])) for n in PASS_ARRAYS), fps_index=[])
+        return self._grasps(raw, np.asarray(npass["score"], np.float64), npass["mean"], check_points(points), cfg)
 
     def grasps_from_raw(self, raw: RawPrediction, mean: np.ndarray, cloud: np.ndarray, cfg) -> GraspSet:
         """Threshold, convert and refine raw network outputs (centred frame + ``mean`` = input frame)."""
-        score = torch.sigmoid(raw.score_logit).cpu().numpy().astype(np.float64)
+        return self._grasps(raw, _scores(raw), mean, cloud, cfg)
+
+    def _grasps(self, raw: RawPrediction, score: np.ndarray, mean: np.ndarray, cloud: np.ndarray, cfg) -> GraspSet:
         w_raw = raw.width_raw.cpu().numpy()
         ood_width = float(np.mean(np.abs(w_raw) > 0.1))
         frac_pos = float(np.mean(score > 0.5))
