@@ -2,7 +2,8 @@
 
 Used to check that a change leaves every stage it does not touch byte for byte the same: each
 NPZ array and each Parquet column both runs have is compared exactly (NaN = NaN); arrays and
-columns only the second run has are listed as new.
+columns only the second run has are listed as new. The base reading's scenes first, then each other
+reading both runs have (matched by FC mode, widths and G_real source), then the report's tables.
 
     .venv/bin/python -m bench.compare_runs OLD_ARTIFACTS NEW_ARTIFACTS [--run-a KEY] [--run-b KEY]
 """
@@ -51,9 +52,28 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     da, db = _doc(args.a, args.run_a), _doc(args.b, args.run_b)
     print(f"a: run {da['run_key']} ({args.a}); b: run {db['run_key']} ({args.b})")
-    for scene in sorted(set(da["scenes"]) & set(db["scenes"])):
-        ea, eb = da["scenes"][scene]["artifacts"], db["scenes"][scene]["artifacts"]
-        print(f"scene {scene}")
+    _compare_scenes("", da["scenes"], db["scenes"])
+    readings_b = {_reading(r): r for r in db.get("readings", [])}
+    for r in da.get("readings", []):
+        if _reading(r) in readings_b:
+            _compare_scenes(f"reading {'/'.join(_reading(r))} ", r["scenes"], readings_b[_reading(r)]["scenes"])
+    if da.get("report") and db.get("report"):
+        ra, rb = Path(da["report"]).parent, Path(db["report"]).parent
+        print("report")
+        for f in sorted(ra.glob("*.parquet")):
+            if (rb / f.name).exists():
+                print(f"  {f.name}: {compare_payload(f, rb / f.name)}")
+    return 0
+
+
+def _reading(r: dict) -> tuple[str, str, str]:
+    return r["fc_mode"], r["widths"], r.get("real_source", "render")
+
+
+def _compare_scenes(label: str, sa: dict, sb: dict) -> None:
+    for scene in sorted(set(sa) & set(sb)):
+        ea, eb = sa[scene].get("artifacts") or {}, sb[scene].get("artifacts") or {}
+        print(f"{label}scene {scene}")
         for stage in ea:
             if stage not in eb:
                 print(f"  {stage}: only in a")
@@ -64,7 +84,6 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"  {stage}/{f.name}: {compare_payload(f, pb / f.name)}")
         for stage in sorted(set(eb) - set(ea)):
             print(f"  {stage}: only in b")
-    return 0
 
 
 if __name__ == "__main__":

@@ -132,3 +132,32 @@ def test_each_view_alone_gives_its_grasps_of_the_batch(detected, synthetic_scene
     alone = concat([detect_views(sc.rgb(v)[None], sc.depth(v)[None], sc.K, sc.poses[[v]], np.array([v]), [kind], cfg)
                     for v, kind in zip(VIEWS, ["real", "novel"])])
     pd.testing.assert_frame_equal(alone.to_frame(), gs.to_frame())
+
+
+@pytest.mark.parametrize("widths", ["reestimated", "network"])
+def test_a_stored_network_pass_gives_the_grasps_of_detect(cgn, synthetic_scene, widths):
+    """The detect stage caches one network pass per image and derives each reading's grasps from it
+    (tasks.stages.DETECT_NET): through its NPZ payload, the derived grasps must be bit for bit what
+    the detector gives on the image, for either widths rule, and one pass must serve both rules."""
+    from nvsgrasp.detect import grasps_from_network_pass, has_network_pass, view_network_pass
+    from nvsgrasp.detect.base import view_seed, with_provenance
+    from storage import codecs
+
+    sc, v = synthetic_scene, VIEWS[0]
+    cfg = DetectConfig(device="cpu", num_points=4096, contact_graspnet={"widths": widths})
+    other = cfg.model_copy(update={"contact_graspnet": cfg.contact_graspnet.model_copy(
+        update={"widths": "network" if widths == "reestimated" else "reestimated"})})
+    assert has_network_pass(cfg) and not has_network_pass(DetectConfig(detector="antipodal"))
+    vcfg = cfg.model_copy(update={"seed": view_seed(cfg.seed, v)})
+    pts, cols = prepare_view_cloud(sc.rgb(v), sc.depth(v), sc.K, sc.poses[v], vcfg)
+    direct = with_provenance(get_detector("contact_graspnet").detect(pts, cols, vcfg), v, "real", "contact_graspnet")
+    npass = view_network_pass(sc.rgb(v), sc.depth(v), sc.K, sc.poses[v], v, other, None)  # made under the other rule
+    stored = codecs.decode_arrays(codecs.encode_network_pass(npass)["network.npz"], "network.npz")
+    derived = grasps_from_network_pass(stored, sc.rgb(v), sc.depth(v), sc.K, sc.poses[v], v, "real", cfg)
+    assert len(direct) > 0
+    for name in ("rotation", "translation", "width", "score", "depth", "view_id"):
+        a, b = np.asarray(getattr(direct, name)), np.asarray(getattr(derived, name))
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), name
+    empty = view_network_pass(sc.rgb(v), np.zeros_like(sc.depth(v)), sc.K, sc.poses[v], v, cfg, None)
+    assert len(grasps_from_network_pass(empty, sc.rgb(v), np.zeros_like(sc.depth(v)), sc.K, sc.poses[v], v, "real",
+                                        cfg)) == 0

@@ -75,7 +75,7 @@ def test_the_flow_runs_on_a_dask_cluster_and_survives_a_killed_worker(prefect_ap
     from flows.scheduler import all_branches
     from tasks.common import torch_threads_for
     from tasks.graph import artifact_names
-    from tasks.stages import DETECT_VIEW
+    from tasks.stages import DETECT_NET, DETECT_VIEW
 
     root = tmp_path / "artifacts"
     with _cluster(2) as cluster, distributed.Client(cluster, set_as_default=False) as client:
@@ -101,8 +101,8 @@ def test_the_flow_runs_on_a_dask_cluster_and_survives_a_killed_worker(prefect_ap
 
     # every stage ran in a worker process, never in this one; torch stages with torch_threads_for(1) threads
     docs = [json.loads(p.read_text()) for p in root.glob("scenes/*/*/*/manifest.json")]
-    per_view = [d for d in docs if d["stage"] == DETECT_VIEW]  # written by the detect task, in its worker
-    docs = [d for d in docs if d["stage"] != DETECT_VIEW]
+    per_view = [d for d in docs if d["stage"] in (DETECT_VIEW, DETECT_NET)]  # written by the detect task, in its worker
+    docs = [d for d in docs if d["stage"] not in (DETECT_VIEW, DETECT_NET)]
     assert len(docs) == 2 * len(artifact_names(all_branches())) and per_view
     assert all(d["computed_by"]["pid"] != os.getpid() for d in per_view)
     for d in docs:

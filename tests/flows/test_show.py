@@ -269,6 +269,16 @@ def test_readings_share_the_cache_and_fill_the_sensitivity_table(run):
     pairs = list(zip(kinds, m_base["summary"]["view_keys"], m_cam["summary"]["view_keys"]))
     assert all((a == b) == (kind != "real") for kind, a, b in pairs) and "real" in kinds
     assert m_cam["summary"]["views_reused"] == sum(kind != "real" for kind in kinds)
+    # one network pass per distinct image: the base reading's (every view and oracle image), the dataset
+    # images of the real views, none for the network-widths readings, which differ only after it
+    m_net = store.manifest(store.ref("detect", "0000", got[("strict", "network", "render")]["detect"]["key"]))
+    assert m_base["summary"]["network_passes"] == len(kinds) and m_cam["summary"]["network_passes"] == kinds.count("real")
+    assert m_net["summary"]["network_passes"] == 0 and m_net["summary"]["views_detected"] > 0
+    assert set(m_net["summary"]["pass_keys"]) <= set(m_base["summary"]["pass_keys"])
+    passes = list(store.iter_artifacts(stage="detect-net"))
+    assert len(passes) == len(kinds) + kinds.count("real")
+    views = [store.manifest(store.ref("detect-view", "0000", k)) for _, _, k in store.iter_artifacts(stage="detect-view")]
+    assert len(views) > len(passes) and {v["summary"]["network_pass"] for v in views} == {k for _, _, k in passes}
 
     sens = pd.read_parquet(run["report"] / "sensitivity.parquet")
     assert list(sens.columns) == SENSITIVITY_COLUMNS

@@ -183,15 +183,19 @@ def test_gc_keeps_the_artifacts_of_a_runs_other_readings(tmp_path):
 
 
 def test_gc_keeps_what_a_sweep_names_and_the_per_view_detections_of_kept_detections(tmp_path):
-    """Artifacts named only by a sweep (storage.sweeps) stay, and so do the ``detect-view`` artifacts a
-    kept detect artifact lists in its manifest's ``view_keys``; an unnamed one goes."""
+    """Artifacts named only by a sweep (storage.sweeps) stay, and so do the ``detect-view`` and
+    ``detect-net`` artifacts a kept detect artifact lists in its manifest's ``view_keys`` and
+    ``pass_keys``; unnamed ones go."""
     from storage.sweeps import write_sweep
 
     store = _root(tmp_path)  # views K1 (the run's), K2 (the sweep's), K3 (nobody's)
     K4, K5, K6 = "4444444444444444", "5555555555555555", "6666666666666666"
     store.save("detect-view", "0000", K4, {"grasps.parquet": b"a"})
     store.save("detect-view", "0000", K5, {"grasps.parquet": b"b"})
-    store.save("detect", "0000", K6, {"grasps.parquet": b"c"}, {"summary": {"view_keys": [K4]}})
+    K7, K8 = "7777777777777777", "8888888888888888"
+    store.save("detect-net", "0000", K7, {"network.npz": b"d"})
+    store.save("detect-net", "0000", K8, {"network.npz": b"e"})
+    store.save("detect", "0000", K6, {"grasps.parquet": b"c"}, {"summary": {"view_keys": [K4], "pass_keys": [K7]}})
     _run(store, make_run_key("d", ["0000"], "smoke", {}), K1, FUTURE)
     arts = {"views": {"key": K2, "path": store.ref("views", "0000", K2).uri},
             "detect": {"key": K6, "path": store.ref("detect", "0000", K6).uri}}
@@ -204,8 +208,10 @@ def test_gc_keeps_what_a_sweep_names_and_the_per_view_detections_of_kept_detecti
     })
     removed = storage.gc(tmp_path)
     assert sorted(removed) == sorted([str(tmp_path / "scenes" / "0000" / "views" / K3),
-                                      str(tmp_path / "scenes" / "0000" / "detect-view" / K5)])
+                                      str(tmp_path / "scenes" / "0000" / "detect-view" / K5),
+                                      str(tmp_path / "scenes" / "0000" / "detect-net" / K8)])
     assert store.check("views", "0000", K2).state == "valid" and store.check("detect-view", "0000", K4).state == "valid"
+    assert store.check("detect-net", "0000", K7).state == "valid"
 
 
 def _sweep(store, sweep_key, key):
