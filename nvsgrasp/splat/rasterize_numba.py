@@ -44,6 +44,7 @@ numba's user cache directory when that is not writable).
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numba
@@ -53,6 +54,16 @@ from llvmlite import ir
 from numba import njit, prange
 from numba.core import types
 from numba.extending import intrinsic
+
+# numba's parallel loops run on a threading layer chosen at the first parallel launch, by default
+# TBB first: with an older TBB in the process (open3d loads its own libtbb.so.12, interface version
+# 12050 in open3d 0.20; numba needs 12060) it prints a NumbaWarning into the run's output and falls
+# back to OpenMP. OpenMP first gives the same
+# layer without the warning, and still falls back to TBB, then the workqueue (which is not safe for
+# two threads launching kernels at once, as the threads runner's scenes do), where OpenMP is missing.
+# A user's NUMBA_THREADING_LAYER or NUMBA_THREADING_LAYER_PRIORITY wins (numba reads them itself).
+if not {"NUMBA_THREADING_LAYER", "NUMBA_THREADING_LAYER_PRIORITY"} & set(os.environ):
+    numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
 
 from nvsgrasp.splat.raster_types import (
     ALPHA_MAX,

@@ -184,3 +184,35 @@ def test_fit_with_numba_backend_runs_and_matches_torch(small_scene):
     # the same fit with either rasterizer, up to float32 rounding
     np.testing.assert_allclose(loss, fits["torch"].history["loss"], rtol=2e-3)
     assert fits["numba"].history["num_gaussians"].tolist() == fits["torch"].history["num_gaussians"].tolist()
+
+
+LAYER_PROBE = """
+import open3d  # as every pipeline process does: it loads its own libtbb.so.12, which numba then finds
+import numba, torch
+from nvsgrasp.splat.raster_types import Gaussians, RasterCamera
+from nvsgrasp.splat.rasterize_numba import rasterize_numba
+g = Gaussians(torch.tensor([[0.0, 0.0, 1.0]]), torch.full((1, 3), -3.0), torch.tensor([[1.0, 0, 0, 0]]),
+              torch.zeros(1), torch.full((1, 3), 0.5))
+rasterize_numba(g, RasterCamera(torch.eye(4), torch.tensor([[20.0, 0, 8], [0, 20.0, 6], [0, 0, 1]]), 16, 12))
+print(numba.threading_layer())
+"""
+
+
+def test_the_compiled_rasterizer_picks_openmp_without_a_warning():
+    """numba's default layer order tries TBB first; with open3d's older TBB loaded (interface 12050) that
+    printed a NumbaWarning into every run's output before falling back to OpenMP. The module asks for
+    OpenMP first (the same layer, no warning); a user's NUMBA_THREADING_LAYER_PRIORITY still wins."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_THREADING_LAYER")}
+    r = subprocess.run([sys.executable, "-c", LAYER_PROBE], cwd=root, env=env, capture_output=True, text=True,
+                       check=False)
+    assert r.returncode == 0 and r.stdout.strip() == "omp", r.stdout + r.stderr
+    assert "NumbaWarning" not in r.stderr and "TBB" not in r.stderr, r.stderr
+    mine = subprocess.run([sys.executable, "-c", LAYER_PROBE], cwd=root, capture_output=True, text=True, check=False,
+                          env={**env, "NUMBA_THREADING_LAYER_PRIORITY": "workqueue omp tbb"})
+    assert mine.returncode == 0 and mine.stdout.strip() == "workqueue", mine.stdout + mine.stderr
