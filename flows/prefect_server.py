@@ -294,7 +294,7 @@ def prefect_api(say: Callable[[str], None] = lambda _m: None) -> Iterator[str]:
     Raises:
         PrefectServerError: the user's server does not answer, or a temporary one did not start.
     """
-    from prefect.settings import PREFECT_API_URL, get_current_settings, temporary_settings
+    from prefect.settings import PREFECT_API_URL, PREFECT_UI_URL, get_current_settings, temporary_settings
 
     url = get_current_settings().api.url
     if url:
@@ -311,8 +311,12 @@ def prefect_api(say: Callable[[str], None] = lambda _m: None) -> Iterator[str]:
     try:
         api = server.start(startup_timeout())
         os.environ["PREFECT_API_URL"] = api  # for any subprocess this command starts
+        say(f"Prefect: a temporary server at {api} for this command only (no UI; it stops when the command "
+            "ends). For a UI that stays: `make serve` and PREFECT_API_URL=http://127.0.0.1:4200/api")
         hint = f"the temporary server this command started is gone (its log: {server.log_path})"
-        with temporary_settings(updates={PREFECT_API_URL: api}), ServerWatch(api, hint=hint):
+        # No UI URL: Prefect would log "View at <url>" for a page this server does not serve and that
+        # is gone when the command ends.
+        with temporary_settings(updates={PREFECT_API_URL: api, PREFECT_UI_URL: ""}), ServerWatch(api, hint=hint):
             try:
                 yield api
             finally:

@@ -30,10 +30,28 @@ def cmd_run(args: argparse.Namespace) -> int:
     _print_run_table(result.get("report_dir"))
     for sid, err in failed.items():
         print(f"scene {sid} failed: {err}")
+    report_md = f"{result['report_dir'].rstrip('/')}/report.md" if result.get("report_dir") else None
+    headline = _headline(report_md)
+    if headline:
+        print(f"\n{headline}\n")
     print(f"run.json: {result.get('run_json')}")
-    if result.get("report_dir"):
-        print(f"report:   {result['report_dir'].rstrip('/')}/report.md")
+    if report_md:
+        print(f"report:   {report_md}")
     return 0 if not failed else 1
+
+
+def _headline(report_md: str | None) -> str | None:
+    """report.md's opening paragraph (the verdict and the base reading's gain), without its markdown
+    emphasis: what the terminal's final block repeats. None when the report cannot be read."""
+    if not report_md:
+        return None
+    try:
+        with open(report_md, encoding="utf-8") as fh:
+            text = fh.read(20_000)
+    except (OSError, ValueError):
+        return None
+    paragraphs = [p.strip() for p in text.split("\n\n") if p.strip() and not p.lstrip().startswith("#")]
+    return paragraphs[0].replace("**", "") if paragraphs else None
 
 
 def _parse_grid(text: str) -> dict[str, list] | str:

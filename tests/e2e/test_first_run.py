@@ -89,6 +89,12 @@ def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores):
     # stderr is a file here, so the progress comes as plain lines
     stderr = err_log.read_text()
     assert "scene 0000: splat" in stderr and "scene 0000 finished — scenes 1/1 finished" in stderr, stderr[-3000:]
+    # the temporary server is named as such, with no "View at" link to a UI it does not serve
+    assert "Prefect: a temporary server at http://127.0.0.1:" in stderr and "View at" not in out, stderr[-3000:]
+    # the final block repeats the report's headline once, then each path once
+    stdout = out_log.read_text()
+    assert "Verdict over 1 scene" in stdout and "**" not in stdout, stdout[-3000:]
+    assert stdout.count("run.json:") == 1 and stdout.count("report.md") == 1, stdout[-3000:]
     assert [p.name for p in cache.iterdir()] == [_db_template().name]  # kept for the next new home
 
 
