@@ -124,11 +124,6 @@ def detect_views(
     out = []
     for v in range(V):
         valid = None if valids is None else np.asarray(valids)[v]
-        if has_network_pass(cfg):  # the same two steps the detect stage caches one by one
-            npass = view_network_pass(rgbs[v], depths[v], K, poses[v], int(view_ids[v]), cfg, valid)
-            out.append(grasps_from_network_pass(npass, rgbs[v], depths[v], K, poses[v], int(view_ids[v]), kinds[v],
-                                                cfg, valid))
-            continue
         vcfg = _view_cfg(cfg, int(view_ids[v]))
         pts, cols = prepare_view_cloud(rgbs[v], depths[v], K, poses[v], vcfg, valid)
         gs = det.detect(pts, cols, vcfg, T_scene_cam=poses[v]) if len(pts) else GraspSet.empty()
