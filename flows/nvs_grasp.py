@@ -187,9 +187,12 @@ def nvs_grasp(
         dataset: a GraspNet-1Billion-layout root, or ``synthetic`` (generated under the artifact root).
         scenes: scene ids to run (default: all, or the first ``num_scenes``).
         num_scenes: run the first N scenes (for ``synthetic``: generate N scenes).
-        profile: ``paper``, ``demo`` (the README's synthetic demo) or ``smoke`` (seconds per scene).
+        profile: ``paper`` (the paper's settings), ``laptop`` (the paper's with the splat at a quarter
+            of the image size), ``demo`` (the README's synthetic demo) or ``smoke`` (seconds per scene).
         config: overrides on the profile, nested by section, e.g. ``{"detect": {"detector": "antipodal"}}``.
-        artifacts: artifact root, a local path or an fsspec URL.
+        artifacts: artifact root, a local path or an fsspec URL; a relative path is taken from the
+            flow's working directory (the checkout, for the README's deployment and for ``nvsgrasp run``
+            started there).
 
     Returns:
         run.json's content plus ``run_json`` and ``report_dir`` (paths).

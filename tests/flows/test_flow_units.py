@@ -74,6 +74,8 @@ def test_flow_parameters_are_typed():
     assert props["dataset"]["default"] == "synthetic" and props["artifacts"]["default"] == "./artifacts"
     assert props["profile"]["enum"] == list(PROFILES) and props["profile"]["default"] == "demo"
     assert list(get_args(ProfileName)) == list(PROFILES)
+    # the run form's help names every profile its dropdown offers
+    assert all(f"``{name}``" in props["profile"]["description"] for name in PROFILES), props["profile"]
     assert {"type": "integer"} == props["scenes"]["anyOf"][0]["items"]
     assert props["config"]["anyOf"][0]["type"] == "object" and props["num_scenes"]["default"] is None
 
