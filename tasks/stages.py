@@ -10,6 +10,7 @@ through the artifact store, never through Prefect.
 
 from __future__ import annotations
 
+import functools
 import logging
 from typing import Any
 
@@ -309,6 +310,8 @@ def detect_task(
         parts, seconds, reused, view_keys, pass_keys, passes = [], {"real": 0.0, "novel": 0.0, "oracle": 0.0}, 0, [], [], 0
         split = has_network_pass(cfg)
         for job in _detect_jobs(store, load_ref, views, render_ref, r, cfg):
+            # A dataset image is read and scaled once, though a missing pass and its detection both need it.
+            job = {**job, "image": functools.cache(job["image"])}
             key = {"detect": view_detect_key(cfg), "source": job["source"], "view_id": job["view_id"],
                    "kind": job["kind"], "pose": job["pose"].reshape(16).tolist()}
             status = store.check(DETECT_VIEW, scene, _view_key(key))
