@@ -60,10 +60,10 @@ worker: setup
 	PREFECT_API_URL=http://127.0.0.1:$(PORT)/api $(BIN)/prefect worker start --pool $(POOL)
 
 trigger: setup
-	PREFECT_API_URL=http://127.0.0.1:$(PORT)/api $(BIN)/prefect deployment run 'nvs-grasp/local' --watch
+	PREFECT_API_URL=http://127.0.0.1:$(PORT)/api $(BIN)/prefect deployment run 'nvs-grasp/run' --watch
 
 trigger-sweep: setup
-	PREFECT_API_URL=http://127.0.0.1:$(PORT)/api $(BIN)/prefect deployment run 'nvs-grasp-sweep/local' --watch
+	PREFECT_API_URL=http://127.0.0.1:$(PORT)/api $(BIN)/prefect deployment run 'nvs-grasp-sweep/sweep' --watch
 
 clean:
 	rm -rf $(ARTIFACTS) .pytest_cache

@@ -14,7 +14,9 @@ pull:
       directory: "{{ $PROJECT_ROOT }}"
 
 deployments:
-  - name: local
+  # Named after the commands that run the same flows in-process (`nvsgrasp run`, `nvsgrasp sweep`), so
+  # that the UI's deployment list tells them apart: nvs-grasp/run and nvs-grasp-sweep/sweep.
+  - name: run
     description: >-
       The nvs-grasp pipeline on a laptop: a process work pool, the synthetic demo by default.
       Override parameters with -p, e.g. -p profile=smoke -p num_scenes=1.
@@ -32,7 +34,7 @@ deployments:
       work_queue_name: default
       job_variables: {}
     schedules: []
-  - name: local
+  - name: sweep
     description: >-
       A sweep over M real views, N novel views and view strategies (docs/sweep.md), the demo grid on
       2 synthetic scenes by default. Override with -p, e.g. -p 'grid={"num_real": [3], "num_novel": [0, 8], "strategies": ["coverage"]}'.

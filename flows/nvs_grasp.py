@@ -13,7 +13,7 @@ message naming the failed scenes) when some did, and Failed (:class:`ScenesFaile
 and the report are written) when none did.
 
 Run it in-process with :func:`run_pipeline` (what ``nvsgrasp run`` does) or through the
-deployment in deployment.yaml (``prefect deployment run 'nvs-grasp/local'``).
+deployment in deployment.yaml (``prefect deployment run 'nvs-grasp/run'``).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from datetime import UTC, datetime
 from typing import Any
 
 from prefect import flow
-from prefect.artifacts import create_progress_artifact, create_table_artifact, update_progress_artifact
+from prefect.artifacts import create_progress_artifact, update_progress_artifact
 
 from flows import progress
 from flows.common import (
@@ -45,7 +45,7 @@ from storage import ArtifactRef, ArtifactStore, make_run_key, write_run
 from storage.runs import list_runs, read_run
 from storage.store import DiskFull, is_disk_full, mib
 from tasks.common import SceneInput, logger
-from tasks.reduce import reduce_task, write_report
+from tasks.reduce import publish_run, reduce_task, write_report
 
 
 class ScenesFailed(RunFailed):
@@ -103,24 +103,31 @@ def _plan(dataset: str, scenes: list[int] | None, num_scenes: int | None, profil
 
 def _run(plan: RunPlan, lost: contextlib.ExitStack) -> Scheduler:
     """Every scene's stage graph, then each of its readings as soon as the readings it builds on are done."""
-    ui_progress = create_progress_artifact(progress=0.0, key="nvs-grasp-progress",
-                                           description=f"scenes finished of {len(plan.inputs)} (run {plan.run_key})")
     progress.current().run_started(plan.run_key, [*plan.inputs, *(_reading_item(s, r) for r in plan.readings
                                                                   for s in plan.inputs)])
     with make_task_runner(plan.cfg.run) as runner:
         sched = Scheduler.for_stages(runner, plan.store.root, plan.inputs, plan.branches,
                                      plan.cfg.run.max_scenes_in_flight)
+        planned = sched.stage_counts(plan.n_items)[1]
+        ui_progress = create_progress_artifact(
+            progress=0.0, key="nvs-grasp-progress",
+            description=f"stages done of {planned} planned ({len(plan.inputs)} scene(s) × {1 + len(plan.readings)} "
+                        f"reading(s) × {len(sched.names)} stages; cached stages count when found), run {plan.run_key}")
         lost.enter_context(sched.records_on_server_lost(plan.store, lambda: _run_doc(plan, sched, None), write_run))
         for scene in plan.inputs:
             sched.add(scene, scene, plan.cfg)
+        shown = [0]  # the integer percent the artifact shows: updated only when it changes
+
+        def stage_done(done: int, planned: int) -> None:
+            pct = 100 * done // planned if planned else 100
+            if pct != shown[0]:
+                shown[0] = pct
+                update_progress_artifact(ui_progress, progress=100.0 * done / planned if planned else 100.0)
 
         def finished(item: str) -> None:
-            done = len(sched.completed) + len(sched.failed)
             scene = sched.items[item][0]
-            if scene in sched.failed:  # a failed scene has no readings: count them as done
-                done += len(plan.readings) if item == scene else 0
-            update_progress_artifact(ui_progress, progress=100.0 * done / plan.n_items)
-            if scene in sched.failed:
+            if scene in sched.failed:  # a failed scene's readings never run: their stages count as done
+                sched.dropped += len(plan.readings) if item == scene else 0
                 return
             for r, rcfg in plan.reading_cfgs:  # the scene's readings whose prerequisites are done, next
                 it = _reading_item(scene, r)
@@ -128,7 +135,7 @@ def _run(plan: RunPlan, lost: contextlib.ExitStack) -> Scheduler:
                 if it not in sched.items and all(b in sched.items and sched.finished(b) for b in before):
                     sched.add(it, scene, rcfg, first=True)
 
-        sched.run(plan.n_items, finished)
+        sched.run(plan.n_items, finished, stage_done)
     return sched
 
 
@@ -202,28 +209,13 @@ def nvs_grasp(
         sched = _run(plan, lost)
         out, doc, run_json = reduce_and_record(sched, plan.store, lambda: _reduce(plan, sched),
                                                lambda report: _run_doc(plan, sched, report), write_run)
-    _scene_table(doc, out["tables"]["counts"])
+    publish_run(plan.run_key, doc, out)
     progress.current().run_finished()
     log = logger()
     log.info("run.json: %s", run_json)
     log.info("report:   %s", out["report_md"])
     result = {**doc, "run_json": run_json, "report_dir": out["report_dir"]}
     return final_state(result, _failures(plan, sched), bool(_completed(plan, sched)), ScenesFailed)
-
-
-def _scene_table(doc: dict, counts: list[dict]) -> None:
-    """The per-scene summary table in the Prefect UI: status, error, FC and coverage per branch."""
-    rows = []
-    by_scene: dict[str, dict[str, Any]] = {}
-    for c in counts:
-        if c["set"] in ("real", "real+nvs"):
-            tag = "real" if c["set"] == "real" else "all"
-            by_scene.setdefault(c["scene"], {})[f"{c['branch']}_fc_{tag}"] = c["n_fc"]
-            by_scene[c["scene"]][f"{c['branch']}_covered_{tag}"] = f"{c['n_covered']}/{c['n_objects']}"
-    for sid, entry in doc["scenes"].items():
-        rows.append({"scene": sid, "status": entry["status"], "error": (entry["error"] or "")[:300],
-                     **by_scene.get(sid, {})})
-    create_table_artifact(key="nvs-grasp-scenes", table=rows, description="per-scene status and counts")
 
 
 def run_pipeline(

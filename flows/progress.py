@@ -3,8 +3,11 @@
 The flow reports what its scheduler does to the *current* observer (a no-op unless a command set
 one with :func:`observing`), so a run under a worker logs exactly as before. ``nvsgrasp run``
 installs :class:`TerminalProgress`: a live ``rich`` display when stderr is a terminal, plain
-timestamped lines otherwise (CI, a worker's log, a pipe), nothing with ``--quiet``. Prefect's own
-log lines keep printing above the live display.
+timestamped lines otherwise (CI, a worker's log, a pipe), nothing with ``--quiet``. Progress is
+counted in stages (done of planned: the scheduler's ``stage_counts``), so it moves as each task
+finishes, beside the work items (scenes, or scene runs under other readings) finished. Prefect's
+log lines that reach the console (warnings and errors; every line with ``--verbose``) print above
+the live display.
 """
 
 from __future__ import annotations
@@ -28,6 +31,10 @@ class RunObserver:
     def stage_started(self, scene: str, stage: str) -> None: ...
 
     def stage_finished(self, scene: str, stage: str) -> None: ...
+
+    def stages(self, done: int, planned: int) -> None:
+        """The run's stages done of those planned (every item's whole graph; a cached stage counts
+        when it is found, a failed item's remaining ones count done), after each finished task."""
 
     def scene_finished(self, scene: str, failed: str | None) -> None:
         """``failed``: None when the scene completed, else the error (``"<stage>: <message>"``)."""
@@ -78,16 +85,22 @@ class RunState:
         self.done: list[str] = []
         self.failed: dict[str, str] = {}
         self.active: dict[str, dict[str, float]] = {}  # scene -> in-flight stage -> start time
+        self.stages_done = 0
+        self.stages_planned = 0
 
     def elapsed(self) -> float:
         return time.monotonic() - self.t0
 
     def eta(self) -> float | None:
-        """Seconds left at the throughput so far (finished scenes per second), None before the first."""
-        n = len(self.done) + len(self.failed)
-        if n == 0 or self.total == 0:
+        """Seconds left at the throughput so far (stages done per second), None before the first stage."""
+        if self.stages_done == 0 or self.stages_planned == 0:
             return None
-        return self.elapsed() / n * (self.total - n)
+        return self.elapsed() / self.stages_done * (self.stages_planned - self.stages_done)
+
+    def stage_fraction(self) -> str:
+        """``stages 120/315 (38 %)``; "" before the first count."""
+        d, p = self.stages_done, self.stages_planned
+        return f"stages {d}/{p} ({100 * d // p} %)" if p else ""
 
     def stage_of(self, scene: str) -> str:
         stages = self.active.get(scene, {})
@@ -95,11 +108,16 @@ class RunState:
         return ", ".join(f"{g} ×{n}" if (n := sum(_group(s) == g for s in stages)) > 1 else g for g in groups)
 
     def headline(self) -> str:
+        """``stages 120/315 (38 %) · scenes 1/3 finished · elapsed 0:01:02 · ~0:02:10 left``."""
         eta, n = self.eta(), len(self.done) + len(self.failed)
-        left = "" if n == self.total else (
-            f" · ~{_hms(eta)} left" if eta is not None else " · time left: known after the first scene")
+        over = (self.total > 0 and n >= self.total) or (
+            self.stages_planned > 0 and self.stages_done >= self.stages_planned)
+        left = "" if over else (
+            f" · ~{_hms(eta)} left" if eta is not None else " · time left: known after the first stage")
         failed = f", {len(self.failed)} failed" if self.failed else ""
-        return f"{self.unit} {n}/{self.total} finished{failed} · elapsed {_hms(self.elapsed())}{left}"
+        fraction = self.stage_fraction()
+        return (f"{fraction + ' · ' if fraction else ''}{self.unit} {n}/{self.total} finished{failed} "
+                f"· elapsed {_hms(self.elapsed())}{left}")
 
 
 class TerminalProgress(RunObserver):
@@ -132,11 +150,17 @@ class TerminalProgress(RunObserver):
             st.active.setdefault(scene, {})[stage] = time.monotonic()
         if not self.live_mode and self._shown.get(scene) != _group(stage):
             self._shown[scene] = _group(stage)
-            self._line(f"scene {scene}: {_group(stage)}")
+            with st.lock:
+                fraction = st.stage_fraction()
+            self._line(f"scene {scene}: {_group(stage)}" + (f" — {fraction}" if fraction else ""))
 
     def stage_finished(self, scene: str, stage: str) -> None:
         with self.state.lock:
             self.state.active.get(scene, {}).pop(stage, None)
+
+    def stages(self, done: int, planned: int) -> None:
+        with self.state.lock:
+            self.state.stages_done, self.state.stages_planned = done, planned
 
     def scene_finished(self, scene: str, failed: str | None) -> None:
         st = self.state
@@ -192,7 +216,7 @@ class TerminalProgress(RunObserver):
                 starts = st.active[scene].values()
                 table.add_row(scene, st.stage_of(scene) or "queued",
                               _hms(now - min(starts)) if starts else "")
-            lines = [Text(f"nvs-grasp run {st.run_key} — {st.headline()}", style="bold"), table]
+            lines = [Text(f"nvs-grasp run {st.run_key}", style="bold"), Text(st.headline(), style="bold"), table]
             for scene, err in sorted(st.failed.items()):
                 lines.append(Text(f"scene {scene} failed in {err.splitlines()[0][:200]}", style="red"))
         return Group(*lines)

@@ -9,7 +9,9 @@ active item submits every stage whose upstream artifacts are all there, through 
 puts an event on a queue (a done-callback); the scheduler's own thread records it and submits what
 follows, so no worker thread ever waits on an upstream future. A failing task marks its item
 failed; the other items go on. A failure for want of space (storage.store.DiskFull) stops all
-admission and submission: every later write would fail too.
+admission and submission: every later write would fail too. Progress is counted in stages
+(:meth:`Scheduler.stage_counts`: done of planned, reported after every finished task), not only in
+finished items.
 
 The flows decide what comes next when an item finishes (``on_finished``): ``nvs-grasp`` adds a
 scene's readings once its base finished, the sweep the next grid point of a chain. :class:`Scheduler`
@@ -124,6 +126,23 @@ class Scheduler:
         self.active: set[str] = set()
         self.events: queue.Queue = queue.Queue()
         self._followers: dict[str, list[str]] = {}  # item -> the items queued when it finishes
+        #: Items of the run's total that will never be added (the readings of a scene that failed,
+        #: flows.nvs_grasp): the flow counts them here, and :meth:`stage_counts` counts their stages done.
+        self.dropped = 0
+        self._total: int | None = None  # the total of the running :meth:`run`, for the stage counts
+
+    def stage_counts(self, total_items: int) -> tuple[int, int]:
+        """(stages done, stages planned) of a run of ``total_items`` items.
+
+        Every item runs the whole graph, so ``planned = total_items × len(names)``; a stage found
+        cached counts when it is found (its task returns at once). A failed item counts all its
+        stages done (the rest will not run), any other its artifacts so far; a dropped item
+        (:attr:`dropped`) all of its stages.
+        """
+        n = len(self.names)
+        planned = total_items * n
+        done = sum(n if item in self.failed else len(self.refs[item]) for item in self.items) + self.dropped * n
+        return min(done, planned), planned
 
     @classmethod
     def for_stages(cls, runner: Any, artifacts: str, inputs: dict[str, SceneInput], branches: Sequence[str],
@@ -194,28 +213,38 @@ class Scheduler:
                               for n in self.names if n in self.refs[item]}}
 
     # ------------------------------------------------------------------ the loop
-    def run(self, total: int, on_finished: Callable[[str], None] = lambda _item: None) -> None:
+    def run(self, total: int, on_finished: Callable[[str], None] = lambda _item: None,
+            on_stage: Callable[[int, int], None] = lambda _done, _planned: None) -> None:
         """Admit, submit and record until every item finished (or a full disk stopped the run).
 
         ``on_finished(item)`` runs on this thread as each item finishes (it may :meth:`add` more);
-        ``total`` is the number of items the progress lines count to.
+        ``total`` is the number of items the progress lines count to. ``on_stage(done, planned)``
+        (:meth:`stage_counts`) runs on this thread after every finished task is recorded (and after
+        ``on_finished``), as does the observer's ``stages``.
         """
         observer, log = progress.current(), logger()
-        while (self.waiting or self.active) and not self.stopped():
-            while self.waiting and len(self.active) < self.max_in_flight and self.disk_full is None:
-                item = self.waiting.pop(0)
-                self.active.add(item)
-                self._submit_ready(item)
-            if not self.active:
-                break  # a full disk: the waiting items stay unstarted (abandon() records them)
-            item = self.next_event()
-            if item in self.active and self.finished(item):
-                self.active.discard(item)
-                done = len(self.completed) + len(self.failed)
-                observer.scene_finished(item, self.failed.get(item))
-                log.info("%s %s (%d/%d)", item, "failed" if item in self.failed else "finished", done, total)
-                self.waiting[:0] = self._followers.pop(item, [])
-                on_finished(item)
+        self._total = total
+        observer.stages(*self.stage_counts(total))  # before the first stage: nothing done of the plan
+        try:
+            while (self.waiting or self.active) and not self.stopped():
+                while self.waiting and len(self.active) < self.max_in_flight and self.disk_full is None:
+                    item = self.waiting.pop(0)
+                    self.active.add(item)
+                    self._submit_ready(item)
+                if not self.active:
+                    break  # a full disk: the waiting items stay unstarted (abandon() records them)
+                item = self.next_event()
+                if item in self.active and self.finished(item):
+                    self.active.discard(item)
+                    done = len(self.completed) + len(self.failed)
+                    observer.scene_finished(item, self.failed.get(item))
+                    log.info("%s %s (%d/%d)", item, "failed" if item in self.failed else "finished", done, total)
+                    self.waiting[:0] = self._followers.pop(item, [])
+                    on_finished(item)
+                    observer.stages(*self.stage_counts(total))  # on_finished may have dropped items
+                on_stage(*self.stage_counts(total))
+        finally:
+            self._total = None
 
     def _submit_ready(self, item: str) -> None:
         if self.disk_full is not None:
@@ -255,8 +284,10 @@ class Scheduler:
                 self.refs[item][name] = value
                 if len(self.refs[item]) == len(self.names):
                     self.completed.append(item)
-                else:
-                    self._submit_ready(item)
+            if self._total is not None:  # before what follows is submitted, so its stage lines see the count
+                progress.current().stages(*self.stage_counts(self._total))
+            if item not in self.failed and item not in self.completed:
+                self._submit_ready(item)
         return item
 
 

@@ -12,7 +12,7 @@ none of them computes the fit or a shared view twice; up to ``run.max_scenes_in_
 run at once. A failing point is recorded with its error; the others go on.
 
 Run it in process with :func:`run_sweep` (``nvsgrasp sweep``) or through the deployment
-``nvs-grasp-sweep/local`` in deployment.yaml.
+``nvs-grasp-sweep/sweep`` in deployment.yaml.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ from storage.sweeps import make_sweep_key, write_sweep
 from tasks.common import SceneInput, logger
 from tasks.plan import Planned, computed_since, fingerprint_of, item_keys, plan_counts, plan_text
 from tasks.stages import DETECT_VIEW
-from tasks.sweep_reduce import sweep_reduce_task
+from tasks.sweep_reduce import publish_sweep, sweep_reduce_task
 
 
 class SweepFailed(RunFailed):
@@ -196,6 +196,7 @@ def nvs_grasp_sweep(
         out, doc, sweep_json = reduce_and_record(sched, plan.store, lambda: _reduce(plan, sched),
                                                  lambda report: _sweep_doc(plan, sched, report), write_sweep,
                                                  "sweep.json")
+    publish_sweep(plan.sweep_key, out)
     progress.current().run_finished()
     log = logger()
     log.info("sweep %s: computed now: %s", plan.sweep_key, ", ".join(f"{v} {k}" for k, v in computed.items()))

@@ -18,9 +18,10 @@ import json
 import os
 import secrets
 import shutil
+import tempfile
 import time
 from collections.abc import Mapping
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import Any
 
 from storage import schema
@@ -129,6 +130,30 @@ def list_runs(store: ArtifactStore) -> list[dict]:
         more = f" (and {len(problems) - 1} more unreadable run(s))" if len(problems) > 1 else ""
         raise ArtifactError(problems[0] + more)
     return runs
+
+
+LOGS_DIR = "logs"
+
+
+def command_log_path(artifacts: str, command: str) -> str:
+    """Where a command's log file goes (``nvsgrasp run``'s Prefect lines; docs/storage.md, Layout):
+    ``<root>/logs/<command>-<UTC YYYYmmddTHHMMSS>-<pid>.log`` for a local root (the folder is created);
+    for a root that is not local (an fsspec URL), or a local one where the folder cannot be made or
+    written (a bad root is the run's own check to report), the same name under
+    ``tempfile.gettempdir()/nvsgrasp-logs/``. The file itself is not created."""
+    name = f"{validate_file_name(command)}-{datetime.now(UTC):%Y%m%dT%H%M%S}-{os.getpid()}.log"
+    try:
+        store = ArtifactStore(artifacts)
+        if store.local:
+            folder = store.join(LOGS_DIR)
+            os.makedirs(folder, exist_ok=True)
+            if os.access(folder, os.W_OK | os.X_OK):
+                return os.path.join(folder, name)
+    except (OSError, ArtifactError, ValueError):
+        pass
+    folder = os.path.join(tempfile.gettempdir(), "nvsgrasp-logs")
+    os.makedirs(folder, exist_ok=True)
+    return os.path.join(folder, name)
 
 
 REPORT_MANIFEST = "manifest.json"

@@ -2,26 +2,29 @@
 pure report and picture functions (nvsgrasp.report), then one write of the report folder.
 
 :func:`write_report` is a plain function (also used by ``nvsgrasp report`` to rebuild a report
-from run.json); :func:`reduce_task` wraps it as a Prefect task and publishes the UI artifacts:
-the histograms as inline PNG (data URIs), the report as markdown with every picture it shows
-embedded as a data-URI thumbnail (the UI cannot follow report.md's relative links), the
-contributions table.
+from run.json); :func:`reduce_task` wraps it as a Prefect task and returns, beside the paths, the
+report as the Prefect UI shows it (every picture report.md shows embedded as a data-URI thumbnail,
+within ``nvsgrasp.report.UI_REPORT_BYTES``: the UI cannot follow report.md's relative links).
+:func:`publish_run` (called from the flow's own body, so that its artifacts belong to the flow run,
+not to a task run) publishes the per-scene table and then that report, placed first in the UI's
+list (:func:`create_listed_first`).
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
+from uuid import UUID
 
 from prefect import task
-from prefect.artifacts import create_image_artifact, create_markdown_artifact, create_table_artifact
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
 from nvsgrasp import report as rp
 from nvsgrasp.report.visuals import scene_pictures
 from storage import ArtifactRef, ArtifactStore, codecs, hash_key
 from storage.bundles import read_scene_artifacts
-from storage.runs import REPORT_DIR, current_report, report_dir, write_report_files
+from storage.runs import current_report, report_dir, write_report_files
 from tasks.common import STAGE_TASK_OPTIONS, logger
 
 #: Branch the report's first sentence speaks of (falls back to the first branch); every branch is drawn.
@@ -29,7 +32,7 @@ VISUAL_BRANCH = "nms"
 #: Cloud points in each scene's .glb in the report (every k-th of the fused real views): ~1.5 MB a scene.
 VISUAL_GLB_POINTS = 50_000
 #: Bump when the report's content or layout changes, so that current reports are rebuilt.
-REPORT_VERSION = 6
+REPORT_VERSION = 7
 
 
 def write_report(
@@ -153,17 +156,67 @@ def reduce_task(
     meta: dict[str, str] | None = None,
     readings: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
-    """Write the dataset report and publish it in the Prefect UI; returns :func:`write_report`'s paths."""
+    """Write the dataset report; returns :func:`write_report`'s paths and tables, and ``ui_markdown``
+    (report.md with its pictures embedded, for :func:`publish_run`)."""
     out = write_report(artifacts, run_key, completed, failed, branches, meta, readings or ())
-    figures = out.pop("figures")
-    pictures = out.pop("pictures")
-    for name, png in figures.items():
-        create_image_artifact(image_url=data_uri(png), key=name.removesuffix(".png").replace("_", "-"),
-                              description=f"{name} ({REPORT_DIR}/{name})")
-    create_markdown_artifact(key="nvs-grasp-report", markdown=inline_figures(out.pop("markdown"), pictures),
-                             description=f"report.md of run {run_key}")
-    contrib = out["tables"]["contributions"]
-    if contrib:
-        create_table_artifact(key="nvs-grasp-contributions", table=contrib,
-                              description="novel-view contributions per scene and branch")
+    out.pop("figures")
+    out["ui_markdown"] = inline_figures(out.pop("markdown"), out.pop("pictures"))
     return out
+
+
+def publish_run(run_key: str, doc: Mapping[str, Any], out: Mapping[str, Any]) -> None:
+    """The run's Prefect UI artifacts beside the progress bar, from the flow run (not a task): the
+    per-scene table, then the report, which the UI lists first (:func:`create_listed_first`)."""
+    create_table_artifact(key="nvs-grasp-scenes", table=scene_rows(doc, out["tables"]["counts"]),
+                          description="per-scene status and counts")
+    create_listed_first(lambda: create_markdown_artifact(key="nvs-grasp-report", markdown=out["ui_markdown"],
+                                                         description=f"report.md of run {run_key}"))
+
+
+#: Tries :func:`create_listed_first` makes at most (with n artifacts, each wins with probability 1/n).
+FIRST_TRIES = 20
+
+
+def create_listed_first(create: Callable[[], UUID]) -> UUID:
+    """Create an artifact of the current flow run (``create()`` returns its id) so that the Prefect UI
+    lists it first among the flow run's own artifacts.
+
+    The UI's Artifacts tab asks the API for a flow run's artifacts without a sort, which is the API's
+    default, descending id (``ArtifactSort.ID_DESC``), and Prefect 3.9.4 gives an artifact a random
+    UUID4 id: the order of creation decides nothing. So the artifact is created, and as long as
+    another of the flow run's artifacts has a larger id it is deleted and created again, at most
+    :data:`FIRST_TRIES` times (then it stays where it is). Outside a flow run it is created once.
+    """
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterFlowRunId, ArtifactFilterType
+    from prefect.client.schemas.sorting import ArtifactSort
+    from prefect.context import FlowRunContext
+
+    art_id = create()
+    ctx = FlowRunContext.get()
+    if ctx is None or ctx.flow_run is None:
+        return art_id
+    shown = ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=[ctx.flow_run.id]),
+                           type=ArtifactFilterType(not_any_=["result"]))  # what the UI's tab asks for
+    with get_client(sync_client=True) as client:
+        for _ in range(FIRST_TRIES - 1):
+            listed = client.read_artifacts(artifact_filter=shown, sort=ArtifactSort.ID_DESC, limit=200)
+            first = next((a.id for a in listed if a.task_run_id is None), art_id)
+            if first == art_id:
+                break
+            client.delete_artifact(art_id)
+            art_id = create()
+    return art_id
+
+
+def scene_rows(doc: Mapping[str, Any], counts: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """The per-scene table: status, error, and per branch FC grasps and covered objects of real and of
+    real+nvs (``<branch>_fc_real``, ``<branch>_fc_all``, ``<branch>_covered_real``, ...)."""
+    by_scene: dict[str, dict[str, Any]] = {}
+    for c in counts:
+        if c["set"] in ("real", "real+nvs"):
+            tag = "real" if c["set"] == "real" else "all"
+            by_scene.setdefault(c["scene"], {})[f"{c['branch']}_fc_{tag}"] = c["n_fc"]
+            by_scene[c["scene"]][f"{c['branch']}_covered_{tag}"] = f"{c['n_covered']}/{c['n_objects']}"
+    return [{"scene": sid, "status": entry["status"], "error": (entry["error"] or "")[:300], **by_scene.get(sid, {})}
+            for sid, entry in doc["scenes"].items()]

@@ -1,5 +1,7 @@
 """The sweep's reduce: read every finished grid point's artifacts into the sweep's tables, build its
-report (nvsgrasp.sweep), write it under ``sweeps/<key>/report/`` and publish it in the Prefect UI."""
+report (nvsgrasp.sweep) and write it under ``sweeps/<key>/report/``; :func:`publish_sweep`, called
+from the flow's body, publishes it in the Prefect UI at flow-run level (its tables, then the report,
+listed first: tasks.reduce.create_listed_first)."""
 
 from __future__ import annotations
 
@@ -8,12 +10,13 @@ from typing import Any
 
 import pandas as pd
 from prefect import task
-from prefect.artifacts import create_image_artifact, create_markdown_artifact, create_table_artifact
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
 from nvsgrasp import report as rp
 from storage import ArtifactRef, ArtifactStore, codecs
 from storage.sweeps import sweep_report_dir, write_sweep_report
 from tasks.common import STAGE_TASK_OPTIONS
+from tasks.reduce import create_listed_first
 
 
 def _seconds(store: ArtifactStore, ref: ArtifactRef) -> float:
@@ -81,18 +84,20 @@ def write_sweep_files(artifacts: str, sweep_key: str, points: Sequence[Mapping[s
 @task(name="sweep-reduce", task_run_name="sweep-reduce-{sweep_key}", **STAGE_TASK_OPTIONS)
 def sweep_reduce_task(artifacts: str, sweep_key: str, points: list[dict[str, Any]], branches: list[str], grid: Any,
                       camera_move_s: float, branch: str, meta: dict[str, Any]) -> dict[str, Any]:
-    """The sweep's report, written and published in the Prefect UI (markdown with every figure inline,
-    the upper-bound and cost tables); returns report_dir and report_md."""
+    """The sweep's report, written; returns report_dir, report_md, ``ui_markdown`` (report.md with its
+    figures embedded) and the upper-bound and cost tables as records, for :func:`publish_sweep`."""
     out = write_sweep_files(artifacts, sweep_key, points, branches, grid, camera_move_s, branch, meta)
-    for name, png in out["pictures"].items():
-        create_image_artifact(image_url=rp.data_uri(png), key=f"sweep-{name.removesuffix('.png').replace('_', '-')}",
-                              description=f"sweep {sweep_key}: {name}")
-    create_markdown_artifact(key="nvs-grasp-sweep-report", markdown=rp.inline_pictures(out["markdown"], out["pictures"]),
-                             description=f"report.md of sweep {sweep_key}")
-    for name in ("upper_bound", "cost"):
-        df = out["tables"].get(name)
-        if df is not None and len(df):
-            create_table_artifact(key=f"nvs-grasp-sweep-{name.replace('_', '-')}",
-                                  table=df.astype(object).where(df.notna(), None).to_dict("records"),
-                                  description=f"sweep {sweep_key}: {name.replace('_', ' ')} table")
-    return {"report_dir": out["report_dir"], "report_md": out["report_md"]}
+    tables = {name: df.astype(object).where(df.notna(), None).to_dict("records")
+              for name in ("upper_bound", "cost") if (df := out["tables"].get(name)) is not None and len(df)}
+    return {"report_dir": out["report_dir"], "report_md": out["report_md"],
+            "ui_markdown": rp.inline_pictures(out["markdown"], out["pictures"]), "tables": tables}
+
+
+def publish_sweep(sweep_key: str, out: Mapping[str, Any]) -> None:
+    """The sweep's Prefect UI artifacts, from the flow run: the upper-bound and cost tables, then the
+    report, which the UI lists first (tasks.reduce.create_listed_first)."""
+    for name, records in out["tables"].items():
+        create_table_artifact(key=f"nvs-grasp-sweep-{name.replace('_', '-')}", table=records,
+                              description=f"sweep {sweep_key}: {name.replace('_', ' ')} table")
+    create_listed_first(lambda: create_markdown_artifact(key="nvs-grasp-sweep-report", markdown=out["ui_markdown"],
+                                                         description=f"report.md of sweep {sweep_key}"))

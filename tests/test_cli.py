@@ -228,3 +228,89 @@ def test_a_reader_that_went_away_ends_the_command_quietly(tmp_path, extra):
     finally:
         os.close(write_end)
     assert (r.returncode, r.stderr) == (141, "")
+
+
+# ---------------------------------------------------------------------------- run and sweep: the log file
+@pytest.mark.parametrize("verbose", [False, True], ids=["default", "verbose"])
+def test_prefect_lines_go_to_the_log_file_and_warnings_to_the_console_too(tmp_path, verbose):
+    """`nvsgrasp run` without --verbose: a Prefect INFO line (and the project's) only in the log file,
+    a WARNING there and on the console; with --verbose both on the console and no file. Prefect's
+    own logging set up as the command has it (Prefect configures it lazily: logs_to_file makes sure)."""
+    import io
+    import logging
+    import warnings
+
+    from prefect.logging.configuration import ensure_logging_setup
+    from prefect.logging.handlers import PrefectConsoleHandler
+    from rich.console import Console
+
+    from flows.cli.console import logs_to_file
+
+    ensure_logging_setup()  # what logs_to_file does first: the handlers below are the ones it changes
+    loggers = [logging.getLogger(), *(lg for lg in logging.Logger.manager.loggerDict.values()
+                                      if isinstance(lg, logging.Logger))]
+    consoles = list({id(h): h for lg in loggers for h in lg.handlers if isinstance(h, PrefectConsoleHandler)}.values())
+    assert consoles, "Prefect set up no console handler"
+    saved = [(h, h.console, h.level) for h in consoles]
+    stream = io.StringIO()
+    for h in consoles:
+        h.console = Console(file=stream, width=300)
+    path = tmp_path / "logs" / "run.log"
+    path.parent.mkdir()
+    prefect_level = logging.getLogger("prefect").level
+    logging.getLogger("prefect").setLevel(logging.INFO)  # Prefect's default (tests/flows/conftest.py sets WARNING)
+    try:
+        with warnings.catch_warnings():  # the API handler's "no flow run id" outside a run
+            warnings.simplefilter("ignore")
+            restore = logs_to_file(str(path), verbose=verbose)
+            try:
+                task = {"task_run_name": "splat-0", "task_run_id": None}  # what Prefect's run logger adds
+                logging.getLogger("prefect.task_runs").info("Finished in state Completed()", extra=task)
+                logging.getLogger("prefect.task_runs").warning("Task run failed; retrying", extra=task)
+                logging.getLogger("tasks").info("0000/splat: computed artifact 00ab")
+            finally:
+                restore()
+            logging.getLogger("prefect.flow_runs").info("after the command", extra={"flow_run_name": "calm-fox"})
+    finally:
+        logging.getLogger("prefect").setLevel(prefect_level)
+        for h, console, _level in saved:
+            h.console = console
+    shown = stream.getvalue()
+    assert [h.level for h in consoles] == [level for _h, _c, level in saved]  # restored
+    assert "Task run failed; retrying" in shown and "after the command" in shown
+    if verbose:
+        assert "Finished in state Completed()" in shown and not path.exists()
+        return
+    assert "Finished in state Completed()" not in shown and "computed artifact" not in shown
+    lines = path.read_text().splitlines()
+    assert len(lines) == 3, lines
+    info, warning, ours = lines
+    assert info.endswith("INFO    prefect.task_runs - Task run 'splat-0' - Finished in state Completed()"), info
+    assert warning.endswith("WARNING prefect.task_runs - Task run 'splat-0' - Task run failed; retrying"), warning
+    assert ours.endswith("INFO    tasks - 0000/splat: computed artifact 00ab"), ours
+    assert info[:4].isdigit() and info[10] == "T" and info[23] == "Z"  # UTC time to the millisecond
+    assert logging.getLogger("tasks").level == logging.NOTSET  # the project's loggers as they were
+
+
+def test_the_log_file_lives_under_the_artifact_root_or_the_temp_folder(tmp_path):
+    import re
+    import tempfile
+
+    from storage.runs import command_log_path
+
+    path = command_log_path(str(tmp_path / "art"), "run")
+    assert os.path.dirname(path) == str(tmp_path / "art" / "logs") and os.path.isdir(os.path.dirname(path))
+    assert re.fullmatch(rf"run-\d{{8}}T\d{{6}}-{os.getpid()}\.log", os.path.basename(path)), path
+    remote = command_log_path("memory://nvsgrasp-test-root", "sweep")
+    assert os.path.dirname(remote) == os.path.join(tempfile.gettempdir(), "nvsgrasp-logs")
+    assert os.path.basename(remote).startswith("sweep-")
+    (tmp_path / "file").write_text("x")  # a root below a file: the run's own check reports it
+    assert os.path.dirname(command_log_path(str(tmp_path / "file" / "art"), "run")).endswith("nvsgrasp-logs")
+
+
+@pytest.mark.parametrize("command", ["run", "sweep"])
+def test_run_and_sweep_take_verbose(command):
+    from flows.cli import build_parser
+
+    assert build_parser().parse_args([command, "--verbose"]).verbose is True
+    assert build_parser().parse_args([command]).verbose is False

@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 from PIL import Image
 
+import nvsgrasp.report.markdown
 from nvsgrasp import report as rp
 from nvsgrasp.grasps import GraspSet
 
@@ -103,21 +104,34 @@ def test_reconstruction_means():
 def test_report_markdown_names_failures_and_figures():
     rep = rp.build_report(_results(), {"0002": "splat: DatasetError: /x/rgb/0128.png: cannot read PNG"},
                           ["raw", "nms"], meta={"run": "abc"})
-    assert sorted(rep.figures) == sorted(f"{fig}_{b}.png" for b in ("raw", "nms") for fig in (
-        "fig3_fc_gain", "fig3_fc_novel", "fig4_covered_gain", "fig4_covered_novel_only"))  # both readings
+    # one figure per quantity (both readings), its branches as panels
+    assert sorted(rep.figures) == sorted(f"{fig}.png" for fig in (
+        "fig3_fc_gain", "fig3_fc_novel", "fig4_covered_gain", "fig4_covered_novel_only"))
     assert all(png.startswith(PNG) for png in rep.figures.values())
+    assert Image.open(io.BytesIO(rep.figures["fig3_fc_gain.png"])).width > \
+        Image.open(io.BytesIO(rp.histogram_png([1, 2], "t", "x"))).width  # two panels side by side
     md = rep.markdown
     assert "## Failed scenes" in md and "`0002`: splat: DatasetError: /x/rgb/0128.png" in md
-    assert "](fig3_fc_gain_raw.png)" in md and "- run: `abc`" in md
+    assert "](fig3_fc_gain.png)" in md and "- run: `abc`" in md
     # mean FC gain of raw over the two scenes: (4 + 7) / 2
     assert "| raw | 5.500 |" in md
+
+
+def test_report_tables_are_at_most_eight_columns_wide():
+    md = rp.build_report(_oracle_results(), {}, ["raw", "nms"], meta={"run": "abc"},
+                         scene_figures={"0000": ["scenes/0000/grasps_nms.png"]}).markdown
+    widths = [line.count("|") - 1 for line in md.splitlines() if line.startswith("|")]
+    assert widths and max(widths) <= 8, max(widths)
+    for table in ("contributions", "counts", "upper_bound"):  # the full tables are linked
+        assert f"]({table}.parquet)" in md
 
 
 def test_empty_report_still_builds():
     rep = rp.build_report([], {"0000": "load: boom"}, ["raw"])
     assert rep.tables["counts"].empty and "no finished scenes" in rep.markdown
     assert rep.tables["counts"]["n_fc"].dtype == np.int64 and rep.tables["reconstruction"]["psnr"].dtype == np.float64
-    assert rep.figures["fig3_fc_gain_raw.png"].startswith(PNG)
+    assert rep.figures["fig3_fc_gain.png"].startswith(PNG)
+    assert rep.markdown.splitlines()[2].startswith("**No scene finished")
 
 
 def test_visual_checks_are_pngs():
@@ -183,48 +197,55 @@ def test_grasp_panels_split_the_sets():
     assert panels[2].fc.tolist() == [True, False] and panels[0].n_covered == 1 and panels[0].n_objects == 4
 
 
-def test_headline_answers_from_the_counts():
-    counts = rp.counts_table(_results())
-    text = rp.headline(counts, ["raw", "nms"])
-    # nms: FC gains 1 and 0 -> +0.5; covered gains 0 and 0; raw: FC 4 and 7 -> +5.5, covered 1 and 3 -> +2.0
-    assert text.startswith("Over 2 scenes, adding the novel views to the real ones (real+nvs vs real) adds on "
-                           "average +0.5 force-closure grasps and +0.0 covered objects per scene with the nms "
-                           "branch (raw: +5.5 and +2.0).")
-    assert text.endswith("Coverage grew in 0 of 2 scenes with nms (raw: 2 of 2).")
-    assert text.count(". ") == 1  # two sentences
-    assert rp.headline(counts, ["raw", "nms"], primary="raw").startswith(
-        "Over 2 scenes, adding the novel views to the real ones (real+nvs vs real) adds on average +5.5")
-    assert rp.headline(rp.counts_table([]), ["raw"]).startswith("No scene finished")
-
-
 def test_report_opens_with_the_answer_before_any_table():
     md = rp.build_report(_results(), {}, ["raw", "nms"], meta={"run": "abc"}).markdown
     body = [line for line in md.splitlines() if line.strip()]
     assert body[0] == "# nvsgrasp report"
-    assert body[1].startswith("**Verdict over 2 scenes: the paper's conclusion holds under 0 of 2 testable readings")
-    assert body[2] == rp.headline(rp.counts_table(_results()), ["raw", "nms"])  # then the numbers
-    assert md.index("Coverage grew in") < md.index("|")
+    # one sentence: over how many scenes, the verdict, the base reading's gains with their intervals
+    assert body[1].startswith("**Over 2 scenes, the paper's conclusion that novel views add force-closure grasps "
+                              "and covered objects is inconclusive** under the base reading (nms branch): real+nvs "
+                              "has +0.5 force-closure grasps per scene more than real (95 % interval +0.0 to +1.0")
+    assert body[1].count(". ") == 0 and body[1].endswith(").")
+    # then the compact table: branch x FC gain, objects gained (nms: +0.5, +0; raw: +5.5, +2)
+    assert body[2].startswith("| branch | FC grasps added / scene [95 %] | objects added / scene [95 %] |")
+    rows = {r.split("|")[1].strip(): r for r in body[4:6]}
+    assert "| +5.5 [+4.0, +7.0] | +2.00 [+1.00, +3.00] | 2 of 2 scenes | – (≥ 0 always) |" in rows["raw"]
+    assert "| +0.5 [+0.0, +1.0] | +0.00 [+0.00, +0.00] | 0 of 2 scenes | ? inconclusive |" in rows["nms"]
+    assert body[6].startswith("The base reading: strict FC, re-estimated widths") and "needs at least 5" in body[6]
+    assert md.index("|") > md.index(body[1])
 
 
-def test_inline_pictures_embeds_every_linked_picture_as_a_thumbnail():
+def test_the_sensitivity_legend_names_only_the_readings_the_run_has():
+    md = rp.build_report(_results(), {}, ["raw", "nms"]).markdown  # the base reading alone (a smoke run)
+    legend = next(line for line in md.splitlines() if line.startswith("Readings in this table:"))
+    assert "strict FC" in legend and "graspnetAPI" not in legend and "the network's widths" not in legend
+    assert "camera" not in legend and "nms30" not in legend
+
+
+def test_inline_pictures_embeds_the_shown_pictures_within_the_budget():
     wide = io.BytesIO()
     Image.fromarray(np.random.default_rng(0).integers(0, 255, (300, 1500, 3), dtype=np.uint8)).save(wide, "PNG")
     small = rp.histogram_png([1, 2, 2], "t", "x")
-    files = {"fig3_fc_gain_raw.png": small, "scenes/0000/grasps_nms.png": wide.getvalue(),
+    files = {"fig3_fc_gain.png": small, "scenes/0000/grasps_nms.png": wide.getvalue(),
              "scenes/0000/render_vs_dataset.png": small}
     md = rp.build_report(_results(), {}, ["raw"], scene_figures={"0000": ["scenes/0000/grasps_nms.png",
                                                                           "scenes/0000/render_vs_dataset.png"]}).markdown
     assert "![grasps nms](scenes/0000/grasps_nms.png)" in md  # report.md keeps relative links
     ui = rp.inline_pictures(md + "\n[a link](scenes/0000/grasps_nms.png) [not ours](other.png)", files)
     linked = set(re.findall(r"\]\(([^()\s]+\.png)\)", md))
-    assert {"fig3_fc_gain_raw.png", "scenes/0000/grasps_nms.png", "scenes/0000/render_vs_dataset.png"} <= linked
+    assert {"fig3_fc_gain.png", "scenes/0000/grasps_nms.png", "scenes/0000/render_vs_dataset.png"} <= linked
     assert not set(re.findall(r"\]\(([^()\s]+\.png)\)", ui)) & set(files)  # no relative link to ours is left
     assert "[not ours](other.png)" in ui
+    assert "a link (`scenes/0000/grasps_nms.png` in the run's report folder)" in ui  # a link is named, not embedded
     uris = re.findall(r"!\[[^\]]*\]\(data:image/png;base64,([A-Za-z0-9+/=]+)\)", ui)
-    assert len(uris) == sum(md.count(f"]({n})") for n in files) + 1
+    assert len(uris) == sum(md.count(f"]({n})") for n in files)  # every image of ours, not the link
     widths = {Image.open(io.BytesIO(base64.b64decode(u))).width for u in uris}
     assert max(widths) <= 800 and 800 in widths  # the wide picture became an 800 px thumbnail
     assert rp.thumbnail_png(b"not a png") == b"not a png"
+    # under a small budget the later pictures are named instead of embedded
+    tight = rp.inline_pictures(md, files, budget=len(md.encode()) + 2 * len(rp.data_uri(small)) + 10)
+    assert tight.count("data:image/png;base64,") < len(uris)
+    assert "not embedded, to keep this page under" in tight
 
 
 def test_alternative_readings_and_their_order():
@@ -339,7 +360,7 @@ def test_report_has_the_upper_bound_section_only_with_oracle_sets():
             "same poses adds (+0.0 against +1.0 per scene on average), and an undefined share of the covered "
             "objects a real camera at the same poses adds, as on average it adds none (+0.00 against +0.00).") in md
     pd.testing.assert_frame_equal(rep.tables["upper_bound"], rp.upper_bound_table(rp.counts_table(_oracle_results())))
-    assert rep.markdown.split("\n")[4] == rp.headline(rp.counts_table(_oracle_results()), ["raw", "nms"])
+    assert rep.markdown.split("\n")[2].startswith("**Over 2 scenes, the paper's conclusion")
     plain = rp.build_report(_results(), {}, ["raw", "nms"])
     assert "upper bound" not in plain.markdown and plain.tables["upper_bound"].empty
     assert set(plain.tables) == {"counts", "contributions", "reconstruction", "reconstruction_per_scene",
@@ -357,3 +378,29 @@ def test_grasp_panels_show_the_papers_sets_when_oracle_sets_exist():
     png = rp.grasp_sets_png(np.zeros((48, 64, 3), np.uint8), np.array([[50.0, 0, 32], [0, 50, 24], [0, 0, 1]]),
                             np.array([[1.0, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 0.5], [0, 0, 0, 1]]), panels)
     assert png.startswith(PNG)
+
+
+def test_report_size_is_bounded_at_200_scenes():
+    """A synthetic 200-scene summary (no pipeline; bench/bench_report_size.py prints its sizes): report.md
+    and its Prefect UI copy stay under 5 MB, the gallery shows the most and least improved scenes by
+    name and the other scenes are named by path."""
+    from bench.bench_report_size import BRANCHES, synthetic_run
+
+    results, figures, pictures, gains = synthetic_run(200)
+    rep = rp.build_report(results, {}, list(BRANCHES), meta={"run": "abc"}, scene_figures=figures)
+    pictures.update(rep.figures)
+    md = rep.markdown
+    ui = rp.inline_pictures(md, pictures)
+    assert len(md.encode()) < 5_000_000 and len(ui.encode()) < 5_000_000, (len(md), len(ui))
+    best, worst = f"{int(np.argmax(gains)):04d}", f"{int(np.argmin(gains)):04d}"
+    headings = [line for line in md.splitlines() if line.startswith("### Scene ")]
+    assert len(headings) == 2 * nvsgrasp.report.markdown.GALLERY_EACH_END
+    assert headings[0].startswith(f"### Scene {best} (most improved: {int(gains.max()):+d} FC grasps")
+    assert headings[-1].startswith(f"### Scene {worst} (least improved: {int(gains.min()):+d} FC grasps")
+    assert md.count("](scenes/") == len(headings) * 6  # the gallery's 5 pictures and .glb link each, no more
+    rest = next(line for line in md.splitlines() if line.startswith("The pictures of the other 196 scene(s)"))
+    gallery = {h.split()[2] for h in headings}
+    assert "`scenes/<scene>/`" in rest and all(f"{i:04d}" in rest for i in range(200) if f"{i:04d}" not in gallery)
+    per_scene = md[md.index("## Per scene"):md.index("## Visual checks")]
+    assert per_scene.count("\n| 0") == 200  # one row per scene (at most MAX_SCENE_ROWS)
+    assert ui.count("data:image/png;base64,") <= len(rep.figures) + len(headings) * 5

@@ -108,13 +108,17 @@ def test_headline_states_the_verdict_and_the_base_interval():
     sens = sensitivity_table({("strict", "reestimated", "render"): _contrib([3, 5, 2, 4, 6, 3], [1, 1, 2, 1, 1, 1])},
                              ["nms"])
     text = rp.verdict_sentence(sens, "nms")
-    assert text.startswith("**Verdict over 6 scenes: the paper's conclusion holds under 2 of 2 testable readings, "
-                           "does not hold under 0 and is inconclusive under 0**")
-    assert "it **holds**: the novel views add +3.8 force-closure grasps per scene (95 % interval +" in text
+    assert text.startswith("**Over 6 scenes, the paper's conclusion that novel views add force-closure grasps and "
+                           "covered objects holds** under the base reading (nms branch): real+nvs has +3.8 "
+                           "force-closure grasps per scene more than real (95 % interval +")
+    assert text.count(". ") == 0  # one sentence
+    details = rp.verdict_details(sens, "nms")
+    assert "the conclusion holds under 2, does not hold under 0 and is inconclusive under 0" in details
     few = sensitivity_table({("strict", "reestimated", "render"): _contrib([5, 6, 7], [1, 2, 1])}, ["nms"])
-    text = rp.verdict_sentence(few, "nms")
-    assert "inconclusive under 2**" in text and "it **is inconclusive**" in text
-    assert "With 3 scenes the paired test cannot reach 5 %: it needs at least 5." in text
+    assert "covered objects is inconclusive** under the base reading" in rp.verdict_sentence(few, "nms")
+    details = rp.verdict_details(few, "nms")
+    assert "inconclusive under 2;" in details
+    assert "With 3 scenes the paired test cannot reach 5 %: it needs at least 5." in details
 
 
 def test_the_paper_fc_reading_and_g_real_from_the_camera():

@@ -1,9 +1,12 @@
 """How the command line talks to its terminal: one-line errors and warnings, a reader that went away,
-Prefect's log lines cut short for the failures a command reports itself, SIGTERM as Ctrl-C."""
+Prefect's log lines cut short for the failures a command reports itself, Prefect's lines below
+WARNING sent to a log file instead of the terminal (unless ``--verbose``), SIGTERM as Ctrl-C."""
 
 from __future__ import annotations
 
+import logging
 import sys
+import time
 from collections.abc import Callable
 
 
@@ -87,6 +90,87 @@ def terse_run_failures() -> None:
         lg = logging.getLogger(name)
         if not any(isinstance(f, Terse) for f in lg.filters):
             lg.addFilter(Terse())
+
+
+#: The project's loggers: their INFO records go to the log file too (they would be dropped at the
+#: root's WARNING otherwise; Prefect's own loggers are at INFO already).
+PROJECT_LOGGERS = ("flows", "tasks", "storage", "nvsgrasp")
+
+
+class _LogFile(logging.FileHandler):
+    """The command's log file; a failed write (a full disk: the file may be under the artifact root)
+    is dropped quietly, not printed with a traceback as logging does by default."""
+
+    def handleError(self, record: logging.LogRecord) -> None:
+        pass
+
+
+class _BelowWarning(logging.Filter):
+    """Drops what is below WARNING: on Prefect's console handlers while their lines go to the log
+    file (a filter survives Prefect setting its handlers' levels again, an incremental dictConfig)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.levelno >= logging.WARNING
+
+
+def logs_to_file(path: str, verbose: bool = False) -> Callable[[], None]:
+    """Prefect's log lines and the project's below WARNING go to the file ``path`` only; WARNING and
+    above still reach the console (stderr, or the live display: flows.progress.TerminalProgress).
+    With ``verbose``, nothing changes (every line on the console, as without a log file). Returns
+    the function that undoes it."""
+    if verbose:
+        return lambda: None
+    from prefect.logging.configuration import ensure_logging_setup
+    from prefect.logging.formatters import PrefectFormatter
+    from prefect.logging.handlers import PrefectConsoleHandler
+
+    # Prefect sets its handlers up lazily (when prefect.main is first imported, not on `import
+    # prefect`); set them up now, so that the console handlers changed below are the ones it uses.
+    ensure_logging_setup()
+
+    handler = _LogFile(path, encoding="utf-8")
+    handler.setLevel(logging.INFO)
+    fmt = "%(asctime)s.%(msecs)03dZ %(levelname)-7s %(name)s - {}%(message)s"
+    formatter = PrefectFormatter(fmt.format(""), datefmt="%Y-%m-%dT%H:%M:%S",
+                                 flow_run_fmt=fmt.format("Flow run %(flow_run_name)r - "),
+                                 task_run_fmt=fmt.format("Task run %(task_run_name)r - "),
+                                 defaults={"flow_run_name": None, "task_run_name": None})  # logged outside a run
+    formatter.converter = time.gmtime
+    handler.setFormatter(formatter)
+    root = logging.getLogger()
+    # Prefect's loggers propagate to the root (but prefect.extra and prefect._internal, whose own
+    # handlers print only what their levels let through); the root is where the file is read from.
+    root.addHandler(handler)
+    loggers = [root] + [lg for lg in logging.Logger.manager.loggerDict.values() if isinstance(lg, logging.Logger)]
+    consoles: list[tuple[logging.Handler, int]] = []
+    for lg in loggers:
+        for h in lg.handlers:
+            if isinstance(h, PrefectConsoleHandler) and all(h is not c for c, _ in consoles):
+                consoles.append((h, h.level))
+    below = _BelowWarning()
+    for h, level in consoles:
+        h.setLevel(max(level, logging.WARNING))
+        h.addFilter(below)
+    levels = []
+    for name in PROJECT_LOGGERS:
+        lg = logging.getLogger(name)
+        if lg.level == logging.NOTSET:
+            levels.append(lg)
+            lg.setLevel(logging.INFO)
+
+    def restore() -> None:
+        for lg in levels:
+            lg.setLevel(logging.NOTSET)
+        for h, level in consoles:
+            h.removeFilter(below)
+            h.setLevel(level)
+        root.removeHandler(handler)
+        try:
+            handler.close()
+        except OSError:
+            pass  # what could not be written (a full disk) is lost
+
+    return restore
 
 
 def stop_on_sigterm() -> None:

@@ -3,11 +3,37 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
+from collections.abc import Iterator
 
-from flows.cli.console import progress_line
+from flows.cli.console import logs_to_file, progress_line
 from flows.errors import CLIError
+
+
+@contextlib.contextmanager
+def command_log(artifacts: str, command: str, verbose: bool) -> Iterator[str | None]:
+    """While open, Prefect's lines below WARNING (and the project's) go to the command's log file
+    (storage.runs.command_log_path), named in one line on stderr first; yields its path. With
+    ``verbose`` (or a file that cannot be opened) nothing changes and it yields None."""
+    if verbose:
+        yield None
+        return
+    from storage.runs import command_log_path
+
+    path = command_log_path(artifacts, command)
+    try:
+        restore = logs_to_file(path)
+    except OSError as exc:
+        progress_line(f"log: cannot write {path} ({exc.strerror or exc}); Prefect's lines stay here")
+        yield None
+        return
+    progress_line(f"log: {path} (Prefect's own lines; --verbose shows them here)")
+    try:
+        yield path
+    finally:
+        restore()
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -20,24 +46,27 @@ def cmd_run(args: argparse.Namespace) -> int:
     from flows.nvs_grasp import run_pipeline
     from flows.progress import RunObserver, TerminalProgress
 
-    observer = RunObserver() if args.quiet else TerminalProgress(sys.stderr)
-    result = run_pipeline(
-        dataset=args.dataset, scenes=scenes, num_scenes=args.num_scenes, profile=args.profile,
-        config=overrides, artifacts=args.artifacts, observer=observer, say=progress_line,
-    )
-    scenes_doc = result.get("scenes", {})
-    failed = {k: v.get("error") for k, v in scenes_doc.items() if v.get("status") != "completed"}
-    _print_run_table(result.get("report_dir"))
-    for sid, err in failed.items():
-        print(f"scene {sid} failed: {err}")
-    report_md = f"{result['report_dir'].rstrip('/')}/report.md" if result.get("report_dir") else None
-    headline = _headline(report_md)
-    if headline:
-        print(f"\n{headline}\n")
-    print(f"run.json: {result.get('run_json')}")
-    if report_md:
-        print(f"report:   {report_md}")
-    return 0 if not failed else 1
+    with command_log(args.artifacts, "run", args.verbose) as log_path:
+        observer = RunObserver() if args.quiet else TerminalProgress(sys.stderr)
+        result = run_pipeline(
+            dataset=args.dataset, scenes=scenes, num_scenes=args.num_scenes, profile=args.profile,
+            config=overrides, artifacts=args.artifacts, observer=observer, say=progress_line,
+        )
+        scenes_doc = result.get("scenes", {})
+        failed = {k: v.get("error") for k, v in scenes_doc.items() if v.get("status") != "completed"}
+        _print_run_table(result.get("report_dir"))
+        for sid, err in failed.items():
+            print(f"scene {sid} failed: {err}")
+        report_md = f"{result['report_dir'].rstrip('/')}/report.md" if result.get("report_dir") else None
+        headline = _headline(report_md)
+        if headline:
+            print(f"\n{headline}\n")
+        print(f"run.json: {result.get('run_json')}")
+        if report_md:
+            print(f"report:   {report_md}")
+        if log_path:
+            print(f"log:      {log_path}")
+        return 0 if not failed else 1
 
 
 def _headline(report_md: str | None) -> str | None:
@@ -83,20 +112,24 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from flows.progress import RunObserver, TerminalProgress
     from flows.sweep import run_sweep
 
-    observer = RunObserver() if args.quiet else TerminalProgress(sys.stderr)
-    result = run_sweep(dataset=args.dataset, scenes=_parse_scene_ids(args.scenes), num_scenes=args.num_scenes,
-                       profile=args.profile, config=overrides, grid=_parse_grid(args.grid),
-                       camera_move_s=args.camera_move_s, branch=args.branch, artifacts=args.artifacts,
-                       observer=observer, say=progress_line)
-    failed = [(p["label"], s, e["error"]) for p in result.get("points", []) for s, e in p["scenes"].items()
-              if e["status"] != "completed"]
-    _print_upper_bound(result.get("report_dir"), args.branch)
-    for label, sid, err in failed:
-        print(f"grid point {label}, scene {sid} failed: {err}")
-    print("computed now: " + ", ".join(f"{v} {k}" for k, v in result.get("computed", {}).items()))
-    print(f"sweep.json: {result.get('sweep_json')}")
-    print(f"report:     {result.get('report_md')}")
-    return 0 if not failed else 1
+    scenes, grid = _parse_scene_ids(args.scenes), _parse_grid(args.grid)
+    with command_log(args.artifacts, "sweep", args.verbose) as log_path:
+        observer = RunObserver() if args.quiet else TerminalProgress(sys.stderr)
+        result = run_sweep(dataset=args.dataset, scenes=scenes, num_scenes=args.num_scenes,
+                           profile=args.profile, config=overrides, grid=grid,
+                           camera_move_s=args.camera_move_s, branch=args.branch, artifacts=args.artifacts,
+                           observer=observer, say=progress_line)
+        failed = [(p["label"], s, e["error"]) for p in result.get("points", []) for s, e in p["scenes"].items()
+                  if e["status"] != "completed"]
+        _print_upper_bound(result.get("report_dir"), args.branch)
+        for label, sid, err in failed:
+            print(f"grid point {label}, scene {sid} failed: {err}")
+        print("computed now: " + ", ".join(f"{v} {k}" for k, v in result.get("computed", {}).items()))
+        print(f"sweep.json: {result.get('sweep_json')}")
+        print(f"report:     {result.get('report_md')}")
+        if log_path:
+            print(f"log:        {log_path}")
+        return 0 if not failed else 1
 
 
 def _print_upper_bound(report_dir: str | None, branch: str) -> None:
@@ -152,25 +185,30 @@ def _print_run_table(report_dir: str | None) -> None:
 
 
 def _flow_options(p, num_scenes_help: str, quiet_help: str) -> None:
-    """The options ``run`` and ``sweep`` share: dataset, scenes, artifact root, profile, overrides, quiet."""
+    """The options ``run`` and ``sweep`` share: dataset, scenes, artifact root, profile, overrides, quiet, verbose."""
     from nvsgrasp.config import PROFILES
 
     p.add_argument("--dataset", default="synthetic", help="GraspNet-layout dataset root, or 'synthetic' (default)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--scenes", default=None, help="comma-separated scene ids")
     g.add_argument("--num-scenes", type=int, default=None, help=num_scenes_help)
-    p.add_argument("--artifacts", default="./artifacts", help="artifact root, path or fsspec URL (default ./artifacts)")
+    p.add_argument("--artifacts", default="./artifacts",
+                   help="artifact root, path or fsspec URL (default ./artifacts, in the current folder)")
     p.add_argument("--profile", default="demo", choices=list(PROFILES), help="settings profile (default demo)")
     p.add_argument("--config", default=None, help="YAML file of overrides (sections as in PipelineConfig)")
     p.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="override one field (repeatable)")
     p.add_argument("--quiet", action="store_true", help=quiet_help)
+    p.add_argument("--verbose", action="store_true",
+                   help="Prefect's own log lines (flow run begun, each task run finished, ...) on stderr too; without it "
+                        "they go to a log file under <artifacts>/logs/ (named first), and only warnings and errors "
+                        "show here")
 
 
 def add_parsers(sub) -> None:
     """Register ``run`` and ``sweep`` on the ``nvsgrasp`` sub-command parsers."""
     r = sub.add_parser("run", help="run the pipeline in-process (ephemeral Prefect API)",
                        description="Run the nvs-grasp flow in this process and print where run.json and the report are.")
-    _flow_options(r, "the first N scenes", "no progress display (Prefect's log lines and the final table stay)")
+    _flow_options(r, "the first N scenes", "no progress display (Prefect's warnings and errors and the final table stay)")
     r.set_defaults(func=cmd_run)
 
     w = sub.add_parser("sweep", help="run the sweep over M, N and view strategies in-process (docs/sweep.md)",

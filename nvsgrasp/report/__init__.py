@@ -20,11 +20,14 @@ these return (storage owns the paths). Definitions, per scene and post-processin
   ``eval_nvs`` hole rule keeps; report.md leads with the real views in SplaTAM's units beside the
   paper's numbers (:func:`reconstruction_markdown`); also PSNR and depth L1 over the pixels some real
   view observes and the share of such pixels (nvsgrasp.splat.metrics.seen_mask).
-* the answer (:func:`headline`): report.md opens with two sentences, the mean FC grasps and
-  covered objects the novel views add and in how many scenes coverage grew.
+* the answer (:func:`verdict_sentence`): report.md opens with one sentence, the base reading's
+  verdict by the sensitivity rules over how many scenes with its two gains and their 95 % intervals,
+  then one compact table per branch (:func:`answer_table`) and the paragraph on the base reading
+  (:func:`verdict_details`).
 * visual checks: rendered vs dataset images, and per branch the three sets' grasps as grippers
-  (:func:`grasp_sets_png`, nvsgrasp.gripper); :func:`inline_pictures` embeds every picture as a
-  data-URI thumbnail for the Prefect UI.
+  (:func:`grasp_sets_png`, nvsgrasp.gripper), for a bounded gallery of scenes (:func:`gallery_scenes`);
+  :func:`inline_pictures` embeds the pictures report.md shows as data-URI thumbnails for the Prefect
+  UI, within :data:`UI_REPORT_BYTES`.
 
 Modules: ``tables`` (the tables above), ``figures`` (histograms and visual checks), ``markdown``
 (report.md, :func:`build_report`) and ``common`` (the Report bundle, markdown tables, PNG and
@@ -32,7 +35,15 @@ data-URI helpers the sweep report shares). Figures are drawn with matplotlib's o
 threads and needs no display.
 """
 
-from nvsgrasp.report.common import Report, data_uri, inline_pictures, markdown_table, png, thumbnail_png
+from nvsgrasp.report.common import (
+    UI_REPORT_BYTES,
+    Report,
+    data_uri,
+    inline_pictures,
+    markdown_table,
+    png,
+    thumbnail_png,
+)
 from nvsgrasp.report.figures import (
     CHECK_VIEWS,
     GRASP_PICTURE_LEGEND,
@@ -40,6 +51,7 @@ from nvsgrasp.report.figures import (
     GraspPanel,
     grasp_panels,
     grasp_sets_png,
+    histogram_grid_png,
     histogram_png,
     render_check_png,
     shown_views,
@@ -48,7 +60,7 @@ from nvsgrasp.report.figures import (
 from nvsgrasp.report.markdown import (
     HISTOGRAMS,
     build_report,
-    headline,
+    gallery_scenes,
     reconstruction_markdown,
     upper_bound_markdown,
 )
@@ -68,13 +80,48 @@ from nvsgrasp.report.tables import (
     upper_bound_means,
     upper_bound_table,
 )
-from nvsgrasp.report.verdict import sensitivity_markdown, verdict_sentence
+from nvsgrasp.report.verdict import answer_table, sensitivity_markdown, verdict_details, verdict_sentence
 
 __all__ = [
-    "CHECK_VIEWS", "CONTRIBUTION_READINGS", "COUNT_COLUMNS", "GRASP_PICTURE_LEGEND", "HISTOGRAMS", "MAX_DRAWN",
-    "UPPER_BOUND_COLUMNS", "UPPER_BOUND_MEAN_COLUMNS", "GraspPanel", "Report", "SceneResult", "build_report",
-    "contributions_table", "counts_table", "data_uri", "grasp_panels", "grasp_sets_png", "headline",
-    "histogram_png", "inline_pictures", "markdown_table", "newly_covered_table", "per_view_yield_table", "png", "reconstruction_markdown", "reconstruction_table",
-    "recovered_fraction", "render_check_png", "scene_result", "sensitivity_markdown", "shown_views", "spread_by_object",
-    "thumbnail_png", "upper_bound_markdown", "upper_bound_means", "upper_bound_table", "verdict_sentence",
+    "CHECK_VIEWS",
+    "CONTRIBUTION_READINGS",
+    "COUNT_COLUMNS",
+    "GRASP_PICTURE_LEGEND",
+    "HISTOGRAMS",
+    "MAX_DRAWN",
+    "UI_REPORT_BYTES",
+    "UPPER_BOUND_COLUMNS",
+    "UPPER_BOUND_MEAN_COLUMNS",
+    "GraspPanel",
+    "Report",
+    "SceneResult",
+    "answer_table",
+    "build_report",
+    "contributions_table",
+    "counts_table",
+    "data_uri",
+    "gallery_scenes",
+    "grasp_panels",
+    "grasp_sets_png",
+    "histogram_grid_png",
+    "histogram_png",
+    "inline_pictures",
+    "markdown_table",
+    "newly_covered_table",
+    "per_view_yield_table",
+    "png",
+    "reconstruction_markdown",
+    "reconstruction_table",
+    "recovered_fraction",
+    "render_check_png",
+    "scene_result",
+    "sensitivity_markdown",
+    "shown_views",
+    "spread_by_object",
+    "thumbnail_png",
+    "upper_bound_markdown",
+    "upper_bound_means",
+    "upper_bound_table",
+    "verdict_details",
+    "verdict_sentence",
 ]

@@ -79,29 +79,48 @@ def thumbnail_png(png: bytes, max_width: int = 800) -> bytes:
     return out if resized or len(out) < len(png) else png
 
 
-_PICTURE = re.compile(r"!?\[([^\]]*)\]\(([^()\s]+\.png)\)")
+_IMAGE = re.compile(r"!\[([^\]]*)\]\(([^()\s]+\.png)\)")
 
 
-_FILE_LINK = re.compile(r"(?<!!)\[([^\]]*)\]\(([^()\s:]+\.glb)\)")
+_FILE_LINK = re.compile(r"(?<!!)\[([^\]]*)\]\(([^()\s:]+\.(?:glb|png|parquet))\)")
+
+#: Size bound of the report as the Prefect UI shows it (:func:`inline_pictures`), bytes: the pictures
+#: embedded in order until the next would pass it.
+UI_REPORT_BYTES = 4_500_000
 
 
-def inline_pictures(markdown: str, pictures: Mapping[str, bytes], max_width: int = 800) -> str:
-    """Markdown with every link or image to one of ``pictures`` (by relative name) embedded as a data URI.
+def inline_pictures(markdown: str, pictures: Mapping[str, bytes], max_width: int = 800,
+                    budget: int = UI_REPORT_BYTES) -> str:
+    """report.md as the Prefect UI shows it: its images embedded as data URIs, within ``budget`` bytes.
 
-    Both ``[text](name.png)`` and ``![text](name.png)`` become ``![text](data:image/png;base64,...)``
-    of a thumbnail at most ``max_width`` px wide (:func:`thumbnail_png`); links to other files stay.
-    This is the report as the Prefect UI shows it: the UI has no file server for relative links, so
-    links to the report's 3D scenes (``.glb``) become their names in the report folder, as code.
+    Each image ``![text](name.png)`` of one of ``pictures`` (by relative name) becomes
+    ``![text](data:image/png;base64,...)`` of a thumbnail at most ``max_width`` px wide
+    (:func:`thumbnail_png`), in the order the text shows them, as long as the whole text stays under
+    ``budget`` bytes; a later image is named instead (``name``, in the run's report folder). The UI
+    has no file server for relative links, so links to the report's files (``[text](name.glb)``,
+    ``.png``, ``.parquet``) become their names in the report folder, as code; other links stay.
     """
     cache: dict[str, str] = {}
+    size = len(markdown.encode())
 
     def sub(m: re.Match) -> str:
+        nonlocal size
         name = m.group(2)
         if name not in pictures:
             return m.group(0)
         if name not in cache:
             cache[name] = data_uri(thumbnail_png(pictures[name], max_width))
+        if size + len(cache[name]) > budget:
+            return (f"`{name}` (in the run's report folder; not embedded, to keep this page under "
+                    f"{budget / 1e6:.1f} MB)")
+        size += len(cache[name])
         return f"![{m.group(1)}]({cache[name]})"
 
-    embedded = _PICTURE.sub(sub, markdown)
-    return _FILE_LINK.sub(lambda m: f"`{m.group(2)}` (in the run's report folder)", embedded)
+    def link(m: re.Match) -> str:
+        text, name = m.group(1), m.group(2)
+        if name.endswith(".png") and name not in pictures:
+            return m.group(0)
+        return f"`{name}` (in the run's report folder)" if text in (name, f"`{name}`") else \
+            f"{text} (`{name}` in the run's report folder)"
+
+    return _FILE_LINK.sub(link, _IMAGE.sub(sub, markdown))

@@ -3,7 +3,7 @@ per branch the real / novel / real + novel grasps drawn as grippers (nvsgrasp.gr
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,28 +13,50 @@ from nvsgrasp.grasps import SETS, GraspSet
 from nvsgrasp.report.common import png
 
 
+def _integer_histogram(ax, v: np.ndarray) -> None:
+    """One bar per integer of ``v`` on ``ax`` (at most ~40 bars: wider ranges group neighbours)."""
+    if not len(v):
+        ax.text(0.5, 0.5, "no finished scenes", ha="center", va="center", transform=ax.transAxes)
+        return
+    lo, hi = int(v.min()), int(v.max())
+    step = max(1, int(np.ceil((hi - lo + 1) / 40)))
+    edges = np.arange(lo, hi + step + 1, step) - 0.5
+    ax.hist(v, bins=edges, color="#3b75af", edgecolor="white")
+    pad = max(1.0, (6 - (hi - lo)) / 2)  # a narrow range gets room on both sides, so bars read as bars
+    ax.set_xlim(lo - pad, hi + pad)
+
+
 def histogram_png(values: Sequence[int], title: str, xlabel: str) -> bytes:
     """Histogram of integer values over scenes, one bar per integer (as the paper's Figs. 3/4)."""
+    return histogram_grid_png({"": values}, title, xlabel)
+
+
+def histogram_grid_png(panels: Mapping[str, Sequence[int]], title: str, xlabel: str) -> bytes:
+    """One quantity's histograms over scenes, one panel per key of ``panels`` (the branches) in a grid
+    (a row of up to 3, 2 × 2 for 4), sharing the y axis (scenes); a panel's title is its key and its
+    mean (the paper's Figs. 3/4 are one such panel)."""
     from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
 
-    v = np.asarray(values, dtype=np.int64)
-    fig = Figure(figsize=(5.0, 3.2))
-    ax = fig.subplots()
-    if len(v):
-        lo, hi = int(v.min()), int(v.max())
-        step = max(1, int(np.ceil((hi - lo + 1) / 40)))  # at most ~40 bars
-        edges = np.arange(lo, hi + step + 1, step) - 0.5
-        ax.hist(v, bins=edges, color="#3b75af", edgecolor="white")
-        pad = max(1.0, (6 - (hi - lo)) / 2)  # a narrow range gets room on both sides, so bars read as bars
-        ax.set_xlim(lo - pad, hi + pad)
-    else:
-        ax.text(0.5, 0.5, "no finished scenes", ha="center", va="center", transform=ax.transAxes)
-    ax.set_title(title, fontsize=10)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel("scenes")
-    ax.yaxis.set_major_locator(MaxNLocator(integer=True))  # counts of scenes
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))  # gains are whole numbers
+    n = max(1, len(panels))
+    ncols = 2 if n == 4 else min(n, 3)
+    nrows = -(-n // ncols)
+    fig = Figure(figsize=(3.4 * ncols + 0.6 if n > 1 else 5.0, 2.6 * nrows + 0.6))
+    grid = fig.subplots(nrows, ncols, sharey=True, squeeze=False)
+    axes = grid.ravel()
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    for ax, (name, values) in zip(axes, panels.items() or [("", [])], strict=False):
+        v = np.asarray(values, dtype=np.int64)
+        _integer_histogram(ax, v)
+        if name:
+            ax.set_title(f"{name} (mean {v.mean():+.1f})" if len(v) else name, fontsize=9)
+        ax.set_xlabel(xlabel, fontsize=8)
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True))  # counts of scenes
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))  # gains are whole numbers
+    for ax in grid[:, 0]:
+        ax.set_ylabel("scenes")
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return png(fig)
 
@@ -61,7 +83,7 @@ def shown_views(views: pd.DataFrame) -> tuple[list[int], list[int]]:
 
 def render_check_png(
     view_ids: Sequence[int], rgb_pred: np.ndarray, rgb_gt: np.ndarray, depth_pred: np.ndarray, depth_gt: np.ndarray,
-    seen: np.ndarray | None = None,
+    seen: np.ndarray | None = None, kinds: Sequence[str] | None = None,
 ) -> bytes:
     """Rendered vs ground-truth colour and depth for a few views: 4 rows (render, GT, depth render, depth GT),
     and a 5th with ``seen``: the GT image with the pixels no real view observes in magenta. Depth
@@ -70,6 +92,7 @@ def render_check_png(
     Args:
         rgb_pred, rgb_gt: (K, H, W, 3) uint8. depth_pred, depth_gt: (K, H, W) float32 m (0 = none).
         seen: optional (K, H, W) bool (nvsgrasp.splat.metrics.seen_mask).
+        kinds: optional view kind per view (``real``, ``novel``), named in each column's title.
     """
     from matplotlib.figure import Figure
 
@@ -103,7 +126,7 @@ def render_check_png(
             ax.set_yticks([])
             if j == 0:
                 ax.set_ylabel(labels[i], fontsize=8)
-        axes[0, j].set_title(f"view {int(vid)}", fontsize=8)
+        axes[0, j].set_title(f"{kinds[j]} view {int(vid)}" if kinds is not None else f"view {int(vid)}", fontsize=8)
     if depth_im is not None:
         cb = fig.colorbar(depth_im, ax=axes[2:4, :].ravel().tolist(), shrink=0.9, pad=0.02)
         cb.set_label("depth, m (black: none)", fontsize=8)

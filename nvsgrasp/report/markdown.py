@@ -1,6 +1,6 @@
-"""report.md: the answer first (:func:`headline`), then the contributions, the real-view upper
-bound, the sensitivity to the paper's open choices, the histograms, the reconstruction and the
-per-scene tables (:func:`build_report`)."""
+"""report.md: the answer first (the verdict sentence and one compact table), then the contributions,
+the real-view upper bound, the sensitivity to the paper's open choices, the histograms, the
+reconstruction, one per-scene table and a bounded gallery of scenes (:func:`build_report`)."""
 
 from __future__ import annotations
 
@@ -11,9 +11,8 @@ import pandas as pd
 
 from nvsgrasp.readings import sensitivity_table
 from nvsgrasp.report.common import Report, markdown_table, n_scenes
-from nvsgrasp.report.figures import GRASP_PICTURE_LEGEND, histogram_png
+from nvsgrasp.report.figures import GRASP_PICTURE_LEGEND, histogram_grid_png
 from nvsgrasp.report.tables import (
-    CONTRIBUTION_READINGS,
     SceneResult,
     contributions_table,
     counts_table,
@@ -23,11 +22,20 @@ from nvsgrasp.report.tables import (
     upper_bound_means,
     upper_bound_table,
 )
-from nvsgrasp.report.verdict import sensitivity_markdown, verdict_sentence
+from nvsgrasp.report.verdict import answer_table, sensitivity_markdown, verdict_details, verdict_sentence
 
 #: The paper's reconstruction figures (Sec. IV-A, mean over 190 GraspNet scenes): PSNR dB, MS-SSIM,
 #: LPIPS, depth L1 read as cm (SplaTAM prints its metres × 100 as "cm"; docs/splat.md, Metrics).
 PAPER_RECONSTRUCTION = {"psnr": 30.608, "ms_ssim": 0.984, "lpips": 0.053, "depth_l1_cm": 0.105}
+
+
+#: What the report says after "LPIPS not computed" (docs/splat.md, Metrics).
+LPIPS_HOWTO = (
+    "To compute it, copy torchvision's ImageNet AlexNet checkpoint `alexnet-owt-7be5be79.pth` (from "
+    "https://download.pytorch.org/models/alexnet-owt-7be5be79.pth, on a machine that can reach it) into "
+    "`$TORCH_HOME/hub/checkpoints/` (default `~/.cache/torch/hub/checkpoints/`), or give its path with "
+    "`--set splat.render.lpips_backbone=FILE`, and run again: the render stage is computed again, as "
+    "whether the file is found is part of its key.")
 
 
 def reconstruction_markdown(results: Sequence[SceneResult], recon: pd.DataFrame) -> list[str]:
@@ -78,7 +86,7 @@ def reconstruction_markdown(results: Sequence[SceneResult], recon: pd.DataFrame)
         if "lpips_note" in r.metrics.columns:
             notes += [str(n) for n in r.metrics["lpips_note"].dropna() if str(n)]
     if notes:
-        lines += [f"LPIPS not computed: {'; '.join(dict.fromkeys(notes))}.", ""]
+        lines += [f"LPIPS not computed: {'; '.join(dict.fromkeys(notes))}. {LPIPS_HOWTO}", ""]
     elif recon["lpips"].isna().all():
         lines += ["LPIPS not computed (these render artifacts do not record why).", ""]
     seen = recon[["kind", "n_views", "psnr_seen", "depth_l1_seen", "seen_fraction"]].assign(
@@ -88,35 +96,9 @@ def reconstruction_markdown(results: Sequence[SceneResult], recon: pd.DataFrame)
              "narrowed to the GT pixels some real view observes (`seen_fraction` of them); no fit can "
              "reconstruct the others.")
     lines += [extra, "", markdown_table(seen),
-              "Every mean, SI units (depth in m; `reconstruction.parquet`):", "", markdown_table(recon)]
+              ("Every mean in SI units (depth in m), per view kind: [reconstruction.parquet](reconstruction.parquet); "
+              "per scene: [reconstruction_per_scene.parquet](reconstruction_per_scene.parquet)."), ""]
     return lines
-
-
-def headline(counts: pd.DataFrame, branches: Sequence[str], primary: str = "nms") -> str:
-    """The answer in two sentences, from the counts table (real+nvs vs real, per scene, then the mean).
-
-    First sentence: mean force-closure grasps and mean covered objects the novel views add, for
-    ``primary`` (or the first branch when it is absent) and, in brackets, the other branches.
-    Second: in how many scenes coverage grew (covered objects of real+nvs > those of real).
-    """
-    contrib = contributions_table(counts)
-    shown = [b for b in branches if b in set(contrib["branch"])]
-    if not shown:
-        return ("No scene finished, so the novel views' contribution could not be measured. "
-                "Coverage grew in none of the scenes, as none has results.")
-    main = primary if primary in shown else shown[0]
-    rest = [b for b in shown if b != main]
-    g = contrib.groupby("branch")
-    fc, cov = g["fc_gain"].mean(), g["covered_gain"].mean()
-    grew, n = (contrib["covered_gain"] > 0).groupby(contrib["branch"]).sum(), g.size()
-    others = "; ".join(f"{b}: {fc[b]:+.1f} and {cov[b]:+.1f}" for b in rest)
-    first = (f"Over {n_scenes(int(n[main]))}, adding the novel views to the real ones (real+nvs vs real) adds "
-             f"on average {fc[main]:+.1f} force-closure grasps and {cov[main]:+.1f} covered objects per scene "
-             f"with the {main} branch" + (f" ({others})" if others else "") + ".")
-    others = "; ".join(f"{b}: {int(grew[b])} of {int(n[b])}" for b in rest)
-    second = (f"Coverage grew in {int(grew[main])} of {n_scenes(int(n[main]))} with {main}"
-              + (f" ({others})" if others else "") + ".")
-    return f"{first} {second}"
 
 
 def _picture_title(name: str) -> str:
@@ -124,8 +106,8 @@ def _picture_title(name: str) -> str:
     return name.rsplit("/", 1)[-1].removesuffix(".png").replace("_", " ")
 
 
-#: The histograms per branch: (file stem, contributions column, title, x label); the paper's Figs. 3
-#: and 4 are the difference reading (docs/evaluate.md, Contributions).
+#: The histograms: (file stem, contributions column, title, x label), one figure each with a panel per
+#: branch; the paper's Figs. 3 and 4 are the difference reading (docs/evaluate.md, Contributions).
 HISTOGRAMS = (
     ("fig3_fc_gain", "fc_gain", "FC grasps added by novel views, by difference", "FC(real+nvs) − FC(real)"),
     ("fig3_fc_novel", "fc_novel", "FC grasps added by novel views, by provenance",
@@ -185,12 +167,12 @@ def upper_bound_markdown(upper: pd.DataFrame, branches: Sequence[str]) -> list[s
                                 f"{r.covered_gain_oracle:+.2f}")
         where = f"With the {r.branch} branch, over {n_scenes(int(r.n_scenes))}"
         lines += [f"{where}, the novel views recover {fc}, and {cov}.", ""]
-    lines += [markdown_table(means), "Per scene (`upper_bound.parquet`):", "", markdown_table(upper)]
+    lines += [markdown_table(means), "Per scene: [upper_bound.parquet](upper_bound.parquet).", ""]
     return lines
 
 
 def _header_lines(meta: Mapping[str, str] | None, n_finished: int, failed: Mapping[str, str]) -> list[str]:
-    """The lines under the headline: the run's facts, the scene counts and the failed scenes' errors."""
+    """The lines under the answer: the run's facts, the scene counts and the failed scenes' errors."""
     lines = [f"- {k}: `{v}`" for k, v in (meta or {}).items()]
     lines += [f"- scenes finished: {n_finished}; failed: {len(failed)}", ""]
     if failed:
@@ -200,30 +182,90 @@ def _header_lines(meta: Mapping[str, str] | None, n_finished: int, failed: Mappi
     return lines
 
 
+#: The contributions' means in report.md, one table per reading group (each at most 8 columns wide).
+CONTRIBUTION_TABLES = (
+    ("By difference (the paper's histograms)",
+     ["fc_gain", "covered_gain", "fc_collision_free_gain", "covered_collision_free_gain"]),
+    ("By provenance, and newly covered",
+     ["fc_novel", "covered_novel_only", "covered_new", "fc_collision_free_novel", "covered_collision_free_novel_only",
+      "covered_collision_free_new"]),
+)
+
+
 def _contributions_lines(contrib: pd.DataFrame, branches: Sequence[str]) -> list[str]:
     """The section of the contributions' means per branch, in every reading."""
     lines = ["## Novel-view contributions per branch (mean over scenes)", "", CONTRIBUTION_LEGEND, ""]
     if contrib.empty:
         return [*lines, "_(no finished scenes)_\n"]
-    cols = [c for c in dict.fromkeys(c for pair in CONTRIBUTION_READINGS.values() for c in pair) if c in contrib.columns]
-    mean = contrib.groupby("branch", sort=False)[cols].mean()
-    mean = mean.reindex([b for b in branches if b in mean.index]).reset_index()
-    return [*lines, markdown_table(mean)]
+    for title, cols in CONTRIBUTION_TABLES:
+        cols = [c for c in cols if c in contrib.columns]
+        mean = contrib.groupby("branch", sort=False)[cols].mean()
+        mean = mean.reindex([b for b in branches if b in mean.index]).reset_index()
+        lines += [f"{title}:", "", markdown_table(mean)]
+    return [*lines, "Per scene and branch: [contributions.parquet](contributions.parquet).", ""]
 
 
-def _visual_checks_lines(scene_figures: Mapping[str, Sequence[str]]) -> list[str]:
-    """The visual checks per scene: its PNGs shown, its .glb 3D scene linked."""
+#: Scenes whose pictures report.md shows: this many most and this many least improved (by the primary
+#: branch's FC gain); the others' pictures are named by path. Keeps report.md's UI copy bounded.
+GALLERY_EACH_END = 2
+#: Rows of the per-scene table in report.md (all of them are in contributions.parquet).
+MAX_SCENE_ROWS = 200
+
+
+def gallery_scenes(contrib: pd.DataFrame, primary: str, scenes: Sequence[str]) -> list[tuple[str, str]]:
+    """(scene, why) of the scenes whose pictures report.md shows: the :data:`GALLERY_EACH_END` with the
+    largest FC gain of ``primary`` and as many with the smallest (ties by scene id), then, when no scene
+    has ``primary``'s contributions, the first scenes of ``scenes``; each scene once."""
+    cb = contrib[(contrib["branch"] == primary) & contrib["scene"].isin(set(scenes))] if len(contrib) else contrib
+    k = GALLERY_EACH_END
+    if cb.empty:
+        return [(sid, "") for sid in sorted(scenes)[:2 * k]]
+    order = cb.sort_values(["fc_gain", "covered_gain", "scene"], ascending=[False, False, True])
+    if len(order) <= 2 * k:  # every scene is shown: no "most" or "least"
+        picks = [(r, "") for r in order.itertuples(index=False)]
+    else:
+        picks = [(r, "most improved: ") for r in order.head(k).itertuples(index=False)]
+        picks += [(r, "least improved: ") for r in order.tail(k).itertuples(index=False)]
+    return [(r.scene, f"{why}{r.fc_gain:+d} FC grasps, {r.covered_gain:+d} covered objects with {primary}")
+            for r, why in picks]
+
+
+def _visual_checks_lines(scene_figures: Mapping[str, Sequence[str]], contrib: pd.DataFrame, primary: str) -> list[str]:
+    """The visual checks: the pictures of the :func:`gallery_scenes` shown (their .glb linked), the
+    other scenes named with the folder their pictures are in."""
     if not scene_figures:
         return []
     lines = ["## Visual checks", "", GRASP_PICTURE_LEGEND, ""]
-    for sid in sorted(scene_figures):
-        lines += [f"### Scene {sid}", ""]
+    shown = gallery_scenes(contrib, primary, list(scene_figures))
+    for sid, why in shown:
+        lines += [f"### Scene {sid}" + (f" ({why})" if why else ""), ""]
         for n in scene_figures[sid]:
             if n.endswith(".glb"):  # a 3D scene: a link (any glTF viewer; `nvsgrasp show` for other sets)
                 lines += [f"3D scene (objects, real-view cloud, grippers of nms / real+nvs): [{n}]({n})", ""]
             else:
                 lines += [f"![{_picture_title(n)}]({n})", ""]
+    rest = sorted(set(scene_figures) - {sid for sid, _ in shown})
+    if rest:
+        names = sorted({n.rsplit("/", 1)[-1] for sid in rest for n in scene_figures[sid]})
+        lines += [(f"The pictures of the other {len(rest)} scene(s) are in the report folder under "
+                  f"`scenes/<scene>/` ({', '.join(f'`{n}`' for n in names)}): {', '.join(rest)}."), ""]
     return lines
+
+
+def _per_scene_lines(contrib: pd.DataFrame, primary: str) -> list[str]:
+    """One row per scene for ``primary``: FC grasps and covered objects of real and real+nvs and the
+    gains (at most :data:`MAX_SCENE_ROWS` rows; every scene and branch in the Parquet files)."""
+    lines = [f"## Per scene ({primary} branch)", ""]
+    cb = contrib[contrib["branch"] == primary] if len(contrib) else contrib
+    if cb.empty:
+        return [*lines, "_(no finished scenes)_", ""]
+    cols = ["scene", "n_fc_real", "n_fc_real_nvs", "fc_gain", "n_covered_real", "n_covered_real_nvs",
+            "covered_gain", "n_objects"]
+    shown = cb[cols].sort_values("scene").head(MAX_SCENE_ROWS)
+    more = (f" The table shows the first {MAX_SCENE_ROWS} of {len(cb)} scenes." if len(cb) > MAX_SCENE_ROWS else "")
+    return [*lines, markdown_table(shown),
+            ("Every branch: [contributions.parquet](contributions.parquet); every set's counts: "
+            f"[counts.parquet](counts.parquet).{more}"), ""]
 
 
 def build_report(
@@ -239,13 +281,20 @@ def build_report(
 ) -> Report:
     """Tables, histogram PNGs and report.md for the finished scenes; failed scenes are named.
 
+    report.md opens with the answer (:func:`~nvsgrasp.report.verdict.verdict_sentence`: one sentence),
+    the compact table per branch (:func:`~nvsgrasp.report.verdict.answer_table`) and the paragraph on
+    the base reading; then the run's facts, the contributions, the upper bound, the sensitivity
+    section, the histograms (one figure per quantity, the branches as panels), the reconstruction,
+    one per-scene table and the visual checks of a few scenes (:func:`gallery_scenes`). Its tables are
+    at most 8 columns wide; the full tables are the Parquet files it links.
+
     Args:
         results: finished scenes. failed: scene id -> error text.
         branches: post-processing branches, in display order.
         meta: extra lines for the header (dataset, profile, run key).
         scene_figures: scene -> relative names of its visual checks, in that order: PNGs (shown) and
             .glb 3D scenes (linked).
-        primary: the branch the opening sentences speak of first (:func:`headline`).
+        primary: the branch the answer speaks of (the first testable branch when it is absent).
         readings: (fc_mode, widths, real_source) -> the finished scenes under that reading
             (nvsgrasp.readings), the base reading (``results``) included; None = ``results`` alone.
         base: the reading ``results`` are (its key in ``readings``).
@@ -263,7 +312,12 @@ def build_report(
     yields = per_view_yield_table(results, counts)
     figures = _histograms(contrib, branches)
 
-    lines = [f"# {title}", "", verdict_sentence(sens, primary, base), "", headline(counts, branches, primary), ""]
+    lines = [f"# {title}", "", verdict_sentence(sens, primary, base), ""]
+    answer = answer_table(sens, contrib, branches, base)
+    if len(answer):
+        lines += [markdown_table(answer)]
+    details = verdict_details(sens, primary, base)
+    lines += [details, ""] if details else []
     lines += _header_lines(meta, len(results), failed)
     lines += _contributions_lines(contrib, branches)
     lines += _yield_lines(yields, branches)
@@ -272,17 +326,16 @@ def build_report(
         lines += ["### With G_real from the camera's images (`detect.real_source = dataset`)", "",
                   ("The same upper bound when the real views' grasps come from the camera's own images, as a "
                    "robot would detect them, instead of the splat's renders there (the paper's G_real):"), "",
-                  markdown_table(upper_bound_means(camera_upper, branches)), ""]
+                  markdown_table(upper_bound_means(camera_upper, branches)),
+                  "Per scene: [upper_bound_camera.parquet](upper_bound_camera.parquet).", ""]
     lines += sensitivity_markdown(sens, branches)
-    lines += ["## Histograms (paper Figs. 3 and 4): by difference, by provenance, newly covered", ""]
-    for b in branches:
-        lines.append(" ".join(f"![{what}, {b}]({fig}_{b}.png)" for fig, col, what, _ in HISTOGRAMS
-                              if f"{fig}_{b}.png" in figures))
-    lines.append("")
+    lines += ["## Histograms (paper Figs. 3 and 4): by difference, by provenance, newly covered", "",
+              "One figure per quantity, one panel per branch.", ""]
+    lines += [f"![{what}]({fig}.png)\n" for fig, _col, what, _ in HISTOGRAMS if f"{fig}.png" in figures]
     lines += ["", *reconstruction_markdown(results, recon)]
-    lines += ["## Contributions per scene", "", markdown_table(contrib)]
-    lines += ["## Counts per scene, branch and set", "", markdown_table(counts)]
-    lines += _visual_checks_lines(scene_figures or {})
+    lines += _per_scene_lines(contrib, primary if primary in set(contrib.get("branch", [])) else
+                              next(iter(branches), primary))
+    lines += _visual_checks_lines(scene_figures or {}, contrib, primary)
     tables = {"counts": counts, "contributions": contrib, "reconstruction": recon,
               "reconstruction_per_scene": recon_scene, "sensitivity": sens, "upper_bound": upper,
               "per_view_yield": yields}
@@ -292,13 +345,13 @@ def build_report(
 
 
 def _histograms(contrib: pd.DataFrame, branches: Sequence[str]) -> dict[str, bytes]:
-    """The histograms of :data:`HISTOGRAMS` per branch (those whose column the contributions table has)."""
+    """One figure per quantity of :data:`HISTOGRAMS` (whose column the contributions table has), a panel
+    per branch."""
     figures: dict[str, bytes] = {}
-    for b in branches:
-        cb = contrib[contrib["branch"] == b]
-        for fig, col, what, xlabel in HISTOGRAMS:
-            if col in contrib.columns:
-                figures[f"{fig}_{b}.png"] = histogram_png(cb[col].tolist(), f"{what} ({b})", xlabel)
+    for fig, col, what, xlabel in HISTOGRAMS:
+        if col in contrib.columns:
+            panels = {b: contrib.loc[contrib["branch"] == b, col].tolist() for b in branches}
+            figures[f"{fig}.png"] = histogram_grid_png(panels, what, xlabel)
     return figures
 
 

@@ -88,8 +88,10 @@ def scene_pictures(a: SceneArtifacts, branches: Sequence[str], glb_branch: str, 
     images = a.dataset_images(check)
     if images is not None:
         idx = _render_index(a, check)
+        kind = dict(zip(views["view_id"].astype(int), views["kind"].astype(str), strict=True))
         out[f"scenes/{a.scene}/render_vs_dataset.png"] = render_check_png(
-            check, r["rgb"][idx], images[0], r["depth"][idx], images[1], seen=r["seen"][idx] if "seen" in r else None)
+            check, r["rgb"][idx], images[0], r["depth"][idx], images[1], seen=r["seen"][idx] if "seen" in r else None,
+            kinds=[kind[v] for v in check])
     real = views[views["kind"] == "real"].iloc[0]
     vid = int(real["view_id"])
     first = a.dataset_images([vid])

@@ -1,6 +1,6 @@
 """End to end with the real thing (docs/flow.md, Tests): Prefect server on a free loopback port,
 a process work pool, `prefect deploy` from deployment.yaml, a worker, `prefect deployment run
-'nvs-grasp/local'` on a tiny synthetic dataset; then run.json, every artifact's manifest and
+'nvs-grasp/run'` on a tiny synthetic dataset; then run.json, every artifact's manifest and
 payload, the report and the Prefect artifacts (through the REST API) are checked, and every
 process the test started is stopped by its PID (why: docs/flow.md, Tests).
 """
@@ -107,14 +107,14 @@ def test_deployment_run_completes(prefect_stack):
     r = cli("work-pool", "create", "local", "--type", "process")
     assert r.returncode == 0, r.stdout + r.stderr
     r = cli("deploy", "--prefect-file", "deployment.yaml", "--all")
-    assert r.returncode == 0 and "nvs-grasp/local" in r.stdout, r.stdout + r.stderr
-    dep = _get(f"{api}/deployments/name/nvs-grasp/local")
+    assert r.returncode == 0 and "nvs-grasp/run" in r.stdout, r.stdout + r.stderr
+    dep = _get(f"{api}/deployments/name/nvs-grasp/run")
     assert dep["parameters"] == {"dataset": "synthetic", "profile": "demo", "num_scenes": 3, "artifacts": "./artifacts"}
     assert str(ROOT) in json.dumps(dep["pull_steps"])  # PROJECT_ROOT was substituted
     st["spawn"]("worker", "worker", "start", "--pool", "local")
 
     artifacts = st["tmp"] / "artifacts"
-    r = cli("deployment", "run", "nvs-grasp/local", "--watch", "--watch-timeout", "400",
+    r = cli("deployment", "run", "nvs-grasp/run", "--watch", "--watch-timeout", "400",
             "-p", "profile=smoke", "-p", "num_scenes=1", "-p", f"artifacts={artifacts}", timeout=460)
     worker_log = st["logs"]["worker"].read_text()[-4000:]
     assert r.returncode == 0, r.stdout + r.stderr + worker_log
@@ -143,28 +143,30 @@ def test_deployment_run_completes(prefect_stack):
     assert set(counts["set"]) == {"real", "nvs", "real+nvs", "oracle", "real+oracle"}  # dataset views: G_oracle
     assert (counts["n_fc"] > 0).all() and (counts["n_covered"] > 0).all()  # the smoke profile finds real grasps
     assert len(pd.read_parquet(rdir / "contributions.parquet")) == len(BRANCHES)
-    for b in BRANCHES:
-        assert (rdir / f"fig3_fc_gain_{b}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-        assert (rdir / f"fig4_covered_gain_{b}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for fig in ("fig3_fc_gain.png", "fig4_covered_gain.png"):
+        assert (rdir / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
-    # Prefect artifacts of this flow run, through the REST API
-    found = _post(f"{api}/artifacts/filter", {"artifacts": {"flow_run_id": {"any_": [run_id]}}})
+    # Prefect artifacts of this flow run, through the REST API, in the order the UI gets them (the API's
+    # default sort, descending id): the report first, then the scenes table and the progress bar, all of
+    # the flow run itself (no task run's), and no image artifact repeating a picture of the report
+    found = _post(f"{api}/artifacts/filter", {"artifacts": {"flow_run_id": {"any_": [run_id]},
+                                                            "type": {"not_any_": ["result"]}}})
     by_key = {a["key"]: a for a in found if a.get("key")}
-    for key in ("nvs-grasp-progress", "nvs-grasp-scenes", "nvs-grasp-report", *(f"fig3-fc-gain-{b}" for b in BRANCHES),
-                *(f"fig4-covered-gain-{b}" for b in BRANCHES)):
-        assert key in by_key, sorted(by_key)
+    assert found[0]["key"] == "nvs-grasp-report" and len(found) == 3, [(a["key"], a["type"]) for a in found]
+    assert set(by_key) == {"nvs-grasp-report", "nvs-grasp-scenes", "nvs-grasp-progress"}
+    assert all(a["task_run_id"] is None for a in found)
     assert by_key["nvs-grasp-progress"]["type"] == "progress" and float(by_key["nvs-grasp-progress"]["data"]) == 100.0
-    assert by_key["fig3-fc-gain-raw"]["data"].startswith("data:image/png;base64,")
     assert "data:image/png;base64," in by_key["nvs-grasp-report"]["data"]
+    assert len(by_key["nvs-grasp-report"]["data"].encode()) < 5_000_000
     rows = by_key["nvs-grasp-scenes"]["data"]
     rows = json.loads(rows) if isinstance(rows, str) else rows
     assert rows[0]["scene"] == "0000" and rows[0]["status"] == "completed"
 
     # The sweep deployment on the same store: its M = 3 fit is the run's, so only N = 2 is new work.
-    dep = _get(f"{api}/deployments/name/nvs-grasp-sweep/local")
+    dep = _get(f"{api}/deployments/name/nvs-grasp-sweep/sweep")
     assert dep["parameters"]["grid"] == "demo" and dep["parameters"]["num_scenes"] == 2
     grid = json.dumps({"num_real": [3], "num_novel": [0, 2], "strategies": ["dataset", "random"]})
-    r = cli("deployment", "run", "nvs-grasp-sweep/local", "--watch", "--watch-timeout", "400",
+    r = cli("deployment", "run", "nvs-grasp-sweep/sweep", "--watch", "--watch-timeout", "400",
             "-p", "profile=smoke", "-p", "num_scenes=1", "-p", f"grid={grid}", "-p", f"artifacts={artifacts}",
             timeout=460)
     assert r.returncode == 0, r.stdout + r.stderr + st["logs"]["worker"].read_text()[-4000:]
@@ -178,6 +180,8 @@ def test_deployment_run_completes(prefect_stack):
     sdir = Path(sweep["report"]).parent
     assert (sdir / "fc_added_vs_n.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(pd.read_parquet(sdir / "upper_bound.parquet"))
-    found = _post(f"{api}/artifacts/filter", {"artifacts": {"flow_run_id": {"any_": [sweep_id]}}})
-    report = next(a for a in found if a.get("key") == "nvs-grasp-sweep-report")
-    assert "data:image/png;base64," in report["data"]
+    found = _post(f"{api}/artifacts/filter", {"artifacts": {"flow_run_id": {"any_": [sweep_id]},
+                                                            "type": {"not_any_": ["result"]}}})
+    report = found[0]  # the newest of the sweep's flow run: its report, of the flow run itself; no image artifact
+    assert report["key"] == "nvs-grasp-sweep-report" and report["task_run_id"] is None, [a["key"] for a in found]
+    assert "data:image/png;base64," in report["data"] and not any(a["type"] == "image" for a in found)

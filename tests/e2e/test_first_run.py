@@ -61,6 +61,28 @@ def _wait_for(text: str, log: Path, proc: subprocess.Popen, timeout: float = 150
     raise AssertionError(f"{text!r} not printed within {timeout} s:\n{log.read_text()[-3000:]}")
 
 
+def _command_log(output: Path) -> Path | None:
+    """The log file the command named on stderr (``log: <path> (Prefect's own lines; ...)``), if it has yet."""
+    for line in output.read_text(errors="replace").splitlines():
+        if line.startswith("log: ") and " (Prefect's own lines" in line:
+            return Path(line[len("log: "):line.index(" (Prefect's own lines")])
+    return None
+
+
+def _wait_for_flow_start(output: Path, proc: subprocess.Popen, timeout: float) -> bool:
+    """Wait until Prefect logged "Beginning flow run" (its server answered and the flow began), in the
+    log file the command names in ``output``; False if the command ended first."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            return False
+        log = _command_log(output)
+        if log is not None and log.exists() and "Beginning flow run" in log.read_text(errors="replace"):
+            return True
+        time.sleep(0.5)
+    raise AssertionError(f"the flow did not start within {timeout} s:\n{output.read_text()[-3000:]}")
+
+
 def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores):
     """Both cores are busy from the start until the flow begins, past the server's start and
     database migration (what timed out); then the loops stop, so the rest of the run costs what it costs.
@@ -73,7 +95,7 @@ def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores):
                                  str(tmp_path / "artifacts")], cwd=ROOT, env=_fresh_env(home, cache), stdout=out_fh,
                                 stderr=err_fh, text=True)
     try:
-        _wait_for("Beginning flow run", err_log, proc)
+        _wait_for_flow_start(err_log, proc, 1500)
         assert all(p.poll() is None for p in busy_cores)  # the cores really were busy until then
         for p in busy_cores:
             p.kill()
@@ -88,13 +110,29 @@ def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores):
     assert list((tmp_path / "artifacts").glob("runs/*/run.json")), out[-3000:]
     # stderr is a file here, so the progress comes as plain lines
     stderr = err_log.read_text()
-    assert "scene 0000: splat" in stderr and "scene 0000 finished — scenes 1/1 finished" in stderr, stderr[-3000:]
+    assert "scene 0000: splat" in stderr and "scene 0000 finished — stages 14/14 (100 %) · scenes 1/1 finished" in stderr, \
+        stderr[-3000:]
     # the temporary server is named as such, with no "View at" link to a UI it does not serve
     assert "Prefect: a temporary server at http://127.0.0.1:" in stderr and "View at" not in out, stderr[-3000:]
+    # Prefect's own lines went to the log file under the artifact root, named first on stderr, not here
+    log = _command_log(err_log)
+    assert log is not None and log.parent == tmp_path / "artifacts" / "logs", stderr[-3000:]
+    lines = stderr.splitlines()
+    named = lines.index(f"log: {log} (Prefect's own lines; --verbose shows them here)")
+    assert named < min(i for i, ln in enumerate(lines) if "Prefect: a temporary server" in ln), stderr[-3000:]
+    for prefect_line in ("Beginning flow run", "Created task run", "Finished in state", "computed artifact"):
+        assert prefect_line not in out, (prefect_line, out[-3000:])
+    logged = log.read_text()
+    assert all(t in logged for t in ("Beginning flow run", "Finished in state Completed()", "computed artifact")), \
+        logged[-3000:]
+    # the progress counts stages: 14 per scene, the last line at all of them
+    assert "scene 0000: splat — stages " in stderr and "done — stages 14/14 (100 %) · scenes 1/1 finished" in stderr, \
+        stderr[-3000:]
     # the final block repeats the report's headline once, then each path once
     stdout = out_log.read_text()
-    assert "Verdict over 1 scene" in stdout and "**" not in stdout, stdout[-3000:]
+    assert "Over 1 scene, the paper's conclusion that novel views add" in stdout and "**" not in stdout, stdout[-3000:]
     assert stdout.count("run.json:") == 1 and stdout.count("report.md") == 1, stdout[-3000:]
+    assert stdout.splitlines()[-1] == f"log:      {log}", stdout[-3000:]
     assert [p.name for p in cache.iterdir()] == [_db_template().name]  # kept for the next new home
 
 
@@ -133,14 +171,9 @@ def test_a_new_home_starts_from_the_template(tmp_path, monkeypatch):
 
 def _descendants_when_flow_started(proc: subprocess.Popen, log: Path, timeout: float = 600) -> list[psutil.Process]:
     """Wait until the flow has begun (so its server answered), then list every process below ``proc``."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise AssertionError(f"run exited early ({proc.returncode}):\n{log.read_text()[-3000:]}")
-        if "Beginning flow run" in log.read_text(errors="replace"):
-            return psutil.Process(proc.pid).children(recursive=True)
-        time.sleep(0.5)
-    raise AssertionError(f"the flow did not start within {timeout} s:\n{log.read_text()[-3000:]}")
+    if not _wait_for_flow_start(log, proc, timeout):
+        raise AssertionError(f"run exited early ({proc.returncode}):\n{log.read_text()[-3000:]}")
+    return psutil.Process(proc.pid).children(recursive=True)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["kill-9", "sigterm"])

@@ -1,7 +1,7 @@
 """The deployment on the pieces of a real installation (docs/flow.md, "On real machines"): a PostgreSQL
 server (initdb in a temporary folder, pg_ctl on a free loopback port), a Prefect server on it, a
 Dask cluster (``dask scheduler`` + two ``dask worker``), a process work pool, ``prefect deploy`` of
-deployment.yaml, a worker, and ``prefect deployment run 'nvs-grasp/local'`` of two smoke scenes
+deployment.yaml, a worker, and ``prefect deployment run 'nvs-grasp/run'`` of two smoke scenes
 with ``run.task_runner = "dask"``. Checked: the flow run is Completed (in the API and in Postgres's
 own ``flow_run`` table), run.json lists two completed scenes, and the stages ran on the Dask
 workers. PostgreSQL's binaries are required, not optional: without them the test fails and says
@@ -105,12 +105,12 @@ def test_deployment_on_postgres_and_dask(postgres, tmp_path):
             r = cli("work-pool", "create", "local", "--type", "process")
             assert r.returncode == 0, r.stdout + r.stderr
             r = cli("deploy", "--prefect-file", "deployment.yaml", "--all")
-            assert r.returncode == 0 and "nvs-grasp/local" in r.stdout, r.stdout + r.stderr
+            assert r.returncode == 0 and "nvs-grasp/run" in r.stdout, r.stdout + r.stderr
             procs.spawn("worker", [*PREFECT, "worker", "start", "--pool", "local"], env=env)
 
             artifacts = tmp_path / "artifacts"
             config = {"run": {"task_runner": "dask", "dask_address": cl["address"]}}
-            r = cli("deployment", "run", "nvs-grasp/local", "--watch", "--watch-timeout", "600",
+            r = cli("deployment", "run", "nvs-grasp/run", "--watch", "--watch-timeout", "600",
                     "-p", "profile=smoke", "-p", "num_scenes=2", "-p", f"artifacts={artifacts}",
                     "-p", f"config={json.dumps(config)}", timeout=660)
             assert r.returncode == 0, r.stdout + r.stderr + procs.log("worker", 6000)

@@ -108,10 +108,9 @@ def test_base_run_outputs(base, smoke_dataset):
     assert len(rep["contributions"]) == 2 * len(BRANCHES)
     assert {"all", "real", "novel"} <= set(rep["reconstruction"]["kind"])
     rdir = Path(result["report_dir"])
-    for b in BRANCHES:
-        for fig in (f"fig3_fc_gain_{b}.png", f"fig4_covered_gain_{b}.png"):
-            assert (rdir / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-            assert fig in rep["report.md"]
+    for fig in ("fig3_fc_gain.png", "fig4_covered_gain.png"):  # one figure each, a panel per branch
+        assert (rdir / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert fig in rep["report.md"]
     for sid in ("0000", "0001"):
         assert (rdir / "scenes" / sid / "render_vs_dataset.png").read_bytes()[:4] == b"\x89PNG"
         assert (rdir / "scenes" / sid / "grasps_nms.png").read_bytes()[:4] == b"\x89PNG"

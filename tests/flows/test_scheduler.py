@@ -181,3 +181,39 @@ def test_the_reduce_runs_unless_the_disk_is_full_and_a_full_disk_in_it_is_record
     assert sched.unless_disk_full(lambda: (_ for _ in ()).throw(full)) is None and sched.disk_full is full
     called = []
     assert sched.unless_disk_full(lambda: called.append(1)) is None and not called  # full: not run at all
+
+
+def test_progress_is_counted_in_stages_after_every_finished_task(pool):
+    """``stage_counts`` and ``on_stage``: the count moves as each task finishes, not only when an
+    item does; a failed item counts its remaining stages done, and so do the dropped items."""
+    from flows import progress
+
+    class Recorder(progress.RunObserver):
+        def __init__(self) -> None:
+            self.seen: list[tuple[str, object]] = []
+
+        def stages(self, done, planned):
+            self.seen.append(("stages", (done, planned)))
+
+        def scene_finished(self, scene, failed):
+            self.seen.append(("finished", scene))
+
+    g = ToyGraph(pool, fail={("s1", "b"): RuntimeError("bad input in s1")})
+    sched = Scheduler(g, max_in_flight=1)
+    for i in range(3):
+        sched.add(f"s{i}", f"s{i}", f"s{i}")
+    assert sched.stage_counts(3) == (0, 12)  # 3 items × 4 stages
+    reported: list[tuple[int, int]] = []
+    rec = Recorder()
+    with progress.observing(rec):
+        sched.run(total=3, on_stage=lambda done, planned: reported.append((done, planned)))
+    # one report per finished task (s0: 4, s1: 2, s2: 4); s1's failure at b counts its c1 and c2 done
+    assert reported == [(1, 12), (2, 12), (3, 12), (4, 12), (5, 12), (8, 12), (9, 12), (10, 12), (11, 12), (12, 12)]
+    assert sched.stage_counts(3) == (12, 12)
+    # the observer saw the stages move before the first item finished, and reach the end
+    first = rec.seen.index(("finished", "s0"))
+    assert [v for kind, v in rec.seen[:first] if kind == "stages"] == [(0, 12), (1, 12), (2, 12), (3, 12), (4, 12)]
+    assert [v for kind, v in rec.seen if kind == "stages"][-1] == (12, 12)
+    # items of the total that will never be added (a failed scene's readings) count their stages done
+    sched.dropped = 1
+    assert sched.stage_counts(4) == (16, 16)

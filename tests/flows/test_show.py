@@ -85,20 +85,25 @@ def test_the_report_has_a_3d_scene_for_every_finished_scene(run):
 def test_report_opens_with_the_answer_from_the_counts(run):
     md = (run["report"] / "report.md").read_text()
     counts = pd.read_parquet(run["report"] / "counts.parquet")
-    verdict, first = [line for line in md.splitlines() if line.strip()][1:3]
-    assert verdict.startswith("**Verdict over 1 scene:") and md.index(first) < md.index("|")  # before any table
-    assert first == rp.headline(counts, list(BRANCHES), "nms")
+    first, head = [line for line in md.splitlines() if line.strip()][1:3]
+    assert first.startswith("**Over 1 scene, the paper's conclusion") and md.index(first) < md.index("|")
+    assert "is inconclusive** under the base reading (nms branch)" in first  # 1 scene cannot reach 5 %
+    assert head.startswith("| branch | FC grasps added / scene [95 %] | objects added / scene [95 %] |")
+    lines = md.splitlines()
+    start = lines.index(head) + 2
+    table = lines[start:start + next(i for i, line in enumerate(lines[start:]) if not line.startswith("|"))]
+    rows = {line.split("|")[1].strip(): line for line in table}
+    assert set(rows) == set(BRANCHES)
     wide = counts.pivot_table(index=["scene", "branch"], columns="set", values=["n_fc", "n_covered"])
     for b in BRANCHES:
         w = wide.xs(b, level="branch")
         fc_gain = float((w[("n_fc", "real+nvs")] - w[("n_fc", "real")]).mean())
         cov_gain = float((w[("n_covered", "real+nvs")] - w[("n_covered", "real")]).mean())
         grew = int((w[("n_covered", "real+nvs")] > w[("n_covered", "real")]).sum())
+        assert f"| {fc_gain:+.1f} [{fc_gain:+.1f}, {fc_gain:+.1f}] | {cov_gain:+.2f} " in rows[b], rows[b]
+        assert f"| {grew} of 1 scene |" in rows[b]
         if b == "nms":
-            assert f"average {fc_gain:+.1f} force-closure grasps and {cov_gain:+.1f} covered objects" in first
-            assert f"Coverage grew in {grew} of 1 scene with nms" in first
-        else:
-            assert f"{b}: {fc_gain:+.1f} and {cov_gain:+.1f}" in first and f"{b}: {grew} of 1" in first
+            assert f"real+nvs has {fc_gain:+.1f} force-closure grasps per scene more than real" in first
 
 
 def test_markdown_artifact_embeds_every_picture(run):
@@ -119,6 +124,15 @@ def test_markdown_artifact_embeds_every_picture(run):
         arts = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=["nvs-grasp-report"])))
     mine = [a for a in arts if a.description == f"report.md of run {run['doc']['run_key']}"]
     assert mine and mine[-1].data == ui
+    assert mine[-1].flow_run_id is not None and mine[-1].task_run_id is None  # the flow run's, not the reduce's
+    # first in the flow run's Artifacts tab: the UI lists them as the API returns them unsorted (by descending id)
+    from prefect.client.schemas.filters import ArtifactFilterFlowRunId
+
+    with get_client(sync_client=True) as client:
+        listed = client.read_artifacts(artifact_filter=ArtifactFilter(
+            flow_run_id=ArtifactFilterFlowRunId(any_=[mine[-1].flow_run_id])))
+    assert listed[0].key == "nvs-grasp-report" and len(listed) == 3, [a.key for a in listed]
+    assert {a.key for a in listed} == {"nvs-grasp-report", "nvs-grasp-scenes", "nvs-grasp-progress"}
 
 
 def test_show_writes_a_glb_of_the_scene(run, tmp_path, capsys):
@@ -290,8 +304,8 @@ def test_readings_share_the_cache_and_fill_the_sensitivity_table(run):
     assert set(sens.loc[sens.testable, "verdict"]) == {"inconclusive"}  # one scene cannot decide anything
     c = verdict_counts(sens)
     md = (run["report"] / "report.md").read_text()
-    assert (f"**Verdict over 1 scene: the paper's conclusion holds under 0 of {c['testable']} testable readings, does "
-            f"not hold under 0 and is inconclusive under {c['testable']}**") in md
+    assert (f"Over all {c['testable']} testable readings (the section on the paper's open choices) the conclusion "
+            f"holds under 0, does not hold under 0 and is inconclusive under {c['testable']};") in md
     assert (run["report"] / "upper_bound_camera.parquet").is_file() and "With G_real from the camera's images" in md
     yields = pd.read_parquet(run["report"] / "per_view_yield.parquet")
     assert set(yields["branch"]) == set(BRANCHES) and (yields["n_real_views"] == 3).all()
