@@ -45,7 +45,7 @@ from storage import ArtifactRef, ArtifactStore, make_run_key, write_run
 from storage.runs import list_runs, read_run
 from storage.store import DiskFull, is_disk_full, mib
 from tasks.common import SceneInput, logger
-from tasks.reduce import publish_run, reduce_task, write_report
+from tasks.reduce import create_listed_after, publish_run, reduce_task, write_report
 
 
 class ScenesFailed(RunFailed):
@@ -109,10 +109,10 @@ def _run(plan: RunPlan, lost: contextlib.ExitStack) -> Scheduler:
         sched = Scheduler.for_stages(runner, plan.store.root, plan.inputs, plan.branches,
                                      plan.cfg.run.max_scenes_in_flight)
         planned = sched.stage_counts(plan.n_items)[1]
-        ui_progress = create_progress_artifact(
+        ui_progress = create_listed_after(lambda: create_progress_artifact(
             progress=0.0, key="nvs-grasp-progress",
             description=f"stages done of {planned} planned ({len(plan.inputs)} scene(s) × {1 + len(plan.readings)} "
-                        f"reading(s) × {len(sched.names)} stages; cached stages count when found), run {plan.run_key}")
+                        f"reading(s) × {len(sched.names)} stages; cached stages count when found), run {plan.run_key}"))
         lost.enter_context(sched.records_on_server_lost(plan.store, lambda: _run_doc(plan, sched, None), write_run))
         for scene in plan.inputs:
             sched.add(scene, scene, plan.cfg)

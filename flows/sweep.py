@@ -43,6 +43,7 @@ from storage import ArtifactStore
 from storage.sweeps import make_sweep_key, write_sweep
 from tasks.common import SceneInput, logger
 from tasks.plan import Planned, computed_since, fingerprint_of, item_keys, plan_counts, plan_text
+from tasks.reduce import create_listed_after
 from tasks.stages import DETECT_VIEW
 from tasks.sweep_reduce import publish_sweep, sweep_reduce_task
 
@@ -115,9 +116,9 @@ def _announce(plan: SweepPlan) -> None:
     plan_msg = (f"sweep {plan.sweep_key}: {n_points} grid point(s) x {len(plan.inputs)} scene(s) = "
                 f"{n_points * len(plan.inputs)} runs of the stage graph; artifacts:\n{plan_text(plan.plan)}")
     progress.current().note(plan_msg)
-    create_table_artifact(key="nvs-grasp-sweep-plan", description=plan_msg.splitlines()[0],
-                          table=[{"artifacts": k, **c, "to compute": c["needed"] - c["cached"]}
-                                 for k, c in plan.plan.items()])
+    create_listed_after(lambda: create_table_artifact(
+        key="nvs-grasp-sweep-plan", description=plan_msg.splitlines()[0],
+        table=[{"artifacts": k, **c, "to compute": c["needed"] - c["cached"]} for k, c in plan.plan.items()]))
 
 
 def _run(plan: SweepPlan, lost: contextlib.ExitStack) -> Scheduler:

@@ -8,6 +8,8 @@ Pure functions on arrays and meshes; the caller reads the artifacts and writes t
   evaluation outcome, nvsgrasp.gripper); :func:`scene_glb` encodes it as binary glTF.
 * :func:`project_grippers` gives the camera-facing gripper triangles of a set of grasps in pixel
   coordinates, far to near, for drawing over an image (the report's grasp pictures).
+* :func:`score_colors` colours grasps by score (``nvsgrasp detect --rgbd``'s picture and .glb) where
+  no evaluation outcome exists.
 """
 
 from __future__ import annotations
@@ -29,10 +31,31 @@ from nvsgrasp.gripper import (
     gripper_vertices,
 )
 
-__all__ = ["OBJECT_COLOR", "ProjectedTriangles", "fuse_views", "grasp_scene", "project_grippers", "scene_glb"]
+__all__ = ["OBJECT_COLOR", "SCORE_CMAP", "ProjectedTriangles", "fuse_views", "grasp_scene", "project_grippers",
+           "scene_glb", "score_colors"]
 
 #: RGBA of the object meshes in the glTF scene (neutral grey, so that the grasp colours stand out).
 OBJECT_COLOR = (170, 170, 175, 255)
+#: The matplotlib colour map of :func:`score_colors` (viridis: dark blue = low, yellow = high;
+#: perceptually uniform and readable in grey and by colour-blind readers).
+SCORE_CMAP = "viridis"
+
+
+def score_colors(score: np.ndarray, vmin: float | None = None, vmax: float | None = None) -> np.ndarray:
+    """(N, 4) uint8 RGBA of each grasp's score on :data:`SCORE_CMAP`, ``vmin`` → 0 and ``vmax`` → 1.
+
+    ``vmin`` / ``vmax`` default to the scores' range; scores outside are clipped; with no range
+    (all scores equal) every grasp gets the top colour.
+    """
+    from matplotlib import colormaps
+
+    s = np.asarray(score, np.float64).reshape(-1)
+    if len(s) == 0:
+        return np.zeros((0, 4), np.uint8)
+    lo = float(np.nanmin(s)) if vmin is None else float(vmin)
+    hi = float(np.nanmax(s)) if vmax is None else float(vmax)
+    t = np.clip((s - lo) / (hi - lo), 0.0, 1.0) if hi > lo else np.ones_like(s)
+    return np.round(colormaps[SCORE_CMAP](np.nan_to_num(t, nan=0.0)) * 255).astype(np.uint8)
 
 
 def fuse_views(
@@ -74,7 +97,7 @@ def fuse_views(
 def grasp_scene(
     objects: Sequence[Any], grasps: GraspSet, fc: np.ndarray, collision: np.ndarray | None = None,
     cloud_points: np.ndarray | None = None, cloud_colors: np.ndarray | None = None,
-    shape: GripperShape = DEFAULT_SHAPE,
+    shape: GripperShape = DEFAULT_SHAPE, grasp_rgba: np.ndarray | None = None,
 ):
     """A ``trimesh.Scene`` of the objects, the cloud and the grasps' grippers, in the scene frame.
 
@@ -86,6 +109,8 @@ def grasp_scene(
             nvsgrasp.gripper.grasp_colors(fc, collision).
         fc: (N,) bool. collision: (N,) bool or null per grasp, or None.
         cloud_points, cloud_colors: optional (P, 3) float m / (P, 3) uint8: node ``cloud``.
+        grasp_rgba: optional (N, 4) uint8 colour per grasp (e.g. :func:`score_colors`) instead of
+            the outcome colours of ``fc`` and ``collision``.
     """
     import trimesh
 
@@ -105,7 +130,8 @@ def grasp_scene(
             colors = np.concatenate([c, np.full((len(c), 1), 255, np.uint8)], axis=1)
         scene.add_geometry(trimesh.PointCloud(np.asarray(cloud_points, np.float64), colors=colors),
                            node_name="cloud", geom_name="cloud")
-    for i, mesh in enumerate(gripper_meshes(grasps, grasp_colors(fc, collision), shape)):
+    rgba = grasp_colors(fc, collision) if grasp_rgba is None else np.asarray(grasp_rgba, np.uint8)
+    for i, mesh in enumerate(gripper_meshes(grasps, rgba, shape)):
         scene.add_geometry(mesh, node_name=f"grasp_{i}", geom_name=f"grasp_{i}")
     return scene
 

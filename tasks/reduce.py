@@ -67,14 +67,7 @@ def write_report(
         and ``pictures`` (every PNG of the report, relative name -> bytes).
     """
     store = ArtifactStore(artifacts)
-    report_key = hash_key({
-        "version": REPORT_VERSION, "branches": list(branches), "meta": dict(meta or {}), "failed": dict(failed),
-        "completed": {s: {st: r.key for st, r in refs.items()} for s, refs in completed.items()},
-        "visual": [rp.CHECK_VIEWS, VISUAL_BRANCH, rp.MAX_DRAWN, VISUAL_GLB_POINTS],
-        "readings": [{"fc_mode": r["fc_mode"], "widths": r["widths"], **_source_key(r),
-                      "scenes": {s: {st: ref.key for st, ref in refs.items()} for s, refs in r["scenes"].items()}}
-                     for r in readings],
-    })
+    report_key = _report_key(completed, failed, branches, meta, readings)
     cached = None if force else current_report(store, run_key, report_key)
     if cached is not None:
         logger().info("report of run %s is current (report key %s): reusing it", run_key, report_key)
@@ -107,6 +100,19 @@ def write_report(
     files["report.md"] = report.markdown.encode()
     write_report_files(store, run_key, files, report_key=report_key)
     return _result(store, run_key, files)
+
+
+def _report_key(completed: Mapping[str, Mapping[str, ArtifactRef]], failed: Mapping[str, str], branches: list[str],
+                meta: Mapping[str, str] | None, readings: Sequence[Mapping[str, Any]]) -> str:
+    """The report's key (:func:`write_report`): what it is made of, and :data:`REPORT_VERSION`."""
+    return hash_key({
+        "version": REPORT_VERSION, "branches": list(branches), "meta": dict(meta or {}), "failed": dict(failed),
+        "completed": {s: {st: r.key for st, r in refs.items()} for s, refs in completed.items()},
+        "visual": [rp.CHECK_VIEWS, VISUAL_BRANCH, rp.MAX_DRAWN, VISUAL_GLB_POINTS],
+        "readings": [{"fc_mode": r["fc_mode"], "widths": r["widths"], **_source_key(r),
+                      "scenes": {s: {st: ref.key for st, ref in refs.items()} for s, refs in r["scenes"].items()}}
+                     for r in readings],
+    })
 
 
 def reading_key(r: Mapping[str, Any]) -> tuple[str, str, str]:
@@ -167,14 +173,33 @@ def reduce_task(
 def publish_run(run_key: str, doc: Mapping[str, Any], out: Mapping[str, Any]) -> None:
     """The run's Prefect UI artifacts beside the progress bar, from the flow run (not a task): the
     per-scene table, then the report, which the UI lists first (:func:`create_listed_first`)."""
-    create_table_artifact(key="nvs-grasp-scenes", table=scene_rows(doc, out["tables"]["counts"]),
-                          description="per-scene status and counts")
+    create_listed_after(lambda: create_table_artifact(
+        key="nvs-grasp-scenes", table=scene_rows(doc, out["tables"]["counts"]), description="per-scene status and counts"))
     create_listed_first(lambda: create_markdown_artifact(key="nvs-grasp-report", markdown=out["ui_markdown"],
                                                          description=f"report.md of run {run_key}"))
 
 
-#: Tries :func:`create_listed_first` makes at most (with n artifacts, each wins with probability 1/n).
-FIRST_TRIES = 20
+#: Tries :func:`create_listed_first` and :func:`create_listed_after` make at most.
+FIRST_TRIES = 40
+#: Ids below this (the first hex digit 0-3, a quarter of all UUIDs) are what :func:`create_listed_after`
+#: keeps, so that an artifact created later needs only a larger id than that to come first.
+LOW_ID = 1 << 126
+
+
+def create_listed_after(create: Callable[[], UUID]) -> UUID:
+    """Create an artifact (``create()`` returns its id) with an id in the lowest quarter, so that the
+    Prefect UI lists it after one made by :func:`create_listed_first` (the flow run's progress bar and
+    tables): created again while its id is not below :data:`LOW_ID`, at most :data:`FIRST_TRIES` times."""
+    from prefect.client.orchestration import get_client
+
+    art_id = create()
+    with get_client(sync_client=True) as client:
+        for _ in range(FIRST_TRIES - 1):
+            if art_id.int < LOW_ID:
+                break
+            client.delete_artifact(art_id)
+            art_id = create()
+    return art_id
 
 
 def create_listed_first(create: Callable[[], UUID]) -> UUID:
@@ -185,7 +210,9 @@ def create_listed_first(create: Callable[[], UUID]) -> UUID:
     default, descending id (``ArtifactSort.ID_DESC``), and Prefect 3.9.4 gives an artifact a random
     UUID4 id: the order of creation decides nothing. So the artifact is created, and as long as
     another of the flow run's artifacts has a larger id it is deleted and created again, at most
-    :data:`FIRST_TRIES` times (then it stays where it is). Outside a flow run it is created once.
+    :data:`FIRST_TRIES` times (then it stays where it is). The flow run's other artifacts are made
+    with :func:`create_listed_after`, so each try wins with a probability of at least 3/4. Outside
+    a flow run it is created once.
     """
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterFlowRunId, ArtifactFilterType
@@ -196,6 +223,17 @@ def create_listed_first(create: Callable[[], UUID]) -> UUID:
     ctx = FlowRunContext.get()
     if ctx is None or ctx.flow_run is None:
         return art_id
+    shown = ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=[ctx.flow_run.id]),
+                           type=ArtifactFilterType(not_any_=["result"]))  # what the UI's tab asks for
+    with get_client(sync_client=True) as client:
+        for _ in range(FIRST_TRIES - 1):
+            listed = client.read_artifacts(artifact_filter=shown, sort=ArtifactSort.ID_DESC, limit=200)
+            first = next((a.id for a in listed if a.task_run_id is None), art_id)
+            if first == art_id:
+                break
+            client.delete_artifact(art_id)
+            art_id = create()
+    return art_id
     shown = ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=[ctx.flow_run.id]),
                            type=ArtifactFilterType(not_any_=["result"]))  # what the UI's tab asks for
     with get_client(sync_client=True) as client:

@@ -16,7 +16,7 @@ from nvsgrasp import report as rp
 from storage import ArtifactRef, ArtifactStore, codecs
 from storage.sweeps import sweep_report_dir, write_sweep_report
 from tasks.common import STAGE_TASK_OPTIONS
-from tasks.reduce import create_listed_first
+from tasks.reduce import create_listed_after, create_listed_first
 
 
 def _seconds(store: ArtifactStore, ref: ArtifactRef) -> float:
@@ -97,7 +97,8 @@ def publish_sweep(sweep_key: str, out: Mapping[str, Any]) -> None:
     """The sweep's Prefect UI artifacts, from the flow run: the upper-bound and cost tables, then the
     report, which the UI lists first (tasks.reduce.create_listed_first)."""
     for name, records in out["tables"].items():
-        create_table_artifact(key=f"nvs-grasp-sweep-{name.replace('_', '-')}", table=records,
-                              description=f"sweep {sweep_key}: {name.replace('_', ' ')} table")
+        create_listed_after(lambda name=name, records=records: create_table_artifact(
+            key=f"nvs-grasp-sweep-{name.replace('_', '-')}", table=records,
+            description=f"sweep {sweep_key}: {name.replace('_', ' ')} table"))
     create_listed_first(lambda: create_markdown_artifact(key="nvs-grasp-sweep-report", markdown=out["ui_markdown"],
                                                          description=f"report.md of sweep {sweep_key}"))

@@ -314,3 +314,20 @@ def test_run_and_sweep_take_verbose(command):
 
     assert build_parser().parse_args([command, "--verbose"]).verbose is True
     assert build_parser().parse_args([command]).verbose is False
+
+
+def test_detect_help_shows_the_rgbd_form():
+    r = nvsgrasp("detect", "--help")
+    assert r.returncode == 0
+    for option in ("--cloud", "--rgbd COLOR DEPTH", "--intrinsics", "--meta", "--depth-scale", "--mask", "--picture",
+                   "--glb", "--cam-pose"):
+        assert option in r.stdout, option
+
+
+def test_detect_needs_exactly_one_input(tmp_path):
+    out = str(tmp_path / "o.parquet")
+    _one_line_error(nvsgrasp("detect", "--out", out), "exactly one of --cloud FILE.npy and --rgbd COLOR DEPTH")
+    _one_line_error(nvsgrasp("detect", "--rgbd", str(tmp_path / "c.png"), str(tmp_path / "d.png"), "--out", out),
+                    "--intrinsics", "--meta")
+    _one_line_error(nvsgrasp("detect", "--rgbd", str(tmp_path / "c.png"), str(tmp_path / "d.png"), "--meta",
+                             str(tmp_path / "m.mat"), "--out", out), f"--rgbd COLOR {tmp_path / 'c.png'}: file not found")

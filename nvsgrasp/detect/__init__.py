@@ -8,7 +8,9 @@ instance. Detectors:
 * ``graspnet_baseline``: the paper's network; needs the user's checkpoint (``detect.graspnet_baseline.checkpoint``).
 
 Entry points (nvsgrasp.detect.pipeline): :func:`detect_views` (pipeline), :func:`detect_cloud` (CLI),
-:func:`prepare_view_cloud`. The detector protocol and shared helpers: nvsgrasp.detect.base.
+:func:`prepare_view_cloud`. The detector protocol and shared helpers: nvsgrasp.detect.base. One
+real RGB-D frame (``nvsgrasp detect --rgbd``): :func:`backproject_rgbd` and the table plane
+:func:`fit_table_plane` (nvsgrasp.detect.rgbd).
 A step that subsamples a cloud to stay within its memory bound warns with
 :class:`CloudSubsampledWarning`.
 """
@@ -25,13 +27,18 @@ from nvsgrasp.detect.pipeline import (
     view_network_pass,
 )
 from nvsgrasp.detect.registry import DETECTORS, get_detector
+from nvsgrasp.detect.rgbd import RGBDCloud, TablePlane, backproject_rgbd, fit_table_plane
 
 __all__ = [
     "DETECTORS",
     "CloudSubsampledWarning",
     "Detector",
+    "RGBDCloud",
+    "TablePlane",
+    "backproject_rgbd",
     "detect_cloud",
     "detect_views",
+    "fit_table_plane",
     "get_detector",
     "grasps_from_network_pass",
     "has_network_pass",

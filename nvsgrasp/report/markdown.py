@@ -38,6 +38,19 @@ LPIPS_HOWTO = (
     "whether the file is found is part of its key.")
 
 
+def _lpips_lines(results: Sequence[SceneResult], recon: pd.DataFrame) -> list[str]:
+    """"LPIPS not computed: <why>. <how to provide the weights>" once, when some view has no LPIPS."""
+    notes: list[str] = []
+    for r in results:
+        if "lpips_note" in r.metrics.columns:
+            notes += [str(n) for n in r.metrics["lpips_note"].dropna() if str(n)]
+    if notes:
+        return [f"LPIPS not computed: {'; '.join(dict.fromkeys(notes))}. {LPIPS_HOWTO}", ""]
+    if recon["lpips"].isna().all():
+        return ["LPIPS not computed (these render artifacts do not record why).", ""]
+    return []
+
+
 def reconstruction_markdown(results: Sequence[SceneResult], recon: pd.DataFrame) -> list[str]:
     """The report's reconstruction section: SplaTAM's terms first, then this project's extras.
 
@@ -81,14 +94,7 @@ def reconstruction_markdown(results: Sequence[SceneResult], recon: pd.DataFrame)
         if np.isfinite(holes):
             rule += f"; the novel views' mean hole fraction is {100 * holes:.3f} %"
         lines += [rule + ".", ""]
-    notes: list[str] = []
-    for r in results:
-        if "lpips_note" in r.metrics.columns:
-            notes += [str(n) for n in r.metrics["lpips_note"].dropna() if str(n)]
-    if notes:
-        lines += [f"LPIPS not computed: {'; '.join(dict.fromkeys(notes))}. {LPIPS_HOWTO}", ""]
-    elif recon["lpips"].isna().all():
-        lines += ["LPIPS not computed (these render artifacts do not record why).", ""]
+    lines += _lpips_lines(results, recon)
     seen = recon[["kind", "n_views", "psnr_seen", "depth_l1_seen", "seen_fraction"]].assign(
         depth_l1_seen=lambda d: 100.0 * d["depth_l1_seen"]).rename(
         columns={"psnr_seen": "PSNR seen dB", "depth_l1_seen": "depth L1 seen cm", "seen_fraction": "seen fraction"})
@@ -299,17 +305,9 @@ def build_report(
             (nvsgrasp.readings), the base reading (``results``) included; None = ``results`` alone.
         base: the reading ``results`` are (its key in ``readings``).
     """
-    counts = counts_table(results)
-    contrib = contributions_table(counts, newly_covered_table(results))
-    upper = upper_bound_table(counts)
-    recon_scene, recon = reconstruction_table(results)
-    by_reading = dict(readings or {base: results})
-    sens = sensitivity_table({k: contributions_table(counts_table(v), newly_covered_table(v))
-                              for k, v in by_reading.items()}, branches)
-    camera = (base[0], base[1], "dataset")
-    camera_upper = upper_bound_table(counts_table(by_reading[camera])) if camera in by_reading and camera != base \
-        else None
-    yields = per_view_yield_table(results, counts)
+    tables = report_tables(results, branches, readings, base)
+    contrib, sens = tables["contributions"], tables["sensitivity"]
+    upper, recon, yields = tables["upper_bound"], tables["reconstruction"], tables["per_view_yield"]
     figures = _histograms(contrib, branches)
 
     lines = [f"# {title}", "", verdict_sentence(sens, primary, base), ""]
@@ -322,12 +320,7 @@ def build_report(
     lines += _contributions_lines(contrib, branches)
     lines += _yield_lines(yields, branches)
     lines += upper_bound_markdown(upper, branches)
-    if camera_upper is not None and len(camera_upper):
-        lines += ["### With G_real from the camera's images (`detect.real_source = dataset`)", "",
-                  ("The same upper bound when the real views' grasps come from the camera's own images, as a "
-                   "robot would detect them, instead of the splat's renders there (the paper's G_real):"), "",
-                  markdown_table(upper_bound_means(camera_upper, branches)),
-                  "Per scene: [upper_bound_camera.parquet](upper_bound_camera.parquet).", ""]
+    lines += _camera_upper_lines(tables.get("upper_bound_camera"), branches)
     lines += sensitivity_markdown(sens, branches)
     lines += ["## Histograms (paper Figs. 3 and 4): by difference, by provenance, newly covered", "",
               "One figure per quantity, one panel per branch.", ""]
@@ -336,12 +329,38 @@ def build_report(
     lines += _per_scene_lines(contrib, primary if primary in set(contrib.get("branch", [])) else
                               next(iter(branches), primary))
     lines += _visual_checks_lines(scene_figures or {}, contrib, primary)
-    tables = {"counts": counts, "contributions": contrib, "reconstruction": recon,
-              "reconstruction_per_scene": recon_scene, "sensitivity": sens, "upper_bound": upper,
-              "per_view_yield": yields}
-    if camera_upper is not None:
-        tables["upper_bound_camera"] = camera_upper
     return Report(tables=tables, figures=figures, markdown="\n".join(lines))
+
+
+def report_tables(results: Sequence[SceneResult], branches: Sequence[str],
+                  readings: Mapping[tuple[str, ...], Sequence[SceneResult]] | None = None,
+                  base: tuple[str, str, str] = ("strict", "reestimated", "render")) -> dict[str, pd.DataFrame]:
+    """The report's tables (its Parquet files), by name: counts, contributions, reconstruction and its
+    per-scene means, sensitivity (over ``readings``), upper_bound, per_view_yield, and
+    upper_bound_camera where the readings include G_real from the camera (:func:`build_report`'s args)."""
+    counts = counts_table(results)
+    recon_scene, recon = reconstruction_table(results)
+    by_reading = dict(readings or {base: results})
+    tables = {"counts": counts, "contributions": contributions_table(counts, newly_covered_table(results)),
+              "reconstruction": recon, "reconstruction_per_scene": recon_scene,
+              "sensitivity": sensitivity_table({k: contributions_table(counts_table(v), newly_covered_table(v))
+                                                for k, v in by_reading.items()}, branches),
+              "upper_bound": upper_bound_table(counts), "per_view_yield": per_view_yield_table(results, counts)}
+    camera = (base[0], base[1], "dataset")
+    if camera in by_reading and camera != base:
+        tables["upper_bound_camera"] = upper_bound_table(counts_table(by_reading[camera]))
+    return tables
+
+
+def _camera_upper_lines(camera_upper: pd.DataFrame | None, branches: Sequence[str]) -> list[str]:
+    """The upper bound under the reading G_real from the camera's images, where the run has it."""
+    if camera_upper is None or not len(camera_upper):
+        return []
+    return ["### With G_real from the camera's images (`detect.real_source = dataset`)", "",
+            ("The same upper bound when the real views' grasps come from the camera's own images, as a "
+             "robot would detect them, instead of the splat's renders there (the paper's G_real):"), "",
+            markdown_table(upper_bound_means(camera_upper, branches)),
+            "Per scene: [upper_bound_camera.parquet](upper_bound_camera.parquet).", ""]
 
 
 def _histograms(contrib: pd.DataFrame, branches: Sequence[str]) -> dict[str, bytes]:

@@ -125,12 +125,14 @@ def test_markdown_artifact_embeds_every_picture(run):
     mine = [a for a in arts if a.description == f"report.md of run {run['doc']['run_key']}"]
     assert mine and mine[-1].data == ui
     assert mine[-1].flow_run_id is not None and mine[-1].task_run_id is None  # the flow run's, not the reduce's
-    # first in the flow run's Artifacts tab: the UI lists them as the API returns them unsorted (by descending id)
+    # first in the flow run's Artifacts tab: the UI asks without a sort, so it gets the API's default,
+    # descending id (this client sends an explicit null instead, which leaves them unordered: ask for it)
     from prefect.client.schemas.filters import ArtifactFilterFlowRunId
+    from prefect.client.schemas.sorting import ArtifactSort
 
     with get_client(sync_client=True) as client:
         listed = client.read_artifacts(artifact_filter=ArtifactFilter(
-            flow_run_id=ArtifactFilterFlowRunId(any_=[mine[-1].flow_run_id])))
+            flow_run_id=ArtifactFilterFlowRunId(any_=[mine[-1].flow_run_id])), sort=ArtifactSort.ID_DESC)
     assert listed[0].key == "nvs-grasp-report" and len(listed) == 3, [a.key for a in listed]
     assert {a.key for a in listed} == {"nvs-grasp-report", "nvs-grasp-scenes", "nvs-grasp-progress"}
 
