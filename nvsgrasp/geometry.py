@@ -181,6 +181,17 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
     return make_pose(np.stack([x, y, z], axis=1), eye)
 
 
+def check_rgbd(rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(rgb, depth)`` as arrays, checked: depth (H, W) and rgb (H, W, 3) of the same size (ValueError
+    naming which is wrong otherwise)."""
+    rgb, depth = np.asarray(rgb), np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth: expected (H, W), got shape {depth.shape}")
+    if rgb.shape != (*depth.shape, 3):
+        raise ValueError(f"rgb: expected shape {(*depth.shape, 3)} to match the depth image, got {rgb.shape}")
+    return rgb, depth
+
+
 def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Back-project a depth image to a camera-frame point cloud (GraspNet convention, docs/dataset.md).
 

@@ -234,17 +234,6 @@ def create_listed_first(create: Callable[[], UUID]) -> UUID:
             client.delete_artifact(art_id)
             art_id = create()
     return art_id
-    shown = ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=[ctx.flow_run.id]),
-                           type=ArtifactFilterType(not_any_=["result"]))  # what the UI's tab asks for
-    with get_client(sync_client=True) as client:
-        for _ in range(FIRST_TRIES - 1):
-            listed = client.read_artifacts(artifact_filter=shown, sort=ArtifactSort.ID_DESC, limit=200)
-            first = next((a.id for a in listed if a.task_run_id is None), art_id)
-            if first == art_id:
-                break
-            client.delete_artifact(art_id)
-            art_id = create()
-    return art_id
 
 
 def scene_rows(doc: Mapping[str, Any], counts: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:

@@ -22,7 +22,7 @@ import numpy as np
 
 from nvsgrasp.detect.base import bound_points, check_points, sample_points, view_seed, with_provenance
 from nvsgrasp.detect.registry import get_detector
-from nvsgrasp.geometry import as_pose, backproject, crop_workspace, transform_points
+from nvsgrasp.geometry import as_pose, backproject, check_rgbd, crop_workspace, transform_points
 from nvsgrasp.grasps import GraspSet, concat
 
 __all__ = ["detect_cloud", "detect_views", "grasps_from_network_pass", "has_network_pass",
@@ -52,12 +52,7 @@ def prepare_view_cloud(
         points (P, 3) float32 scene frame, colors (P, 3) float32 in [0, 1]; P <= cfg.num_points
         (more only if the detector needs a minimum), in random order.
     """
-    rgb = np.asarray(rgb)
-    depth = np.asarray(depth)
-    if depth.ndim != 2:
-        raise ValueError(f"depth: expected (H, W), got shape {depth.shape}")
-    if rgb.shape != (*depth.shape, 3):
-        raise ValueError(f"rgb: expected shape {(*depth.shape, 3)} to match depth, got {rgb.shape}")
+    rgb, depth = check_rgbd(rgb, depth)
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
         raise ValueError(f"K: expected (3, 3), got shape {K.shape}")

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nvsgrasp.geometry import backproject, invert, make_pose
+from nvsgrasp.geometry import backproject, check_rgbd, invert, make_pose
 
 __all__ = [
     "PICTURE_MAX_DRAWN",
@@ -148,12 +148,7 @@ def backproject_rgbd(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, mask: 
         rgb: (H, W, 3) uint8 colour image. depth_m: (H, W) float depth, metres, 0 = none.
         K: (3, 3) intrinsics (:func:`check_intrinsics`). mask: optional (H, W), non-zero = keep.
     """
-    depth_m = np.asarray(depth_m)
-    rgb = np.asarray(rgb)
-    if depth_m.ndim != 2:
-        raise ValueError(f"depth: expected (H, W), got shape {depth_m.shape}")
-    if rgb.shape != (*depth_m.shape, 3):
-        raise ValueError(f"rgb: expected shape {(*depth_m.shape, 3)} to match the depth image, got {rgb.shape}")
+    rgb, depth_m = check_rgbd(rgb, depth_m)
     if mask is not None:
         mask = np.asarray(mask)
         if mask.shape != depth_m.shape:
