@@ -13,7 +13,7 @@
        accumulated depth Σwz over pixels with GT depth), backward,
        :meth:`SplaTAMStrategy.step_post_backward` (pruning at iterations 0, 20, ... ≤ ``prune_until``
        of the view's loop: opacity < 0.005 or largest σ > 0.1 × scene radius, scene radius = max
-       depth of view 0 / 3), then a ``torch.optim.Adam`` step (:func:`make_optimizer`: one group
+       depth of view 0 / 3), then an Adam step (:func:`make_optimizer`, :mod:`nvsgrasp.splat.adam`: one group
        per parameter, SplaTAM's learning rates × ``lr_scale``, eps 1e-15).
 
 Deterministic under ``cfg.seed`` on the CPU (frame draws come from a seeded generator; the
@@ -33,6 +33,7 @@ from pytorch_msssim import ssim
 
 from nvsgrasp.config import SplatConfig, SplatFitConfig
 from nvsgrasp.geometry import as_pose, invert
+from nvsgrasp.splat.adam import Adam
 from nvsgrasp.splat.model import PARAM_KEYS, init_gaussians
 from nvsgrasp.splat.render import render_view, resolve_backend, resolve_device
 from nvsgrasp.splat.strategy import SplaTAMStrategy
@@ -110,11 +111,11 @@ def learning_rates(cfg: SplatFitConfig) -> dict[str, float]:
     }
 
 
-def make_optimizer(params: dict[str, torch.Tensor], cfg: SplatFitConfig) -> torch.optim.Adam:
+def make_optimizer(params: dict[str, torch.Tensor], cfg: SplatFitConfig) -> Adam:
     """SplaTAM's mapping Adam: one parameter group per parameter, named by its key (``group["name"]``)."""
     lrs = learning_rates(cfg)
     groups = [{"params": [p], "lr": lrs[k], "name": k} for k, p in params.items()]
-    return torch.optim.Adam(groups, betas=ADAM_BETAS, eps=ADAM_EPS)
+    return Adam(groups, betas=ADAM_BETAS, eps=ADAM_EPS)
 
 
 def mapping_loss(

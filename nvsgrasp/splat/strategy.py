@@ -1,6 +1,6 @@
 """Densification and pruning of the fit (SplaTAM's rules), and the two edits they make to the model.
 
-The model is a dict of leaf parameters, one ``torch.optim`` parameter group per key (the group's
+The model is a dict of leaf parameters, one optimiser parameter group per key (the group's
 ``"name"`` is the key). Removing or adding Gaussians changes the number of rows of every parameter,
 so the optimiser's per-row state (Adam's ``exp_avg`` and ``exp_avg_sq``) must change with it:
 
@@ -24,12 +24,13 @@ import numpy as np
 import torch
 
 from nvsgrasp.config import SplatFitConfig
+from nvsgrasp.splat.adam import Adam
 
 #: Per-row state tensors of Adam (the scalar ``step`` is shared by all rows and left as it is).
 _ROW_STATE = ("exp_avg", "exp_avg_sq")
 
 
-def _replace(params: dict[str, torch.Tensor], optimizer: torch.optim.Optimizer, name: str,
+def _replace(params: dict[str, torch.Tensor], optimizer: Adam, name: str,
              new: torch.Tensor, edit_state: Callable[[torch.Tensor], torch.Tensor]) -> torch.nn.Parameter:
     """Put ``new`` in place of ``params[name]`` in the dict and in its group, moving its state with ``edit_state``."""
     old = params[name]
@@ -44,13 +45,13 @@ def _replace(params: dict[str, torch.Tensor], optimizer: torch.optim.Optimizer, 
 
 
 @torch.no_grad()
-def remove_gaussians(params: dict[str, torch.Tensor], optimizer: torch.optim.Optimizer, keep: torch.Tensor) -> None:
+def remove_gaussians(params: dict[str, torch.Tensor], optimizer: Adam, keep: torch.Tensor) -> None:
     """Keep only the rows where ``keep`` is True, in place: parameters, their gradients, optimiser state.
 
     Args:
         params: name -> (N, ...) leaf parameter; each the only member of the ``optimizer`` group
             whose ``"name"`` is that key. Entries are replaced by new parameters of the kept rows.
-        optimizer: e.g. ``torch.optim.Adam``; its per-row state (``exp_avg``, ``exp_avg_sq``) is
+        optimizer: :class:`nvsgrasp.splat.adam.Adam`; its per-row state (``exp_avg``, ``exp_avg_sq``) is
             sliced the same way, other state (``step``) kept. Parameters without state yet (no step
             taken, or never a gradient) just get the new parameter.
         keep: (N,) bool.
@@ -62,7 +63,7 @@ def remove_gaussians(params: dict[str, torch.Tensor], optimizer: torch.optim.Opt
 
 
 @torch.no_grad()
-def append_gaussians(params: dict[str, torch.Tensor], optimizer: torch.optim.Optimizer,
+def append_gaussians(params: dict[str, torch.Tensor], optimizer: Adam,
                      new: dict[str, torch.Tensor]) -> None:
     """Append the rows of ``new`` (same keys, same trailing shapes) to ``params``, in place.
 
@@ -113,7 +114,7 @@ class SplaTAMStrategy:
     def add_view(
         self,
         params: dict[str, torch.Tensor],
-        optimizer: torch.optim.Optimizer,
+        optimizer: Adam,
         render: Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
         gaussians_at: Callable[[np.ndarray | None], dict[str, torch.Tensor]],
         gt_depth: np.ndarray,
@@ -140,7 +141,7 @@ class SplaTAMStrategy:
         optimizer.state.clear()
         return int(new["means"].shape[0])
 
-    def step_post_backward(self, params: dict[str, torch.Tensor], optimizer: torch.optim.Optimizer, i: int) -> int:
+    def step_post_backward(self, params: dict[str, torch.Tensor], optimizer: Adam, i: int) -> int:
         """Prune at iteration ``i`` of a view's loop when ``i`` % ``prune_every`` = 0 and ``i`` ≤ ``prune_until``.
 
         Removes Gaussians with opacity < ``prune_opacity`` or largest σ > ``prune_big_fraction`` ×

@@ -171,7 +171,8 @@ def test_a_view_under_the_local_region_regime_keeps_its_regions_through_the_stor
     from storage import codecs
 
     sc, v = synthetic_scene, VIEWS[0]
-    cfg = DetectConfig(device="cpu", num_points=4096, contact_graspnet={"regions": "clusters"})
+    # Clusters of at least 5,000 points: 4 regions of this view (10 by default; a forward pass each).
+    cfg = DetectConfig(device="cpu", num_points=4096, contact_graspnet={"regions": "clusters", "region_min_points": 5000})
     vcfg = cfg.model_copy(update={"seed": view_seed(cfg.seed, v)})
     pts, cols = prepare_view_cloud(sc.rgb(v), sc.depth(v), sc.K, sc.poses[v], vcfg)
     direct = with_provenance(get_detector("contact_graspnet").detect(pts, cols, vcfg), v, "real", "contact_graspnet")

@@ -10,7 +10,9 @@ Checked: the flow run is Completed (in the API and in Postgres's own ``flow_run`
 Completed task run per stage and scene; run.json lists two completed scenes with every artifact
 valid; every stage ran in a Dask worker process, torch stages with ``torch_threads_for``'s threads;
 every artifact finished before the kill is untouched and the killed stage was computed again by
-another process; a threads run of ``nvsgrasp run`` on the same root recomputes nothing. PostgreSQL's
+another process; the report's files and the flow run's Prefect artifacts (through the REST API, in the
+order the UI gets them); a threads run of ``nvsgrasp run`` on the same root recomputes nothing; and the
+sweep deployment on the same store reuses the run's fit. PostgreSQL's
 binaries are required, not optional: without them the test fails and says that scripts/setup.sh
 installs them.
 """
@@ -27,6 +29,7 @@ import time
 import urllib.request
 from pathlib import Path
 
+import pandas as pd
 import pytest
 from e2e_helpers import (
     ROOT,
@@ -148,6 +151,58 @@ def _check_the_task_runs(api: str, run_id: str, run_key: str, branches: list[str
     assert not other, other
 
 
+def _check_the_report(api: str, run_id: str, rdir: Path, branches: list[str]) -> None:
+    """The report's Parquet tables and PNGs, and the flow run's Prefect artifacts in the order the UI
+    gets them (the API's default sort, descending id): the report first, then the scenes table and the
+    progress bar, all of the flow run itself (none of a task run), no image artifact repeating a picture."""
+    counts = pd.read_parquet(rdir / "counts.parquet")
+    assert set(counts["branch"]) == set(branches)
+    assert set(counts["set"]) == {"real", "nvs", "real+nvs", "oracle", "real+oracle"}  # dataset views: G_oracle
+    assert (counts["n_fc"] > 0).all() and (counts["n_covered"] > 0).all()  # the smoke profile finds real grasps
+    assert len(pd.read_parquet(rdir / "contributions.parquet")) == 2 * len(branches)  # per scene and branch
+    for fig in ("fig3_fc_gain.png", "fig4_covered_gain.png"):
+        assert (rdir / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    found = _post(f"{api}/artifacts/filter", {"artifacts": {"flow_run_id": {"any_": [run_id]},
+                                                            "type": {"not_any_": ["result"]}}})
+    by_key = {a["key"]: a for a in found if a.get("key")}
+    assert found[0]["key"] == "nvs-grasp-report" and len(found) == 3, [(a["key"], a["type"]) for a in found]
+    assert set(by_key) == {"nvs-grasp-report", "nvs-grasp-scenes", "nvs-grasp-progress"}
+    assert all(a["task_run_id"] is None for a in found)
+    assert by_key["nvs-grasp-progress"]["type"] == "progress" and float(by_key["nvs-grasp-progress"]["data"]) == 100.0
+    assert "data:image/png;base64," in by_key["nvs-grasp-report"]["data"]
+    assert len(by_key["nvs-grasp-report"]["data"].encode()) < 5_000_000
+    rows = by_key["nvs-grasp-scenes"]["data"]
+    rows = json.loads(rows) if isinstance(rows, str) else rows
+    assert [r["scene"] for r in rows] == ["0000", "0001"] and {r["status"] for r in rows} == {"completed"}
+
+
+def _check_the_sweep_deployment(api: str, cli, artifacts: Path, procs) -> None:
+    """The sweep deployment (threads runner) on the run's store: its M = 3 fit is the run's, so only
+    N = 2 is new work; its report is the newest artifact of its flow run, and no image artifact."""
+    dep = _get(f"{api}/deployments/name/nvs-grasp-sweep/sweep")
+    assert dep["parameters"]["grid"] == "demo" and dep["parameters"]["num_scenes"] == 2
+    grid = json.dumps({"num_real": [3], "num_novel": [0, 2], "strategies": ["dataset", "random"]})
+    r = cli("deployment", "run", "nvs-grasp-sweep/sweep", "--watch", "--watch-timeout", "400",
+            "-p", "profile=smoke", "-p", "num_scenes=1", "-p", f"grid={grid}", "-p", f"artifacts={artifacts}",
+            timeout=460)
+    assert r.returncode == 0, r.stdout + r.stderr + procs.log("worker", 6000)
+    sweep_id = next(line.split()[-1] for line in r.stdout.splitlines() if "UUID:" in line)
+    assert _get(f"{api}/flow_runs/{sweep_id}")["state"]["name"] == "Completed"
+    (sweep_json,) = artifacts.glob("sweeps/*/sweep.json")
+    sweep = json.loads(sweep_json.read_text())
+    assert sweep["plan"]["fits"] == {"needed": 1, "cached": 1}  # the deployment run's splat
+    assert [p["label"] for p in sweep["points"]] == ["M3-N0", "M3-N2-dataset", "M3-N2-random"]
+    assert all(e["status"] == "completed" for p in sweep["points"] for e in p["scenes"].values())
+    sdir = Path(sweep["report"]).parent
+    assert (sdir / "fc_added_vs_n.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(pd.read_parquet(sdir / "upper_bound.parquet"))
+    found = _post(f"{api}/artifacts/filter", {"artifacts": {"flow_run_id": {"any_": [sweep_id]},
+                                                            "type": {"not_any_": ["result"]}}})
+    report = found[0]
+    assert report["key"] == "nvs-grasp-sweep-report" and report["task_run_id"] is None, [a["key"] for a in found]
+    assert "data:image/png;base64," in report["data"] and not any(a["type"] == "image" for a in found)
+
+
 def test_deployment_on_postgres_and_dask(postgres, tmp_path):
     from storage import ArtifactStore
     from tasks.graph import artifact_names
@@ -178,6 +233,10 @@ def test_deployment_on_postgres_and_dask(postgres, tmp_path):
             assert r.returncode == 0, r.stdout + r.stderr
             r = cli("deploy", "--prefect-file", "deployment.yaml", "--all")
             assert r.returncode == 0 and "nvs-grasp/run" in r.stdout, r.stdout + r.stderr
+            dep = _get(f"{api}/deployments/name/nvs-grasp/run")
+            assert dep["parameters"] == {"dataset": "synthetic", "profile": "demo", "num_scenes": 3,
+                                         "artifacts": "./artifacts"}
+            assert str(ROOT) in json.dumps(dep["pull_steps"])  # PROJECT_ROOT was substituted
             procs.spawn("worker", [*PREFECT, "worker", "start", "--pool", "local"], env=env)
 
             artifacts = tmp_path / "artifacts"
@@ -215,6 +274,7 @@ def test_deployment_on_postgres_and_dask(postgres, tmp_path):
                 assert store.check(stage, scene, a["key"]).state == "valid", (scene, stage)
         _check_the_kill(artifacts, killed, pids_before, pids_after)
         _check_the_task_runs(api, run_id, doc["run_key"], branches)
+        _check_the_report(api, run_id, Path(doc["report"]).parent, branches)
 
         # the same artifacts a threads run uses: `nvsgrasp run` on this root (and this server) recomputes nothing
         before = manifests(artifacts)
@@ -226,6 +286,7 @@ def test_deployment_on_postgres_and_dask(postgres, tmp_path):
         again = max((json.loads(p.read_text()) for p in artifacts.glob("runs/*/run.json")), key=lambda d: d["created"])
         assert again["config"]["run"]["task_runner"] == "threads"
         assert {s: e["artifacts"] for s, e in again["scenes"].items()} == {s: e["artifacts"] for s, e in doc["scenes"].items()}
+        _check_the_sweep_deployment(api, cli, artifacts, procs)
     finally:
         procs.stop_all()
 

@@ -17,6 +17,7 @@ from nvsgrasp.config.sections import _SPLAT_SECTIONS
 from nvsgrasp.data.graspnet import load_scene
 from nvsgrasp.data.synthetic import generate_dataset
 from nvsgrasp.splat import fit_splat, image_metrics, init_gaussians, render_splat
+from nvsgrasp.splat.adam import Adam
 from nvsgrasp.splat.fit import iteration_shares
 from nvsgrasp.splat.strategy import SplaTAMStrategy, append_gaussians, densify_mask, remove_gaussians
 
@@ -176,7 +177,7 @@ def test_profiles_validate():
 
 
 def _adam(params):
-    return torch.optim.Adam([{"params": [p], "lr": 0.1, "name": k} for k, p in params.items()], eps=1e-15)
+    return Adam([{"params": [p], "lr": 0.1, "name": k} for k, p in params.items()], eps=1e-15)
 
 
 def _grads(n):
