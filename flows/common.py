@@ -1,21 +1,19 @@
-"""What both flows share: the scenes a run covers, the checks made before Prefect starts, an
+"""What both flows share: the scenes of a flow (the checks before Prefect starts: flows/inputs.py), an
 in-process run, the end of a flow (reduce, then the record) and its final state when items failed."""
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 from prefect.states import Completed
 
 from flows import progress
+from flows.inputs import select_scenes
 from flows.prefect_server import prefect_api
 from flows.scheduler import Scheduler, out_of_space
 from nvsgrasp.config import PipelineConfig
 from storage import ArtifactStore, scene_dir_name
-from storage.store import ArtifactError
 from tasks.common import SceneInput
 from tasks.dataset import dataset_task
 
@@ -26,47 +24,6 @@ class RunFailed(RuntimeError):
     def __init__(self, message: str, result: dict | None = None) -> None:
         super().__init__(message)
         self.result = result
-
-
-def select_scenes(dataset_root: str, scenes: list[int] | None, num_scenes: int | None) -> list[int]:
-    """The scene ids a run covers: ``scenes`` (each must exist), else the first ``num_scenes``, else all."""
-    from nvsgrasp.data.graspnet import list_scenes
-
-    present = list_scenes(dataset_root)
-    if scenes:
-        missing = sorted({int(s) for s in scenes} - set(present))
-        if missing:
-            raise ValueError(f"scenes {missing}: not in dataset {dataset_root} (has {present[:10]}"
-                             f"{' ...' if len(present) > 10 else ''})")
-        return sorted({int(s) for s in scenes})
-    if num_scenes is not None:
-        if num_scenes < 1:
-            raise ValueError(f"num_scenes must be >= 1, got {num_scenes}")
-        return present[:num_scenes]
-    return present
-
-
-def check_inputs(dataset: str, scenes: list[int] | None, num_scenes: int | None, artifacts: str = "./artifacts") -> None:
-    """The checks a run can make before Prefect starts: scene count, artifact root, dataset folder, scene ids.
-
-    Raises:
-        ValueError / FileNotFoundError / DatasetError / ArtifactError: naming the parameter or the
-        file and what is wrong.
-    """
-    store = ArtifactStore(os.fspath(artifacts))  # a root that is (or lies below) a file fails here
-    problem = store.unwritable(store.root, deep=False)
-    if problem:
-        raise ArtifactError(f"artifacts {store.root}: {problem}")
-    if num_scenes is not None and num_scenes < 1:
-        raise ValueError(f"num_scenes must be >= 1, got {num_scenes}")
-    if scenes is not None and any(int(s) < 0 for s in scenes):
-        raise ValueError(f"scenes {sorted(scenes)}: scene ids are >= 0")
-    if dataset == "synthetic":
-        return
-    if not Path(dataset).expanduser().is_dir():
-        raise FileNotFoundError(f"dataset {dataset!r}: no such folder (give a GraspNet-layout root or 'synthetic')")
-    if not select_scenes(str(Path(dataset).expanduser()), scenes, num_scenes):
-        raise ValueError(f"dataset {dataset}: no scenes to run (no scenes/scene_NNNN folders)")
 
 
 def prepare_scenes(dataset: str, scenes: list[int] | None, num_scenes: int | None, cfg: PipelineConfig,

@@ -31,12 +31,12 @@ from prefect.artifacts import create_progress_artifact, update_progress_artifact
 from flows import progress
 from flows.common import (
     RunFailed,
-    check_inputs,
     final_state,
     prepare_scenes,
     reduce_and_record,
     run_in_process,
 )
+from flows.inputs import check_inputs
 from flows.runners import check_cluster, make_task_runner
 from flows.scheduler import Scheduler, all_branches
 from nvsgrasp.config import PipelineConfig, ProfileName, build_config, config_to_dict, merge_overrides

@@ -21,13 +21,10 @@ from typing import Any, Self
 
 from prefect.task_runners import ThreadPoolTaskRunner
 
+from flows.errors import ClusterError
 from nvsgrasp.config import RunConfig
 
 log = logging.getLogger("flows.runners")
-
-
-class ClusterError(RuntimeError):
-    """The Dask cluster of ``run.dask_address`` cannot run the flow's tasks (one line, names the setting)."""
 
 
 class DaskRunner:

@@ -20,7 +20,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from flows.cli import artifacts, data, detect, run, show
-from flows.cli.console import error_line, one_line_warnings, stdout_gone, stop_on_sigterm, terse_run_failures
+from flows.cli.console import error_line, one_line_warnings, stdout_gone, stop_on_sigterm
 from flows.errors import CLIError
 
 __all__ = ["CLIError", "build_parser", "main"]
@@ -56,13 +56,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         expected += (ArtifactError, OSError)
         restore_warnings = one_line_warnings()
     if args.command in ("run", "sweep"):
+        from flows.errors import ClusterError
         from flows.prefect_server import PrefectServerError
-        from flows.runners import ClusterError
         from storage.store import ArtifactError
 
         expected += (PrefectServerError, ArtifactError, ClusterError)
-        stop_on_sigterm()
-        terse_run_failures()
+        stop_on_sigterm()  # terse_run_failures: in the command, once its inputs are checked (it loads Prefect)
     try:
         status = func(args)
         sys.stdout.flush()  # here, so a reader gone before the last buffered line is seen below

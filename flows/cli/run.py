@@ -8,7 +8,7 @@ import json
 import sys
 from collections.abc import Iterator
 
-from flows.cli.console import logs_to_file, progress_line
+from flows.cli.console import logs_to_file, progress_line, terse_run_failures
 from flows.errors import CLIError
 
 
@@ -43,6 +43,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     overrides = read_overrides(args.config, args.set or [])  # the YAML read and --set parsed once
     build_config(args.profile, overrides, source=args.config or "config")
     scenes = _parse_scene_ids(args.scenes)
+    from flows.inputs import check_inputs
+
+    check_inputs(args.dataset, scenes, args.num_scenes, args.artifacts)  # before Prefect is imported
+    terse_run_failures()
     from flows.nvs_grasp import run_pipeline
     from flows.progress import RunObserver, TerminalProgress
 
@@ -109,10 +113,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     overrides = read_overrides(args.config, args.set or [])
     build_config(args.profile, overrides, source=args.config or "config")
+    scenes, grid = _parse_scene_ids(args.scenes), _parse_grid(args.grid)
+    from flows.inputs import check_inputs
+
+    check_inputs(args.dataset, scenes, args.num_scenes, args.artifacts)  # before Prefect is imported
+    terse_run_failures()
     from flows.progress import RunObserver, TerminalProgress
     from flows.sweep import run_sweep
 
-    scenes, grid = _parse_scene_ids(args.scenes), _parse_grid(args.grid)
     with command_log(args.artifacts, "sweep", args.verbose) as log_path:
         observer = RunObserver() if args.quiet else TerminalProgress(sys.stderr)
         result = run_sweep(dataset=args.dataset, scenes=scenes, num_scenes=args.num_scenes,

@@ -5,7 +5,7 @@
   died with "Timed out while attempting to connect to ephemeral Prefect API server" and a
   "database is locked" traceback. It must finish.
 * The first start on a machine keeps its migrated, empty database as a template; a later first start
-  on another new home begins from a copy of it.
+  on another new home begins from a copy of it (checked after the busy run, on its template).
 * A run killed with SIGKILL or SIGTERM must not leave its temporary Prefect server running (it did
   in 7 of 7 tries, ~200 MB each), and that server must have Prefect's analytics off.
 """
@@ -83,7 +83,7 @@ def _wait_for_flow_start(output: Path, proc: subprocess.Popen, timeout: float) -
     raise AssertionError(f"the flow did not start within {timeout} s:\n{output.read_text()[-3000:]}")
 
 
-def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores):
+def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores, monkeypatch):
     """Both cores are busy from the start until the flow begins, past the server's start and
     database migration (what timed out); then the loops stop, so the rest of the run costs what it costs.
     An empty template cache: the worst case, the first start on a machine, which migrates."""
@@ -133,16 +133,22 @@ def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores):
     assert "Over 1 scene, the paper's conclusion that novel views add" in stdout and "**" not in stdout, stdout[-3000:]
     assert stdout.count("run.json:") == 1 and stdout.count("report.md") == 1, stdout[-3000:]
     assert stdout.splitlines()[-1] == f"log:      {log}", stdout[-3000:]
-    assert [p.name for p in cache.iterdir()] == [_db_template().name]  # kept for the next new home
+    monkeypatch.setenv(DB_CACHE_ENV, str(cache))
+    _check_the_template(tmp_path, home, cache)
 
 
-def test_a_new_home_starts_from_the_template(tmp_path, monkeypatch):
-    """A first start writes the template; a first start on another home copies it (a table added to
-    the template shows up in the new home's database) and answers; an existing home is left alone."""
+def _check_the_template(tmp_path: Path, used_home: Path, cache: Path) -> None:
+    """The first start kept its migrated, empty database as the cache's template; a first start on
+    another home copies it (a table added to the template shows up in the new home's database) and
+    answers; a home with a database (the run's) is left alone."""
     from prefect.settings import PREFECT_HOME, temporary_settings
 
-    monkeypatch.setenv(DB_CACHE_ENV, str(tmp_path / "db-cache"))
     template = _db_template()
+    assert template.parent == cache and [p.name for p in cache.iterdir()] == [template.name]  # kept for the next home
+    with contextlib.closing(sqlite3.connect(template)) as db:
+        assert db.execute("select count(*) from flow_run").fetchone() == (0,)  # migrated and empty
+        db.execute("create table copied_from_the_template (x)")
+        db.commit()
 
     def start(home: Path) -> None:
         with temporary_settings(updates={PREFECT_HOME: str(home)}):
@@ -152,21 +158,14 @@ def test_a_new_home_starts_from_the_template(tmp_path, monkeypatch):
             finally:
                 server.stop()
 
-    start(tmp_path / "a")
-    assert template.is_file() and (tmp_path / "a" / "prefect.db").is_file()
-    with contextlib.closing(sqlite3.connect(template)) as db:
-        assert db.execute("select count(*) from flow_run").fetchone() == (0,)  # migrated and empty
-        db.execute("create table copied_from_the_template (x)")
-        db.commit()
-
     def tables(home: Path) -> set[str]:
         with contextlib.closing(sqlite3.connect(home / "prefect.db")) as db:
             return {r[0] for r in db.execute("select name from sqlite_master where type = 'table'")}
 
-    start(tmp_path / "b")
-    assert "copied_from_the_template" in tables(tmp_path / "b") and "flow_run" in tables(tmp_path / "b")
-    start(tmp_path / "a")  # an existing database is never replaced
-    assert "copied_from_the_template" not in tables(tmp_path / "a")
+    start(tmp_path / "another-home")  # DB_CACHE_ENV names ``cache`` (the caller set it)
+    assert {"copied_from_the_template", "flow_run"} <= tables(tmp_path / "another-home")
+    start(used_home)  # an existing database is never replaced
+    assert "copied_from_the_template" not in tables(used_home) and "flow_run" in tables(used_home)
 
 
 def _descendants_when_flow_started(proc: subprocess.Popen, log: Path, timeout: float = 600) -> list[psutil.Process]:

@@ -70,6 +70,18 @@ def test_bad_inputs_fail_before_prefect_starts(tmp_path, args, expect):
     assert not (tmp_path / "home").exists() or not list((tmp_path / "home").glob("nvsgrasp-server-*"))
 
 
+@pytest.mark.parametrize("command", ["run", "sweep"])
+def test_bad_inputs_fail_before_prefect_is_imported(tmp_path, command):
+    """The checks run before the flow modules load: a typo costs a fraction of a second, not Prefect's import."""
+    code = ("import sys\n"
+            "from flows.cli import main\n"
+            f"rc = main([{command!r}, '--num-scenes', '0', '--artifacts', {str(tmp_path / 'art')!r}])\n"
+            "print(rc, sorted(m for m in ('prefect', 'torch', 'flows.nvs_grasp', 'flows.sweep') if m in sys.modules))\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
+    assert "num_scenes must be >= 1" in r.stderr, r.stdout + r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "2 []", r.stdout + r.stderr
+
+
 def test_unknown_scene_ids_fail_before_prefect_starts(tmp_path):
     from nvsgrasp.data.synthetic import generate_dataset
 

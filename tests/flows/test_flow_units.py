@@ -96,7 +96,7 @@ def test_flow_parameters_are_typed():
 
 
 def test_scene_selection_errors(smoke_dataset):
-    from flows.common import select_scenes as _select_scenes
+    from flows.inputs import select_scenes as _select_scenes
 
     assert _select_scenes(str(smoke_dataset), None, None) == [0, 1]
     assert _select_scenes(str(smoke_dataset), None, 1) == [0]
