@@ -22,7 +22,7 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {"dataset": {"synthetic_depth_noise": True}},
     # The paper's settings with the splat fitted, rendered and scored at a quarter of the image size
     # (splat.image_scale, docs/splat.md): a GraspNet-sized scene (1280x720, M = 3, N = 16) in under
-    # two minutes, all stages, on a 2-core laptop instead of ~25 min at full size (docs/cost.md,
+    # two minutes, all stages, on a 2-core laptop instead of ~10 min at full size (docs/cost.md,
     # where the figures and what the reduction costs in reconstruction and FC counts are). Its
     # synthetic dataset has the paper profile's matched depth noise.
     "laptop": {"dataset": {"synthetic_depth_noise": True}, "splat": {"image_scale": 0.25}},
