@@ -191,6 +191,15 @@ def _sqlite_copy(src: Path, dst: Path) -> bool:
         return False
 
 
+def keep_as_template(db: Path) -> bool:
+    """Keep ``db``, a database just created and migrated and not used yet (scripts/setup.sh makes one
+    in a new Prefect home), as this Prefect version's template, unless there is one; True when the
+    template is there afterwards. A later first start on any new home then copies it instead of
+    migrating (docs/flow.md, The temporary Prefect server)."""
+    template = _db_template()
+    return template.is_file() or _sqlite_copy(db, template)
+
+
 class TemporaryServer:
     """A Prefect server subprocess on a free loopback port that dies with this process."""
 

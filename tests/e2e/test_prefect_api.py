@@ -114,3 +114,25 @@ def _run_with_root(tmp_path, root, prefix=()):
     r = subprocess.run([*prefix, *NVSGRASP, "run", "--profile", "smoke", "--artifacts", root], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=300, check=False)
     return r, time.monotonic() - t0
+
+
+def test_a_database_made_by_setup_becomes_the_template_once(tmp_path, monkeypatch):
+    """scripts/setup.sh keeps the database it migrated in a new home as the template (keep_as_template);
+    a template already there is never replaced, and a file that is no migrated database is not kept."""
+    import sqlite3
+
+    from flows.prefect_server import DB_CACHE_ENV, _db_template, keep_as_template
+
+    monkeypatch.setenv(DB_CACHE_ENV, str(tmp_path / "cache"))
+
+    def db(path: Path, version: str) -> Path:
+        with sqlite3.connect(path) as c:
+            c.execute("create table alembic_version (version_num text)")
+            c.execute("insert into alembic_version values (?)", (version,))
+        return path
+
+    assert not keep_as_template(tmp_path / "missing.db") and not _db_template().exists()
+    assert keep_as_template(db(tmp_path / "first.db", "a"))
+    assert keep_as_template(db(tmp_path / "second.db", "b"))  # one is there already: kept as it is
+    with sqlite3.connect(_db_template()) as c:
+        assert c.execute("select version_num from alembic_version").fetchall() == [("a",)]
