@@ -6,10 +6,7 @@ thread releasing a Parquet fragment that wrapped a Python file object (``io.Byte
 it needs the GIL, which a thread cannot take once the interpreter is finalizing, so the thread
 exits and the C++ runtime terminates the process. Reading from pyarrow's own buffer reader keeps
 Python objects out of the fragment. The crash is a race, so the test runs a short reader many
-times: before the fix it aborted in 2 of 30 runs of a similar script. The readers are forked from one
-interpreter that imported the codec once (each child still decodes and then finalises its own
-interpreter, which is where the abort happens); with ``io.BytesIO`` in place of the buffer reader 2 of
-40 forked readers aborted (SIGABRT), so the forked readers reproduce the fault.
+times: before the fix it aborted in 2 of 30 runs of a similar script.
 """
 
 import subprocess
@@ -25,24 +22,15 @@ from storage import codecs
 ROOT = Path(__file__).resolve().parents[2]
 
 READER = """
-import os, sys
+import sys
 from pathlib import Path
 from storage import codecs
 data = Path(sys.argv[1]).read_bytes()
-codes = []
-for _ in range(int(sys.argv[2])):
-    pid = os.fork()
-    if pid == 0:  # the child decodes, then exits through the interpreter's finalisation (sys.exit, not os._exit)
-        tables = [codecs.decode_table(data, sys.argv[1]) for _ in range(60)]
-        sys.exit(0)
-    codes.append(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]))
-print(" ".join(map(str, codes)))
+tables = [codecs.decode_table(data, sys.argv[1]) for _ in range(60)]
 """
 
-RUNS = 40
 
-
-@pytest.mark.slow  # 40 readers (tests/conftest.py hands it out early)
+@pytest.mark.slow  # 40 interpreters (tests/conftest.py hands it out early)
 def test_decoding_tables_then_exiting_never_aborts(tmp_path):
     # The size of a detect stage's grasps.parquet (~5,000 grasps x 20 columns): small tables rarely abort.
     rng = np.random.default_rng(0)
@@ -50,8 +38,6 @@ def test_decoding_tables_then_exiting_never_aborts(tmp_path):
     f = tmp_path / "t.parquet"
     f.write_bytes(codecs.encode_table(df))
     pd.testing.assert_frame_equal(codecs.decode_table(f.read_bytes(), str(f)), df)
-    r = subprocess.run([sys.executable, "-c", READER, str(f), str(RUNS)], cwd=ROOT, capture_output=True, text=True,
-                       timeout=600, check=False)
-    assert r.returncode == 0, r.stderr
-    codes = [int(c) for c in r.stdout.split()]
-    assert codes == [0] * RUNS, f"reader exit statuses: {sorted(set(codes))} ({sum(c != 0 for c in codes)} of {RUNS} failed)"
+    codes = [subprocess.run([sys.executable, "-c", READER, str(f)], cwd=ROOT, capture_output=True, check=False).returncode
+             for _ in range(40)]
+    assert codes == [0] * 40, f"reader exit statuses: {sorted(set(codes))} ({sum(c != 0 for c in codes)} of 40 failed)"
