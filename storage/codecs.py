@@ -47,12 +47,21 @@ def encode_table(df: pd.DataFrame) -> bytes:
     return buf.getvalue()
 
 
+def _arrow_owned(data: bytes) -> pa.Buffer:
+    """A copy of ``data`` in memory of Arrow's own pool (no Python object behind it)."""
+    buf = pa.allocate_buffer(len(data))
+    np.frombuffer(buf, dtype=np.uint8)[:] = np.frombuffer(data, dtype=np.uint8)
+    return buf
+
+
 def decode_table(data: bytes, source: str, required: list[str] | None = None) -> pd.DataFrame:
     """Parquet bytes as a DataFrame; ``source`` (the file) names it in errors."""
     try:
-        # pyarrow's own buffer reader, not io.BytesIO: a pyarrow thread that releases a Python file
-        # object while the interpreter exits aborts the process (tests/storage/test_store_parquet_exit.py).
-        df = pd.read_parquet(pa.BufferReader(data), engine="pyarrow")
+        # The bytes copied into a buffer that Arrow owns, read with pyarrow's own reader: a pyarrow
+        # thread that releases anything wrapping a Python object (an io.BytesIO, or a buffer over the
+        # Python bytes themselves) needs the GIL, and while the interpreter exits it cannot have it, so
+        # the process aborts (tests/storage/test_store_parquet_exit.py).
+        df = pd.read_parquet(pa.BufferReader(_arrow_owned(data)), engine="pyarrow")
     except Exception as exc:  # noqa: BLE001 (pyarrow raises ArrowInvalid, OSError, ... for broken files)
         raise ArtifactError(f"{source}: not a readable Parquet file ({exc})") from None
     missing = [c for c in (required or []) if c not in df.columns]

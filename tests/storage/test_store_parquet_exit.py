@@ -4,9 +4,12 @@
 (SIGABRT, exit status 134) after it had written everything. The core dump showed a pyarrow worker
 thread releasing a Parquet fragment that wrapped a Python file object (``io.BytesIO``): releasing
 it needs the GIL, which a thread cannot take once the interpreter is finalizing, so the thread
-exits and the C++ runtime terminates the process. Reading from pyarrow's own buffer reader keeps
-Python objects out of the fragment. The crash is a race, so the test runs a short reader many
-times: before the fix it aborted in 2 of 30 runs of a similar script.
+exits and the C++ runtime terminates the process. Reading from pyarrow's own buffer reader made it
+rarer, but a buffer over the Python ``bytes`` is a Python object too: under two busy xdist workers 1
+of these 40 readers still aborted in one `make check` run (24 Dec 2026). The codec now copies the bytes
+into a buffer Arrow owns, so no Python object is behind the fragment. The crash is a race, so the
+test runs a short reader many times: before the first fix it aborted in 2 of 30 runs of a similar
+script. Forking the readers from one interpreter (cheaper) aborts on its own, so each is a new one.
 """
 
 import subprocess
