@@ -200,6 +200,18 @@ def keep_as_template(db: Path) -> bool:
     return template.is_file() or _sqlite_copy(db, template)
 
 
+def seed_database() -> tuple[Path | None, bool]:
+    """Before a server starts on the current Prefect home: if its SQLite database does not exist yet,
+    copy this Prefect version's template there when there is one. Returns the new database's path
+    (``None`` when there is one already, or the database is not SQLite) and whether it was copied;
+    an existing database is never touched."""
+    db = _sqlite_db()
+    if db is None or db.exists():
+        return None, False
+    template = _db_template()
+    return db, template.is_file() and _sqlite_copy(template, db)
+
+
 class TemporaryServer:
     """A Prefect server subprocess on a free loopback port that dies with this process."""
 
@@ -233,14 +245,11 @@ class TemporaryServer:
         its database, migrated and still empty, as this Prefect version's template; later first
         starts begin from a copy of it, and Prefect's own check at start finds nothing to migrate.
         """
-        db = _sqlite_db()
-        fresh = db is not None and not db.exists()
-        template = _db_template()
-        seeded = fresh and template.is_file() and _sqlite_copy(template, db)
+        db, seeded = seed_database()
         self._spawn()
         api = self._wait(timeout)
-        if fresh and not seeded and db.is_file():  # no template, or one that could not be read
-            _sqlite_copy(db, template)  # answered, so migrated; nothing has used it yet
+        if db is not None and not seeded and db.is_file():  # no template, or one that could not be read
+            _sqlite_copy(db, _db_template())  # answered, so migrated; nothing has used it yet
         return api
 
     def _wait(self, timeout: float) -> str:

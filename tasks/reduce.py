@@ -13,10 +13,12 @@ list (:func:`create_listed_first`).
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 from uuid import UUID
 
+import httpx
 from prefect import task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
@@ -181,6 +183,45 @@ def publish_run(run_key: str, doc: Mapping[str, Any], out: Mapping[str, Any]) ->
 
 #: Tries :func:`create_listed_first` and :func:`create_listed_after` make at most.
 FIRST_TRIES = 40
+#: On a local server, a deletion answered with 503 is sent again after this many seconds, at most
+#: :data:`DELETE_TRIES` times in all (then the answer goes to Prefect's client and its back-off).
+DELETE_RETRY_S = 0.05
+DELETE_TRIES = 40
+
+
+class _QuickRetryTransport(httpx.HTTPTransport):
+    """Sends a DELETE answered 503 again after :data:`DELETE_RETRY_S` (see :func:`artifact_client`)."""
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        for _ in range(DELETE_TRIES - 1):
+            response = super().handle_request(request)
+            if request.method != "DELETE" or response.status_code != 503:
+                return response
+            response.read()
+            response.close()
+            time.sleep(DELETE_RETRY_S)
+        return super().handle_request(request)
+
+
+def artifact_client():
+    """Prefect's sync client for deleting and listing the flow run's artifacts.
+
+    Prefect's SQLite server deletes an artifact in a deferred transaction that reads before it
+    writes; when another connection commits in between (while a flow runs, the server records its
+    events all the time) SQLite refuses the write at once with "database is locked", which its busy
+    timeout does not cover, and the server answers 503. Prefect's client then sleeps about 2 s
+    before it tries again: measured, twice in each smoke run. On a loopback API (the temporary
+    server, ``make serve``: where a SQLite server runs) the client gets a transport that sends such
+    a DELETE again after :data:`DELETE_RETRY_S` instead (docs/flow.md, Prefect UI artifacts)."""
+    from prefect.client.orchestration import get_client
+    from prefect.settings import PREFECT_API_URL
+
+    host = httpx.URL(PREFECT_API_URL.value() or "http://127.0.0.1").host
+    if host in ("127.0.0.1", "localhost", "::1"):
+        return get_client(sync_client=True, httpx_settings={"transport": _QuickRetryTransport()})
+    return get_client(sync_client=True)
+
+
 #: Ids below this (the first hex digit 0-3, a quarter of all UUIDs) are what :func:`create_listed_after`
 #: keeps, so that an artifact created later needs only a larger id than that to come first.
 LOW_ID = 1 << 126
@@ -190,10 +231,8 @@ def create_listed_after(create: Callable[[], UUID]) -> UUID:
     """Create an artifact (``create()`` returns its id) with an id in the lowest quarter, so that the
     Prefect UI lists it after one made by :func:`create_listed_first` (the flow run's progress bar and
     tables): created again while its id is not below :data:`LOW_ID`, at most :data:`FIRST_TRIES` times."""
-    from prefect.client.orchestration import get_client
-
     art_id = create()
-    with get_client(sync_client=True) as client:
+    with artifact_client() as client:
         for _ in range(FIRST_TRIES - 1):
             if art_id.int < LOW_ID:
                 break
@@ -214,7 +253,6 @@ def create_listed_first(create: Callable[[], UUID]) -> UUID:
     with :func:`create_listed_after`, so each try wins with a probability of at least 3/4. Outside
     a flow run it is created once.
     """
-    from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterFlowRunId, ArtifactFilterType
     from prefect.client.schemas.sorting import ArtifactSort
     from prefect.context import FlowRunContext
@@ -225,7 +263,7 @@ def create_listed_first(create: Callable[[], UUID]) -> UUID:
         return art_id
     shown = ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=[ctx.flow_run.id]),
                            type=ArtifactFilterType(not_any_=["result"]))  # what the UI's tab asks for
-    with get_client(sync_client=True) as client:
+    with artifact_client() as client:
         for _ in range(FIRST_TRIES - 1):
             listed = client.read_artifacts(artifact_filter=shown, sort=ArtifactSort.ID_DESC, limit=200)
             first = next((a.id for a in listed if a.task_run_id is None), art_id)

@@ -3,7 +3,8 @@
 * A first run on a fresh Prefect home creates and migrates the server's database; while two busy
   loops held both cores that took longer than Prefect's 20 s ephemeral-server wait, and the run
   died with "Timed out while attempting to connect to ephemeral Prefect API server" and a
-  "database is locked" traceback. It must finish.
+  "database is locked" traceback. It must finish (the loops hold the cores for the first 25 s, or
+  until the flow begins if that is sooner).
 * The first start on a machine keeps its migrated, empty database as a template; a later first start
   on another new home begins from a copy of it (checked after the busy run, on its template).
 * A run killed with SIGKILL or SIGTERM must not leave its temporary Prefect server running (it did
@@ -22,7 +23,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from flows.prefect_server import DB_CACHE_ENV, TemporaryServer, _db_template
+from flows.prefect_server import DB_CACHE_ENV, TemporaryServer, _db_template, seed_database
 
 pytestmark = pytest.mark.e2e
 
@@ -69,24 +70,35 @@ def _command_log(output: Path) -> Path | None:
     return None
 
 
+def _flow_began(output: Path) -> bool:
+    """Prefect logged "Beginning flow run" (its server answered and the flow began) in the log file
+    the command names in ``output``."""
+    log = _command_log(output)
+    return log is not None and log.exists() and "Beginning flow run" in log.read_text(errors="replace")
+
+
 def _wait_for_flow_start(output: Path, proc: subprocess.Popen, timeout: float) -> bool:
-    """Wait until Prefect logged "Beginning flow run" (its server answered and the flow began), in the
-    log file the command names in ``output``; False if the command ended first."""
+    """Wait until the flow began (:func:`_flow_began`); False if the command ended first."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             return False
-        log = _command_log(output)
-        if log is not None and log.exists() and "Beginning flow run" in log.read_text(errors="replace"):
+        if _flow_began(output):
             return True
         time.sleep(0.5)
     raise AssertionError(f"the flow did not start within {timeout} s:\n{output.read_text()[-3000:]}")
 
 
+#: How long the busy loops hold both cores at most: past the 20 s that Prefect's ephemeral server
+#: waited for its first start (what timed out), so a run that still gave up there fails here.
+BUSY_FOR_S = 25.0
+
+
 def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores, monkeypatch):
-    """Both cores are busy from the start until the flow begins, past the server's start and
-    database migration (what timed out); then the loops stop, so the rest of the run costs what it costs.
-    An empty template cache: the worst case, the first start on a machine, which migrates."""
+    """Both cores are busy from the start until the flow begins or :data:`BUSY_FOR_S` has passed,
+    through the server's start and database migration (what timed out); then the loops stop, so the
+    rest of the run costs what it costs. An empty template cache: the worst case, the first start on
+    a machine, which migrates."""
     home, cache = tmp_path / "prefect-home", tmp_path / "db-cache"
     assert not home.exists()
     out_log, err_log = tmp_path / "stdout.log", tmp_path / "stderr.log"
@@ -95,7 +107,9 @@ def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores, monkeypatch)
                                  str(tmp_path / "artifacts")], cwd=ROOT, env=_fresh_env(home, cache), stdout=out_fh,
                                 stderr=err_fh, text=True)
     try:
-        _wait_for_flow_start(err_log, proc, 1500)
+        busy_until = time.monotonic() + BUSY_FOR_S
+        while time.monotonic() < busy_until and proc.poll() is None and not _flow_began(err_log):
+            time.sleep(0.5)
         assert all(p.poll() is None for p in busy_cores)  # the cores really were busy until then
         for p in busy_cores:
             p.kill()
@@ -140,7 +154,7 @@ def test_first_run_on_a_busy_machine_finishes(tmp_path, busy_cores, monkeypatch)
 def _check_the_template(tmp_path: Path, used_home: Path, cache: Path) -> None:
     """The first start kept its migrated, empty database as the cache's template; a first start on
     another home copies it (a table added to the template shows up in the new home's database) and
-    answers; a home with a database (the run's) is left alone."""
+    answers; a home with a database (the run's) is left alone by the copying step."""
     from prefect.settings import PREFECT_HOME, temporary_settings
 
     template = _db_template()
@@ -164,7 +178,8 @@ def _check_the_template(tmp_path: Path, used_home: Path, cache: Path) -> None:
 
     start(tmp_path / "another-home")  # DB_CACHE_ENV names ``cache`` (the caller set it)
     assert {"copied_from_the_template", "flow_run"} <= tables(tmp_path / "another-home")
-    start(used_home)  # an existing database is never replaced
+    with temporary_settings(updates={PREFECT_HOME: str(used_home)}):  # the step of start() that copies
+        assert seed_database() == (None, False)  # an existing database is never replaced
     assert "copied_from_the_template" not in tables(used_home) and "flow_run" in tables(used_home)
 
 

@@ -128,3 +128,54 @@ def test_the_splat_and_render_keys_name_the_rasterizer_auto_resolves_to():
 
     assert key("auto") == key("numba") == {"rasterizer": "numba"}
     assert key("torch") == {"rasterizer": "torch"}
+
+
+def test_an_artifact_deletion_answered_503_is_tried_again_without_prefects_back_off(caplog):
+    """Prefect's SQLite server answers 503 to a deletion when SQLite refused its write (measured:
+    twice in each smoke run, and Prefect's client then slept about 2 s each time). A loopback HTTP
+    server plays that answer (twice 503, then 204) to the client :func:`artifact_client` gives: the
+    deletion is sent three times and Prefect's client never logs its back-off ("Another attempt
+    will be made in ...")."""
+    import http.server
+    import logging
+    import threading
+    import uuid
+
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    from tasks.reduce import artifact_client
+
+    answers, seen = [503, 503, 204], []
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_DELETE(self):
+            seen.append(self.path)
+            code = answers.pop(0)
+            body = b'{"exception_message":"Service Unavailable"}' if code == 503 else b""
+            self.send_response(code)
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def do_GET(self):  # the client asks for a CSRF token first: answered as Prefect's server without CSRF
+            body = b'{"detail":"CSRF protection is disabled."}'
+            self.send_response(422)
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args):
+            pass
+
+    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    art = uuid.uuid4()
+    try:
+        with caplog.at_level(logging.DEBUG, logger="prefect.client"), \
+                temporary_settings(updates={PREFECT_API_URL: f"http://127.0.0.1:{httpd.server_port}/api"}), \
+                artifact_client() as client:
+            client.delete_artifact(art)
+    finally:
+        httpd.shutdown()
+    assert seen == [f"/api/artifacts/{art}"] * 3 and not answers
+    assert not [r for r in caplog.records if "Another attempt will be made" in r.getMessage()]
