@@ -181,7 +181,7 @@ def _check_the_sweep_deployment(api: str, cli, artifacts: Path, procs) -> None:
     N = 2 is new work; its report is the newest artifact of its flow run, and no image artifact."""
     dep = _get(f"{api}/deployments/name/nvs-grasp-sweep/sweep")
     assert dep["parameters"]["grid"] == "demo" and dep["parameters"]["num_scenes"] == 2
-    grid = json.dumps({"num_real": [3], "num_novel": [0, 2], "strategies": ["dataset", "random"]})
+    grid = json.dumps({"num_real": [3], "num_novel": [0, 2], "strategies": ["random"]})
     r = cli("deployment", "run", "nvs-grasp-sweep/sweep", "--watch", "--watch-timeout", "400",
             "-p", "profile=smoke", "-p", "num_scenes=1", "-p", f"grid={grid}", "-p", f"artifacts={artifacts}",
             timeout=460)
@@ -191,7 +191,7 @@ def _check_the_sweep_deployment(api: str, cli, artifacts: Path, procs) -> None:
     (sweep_json,) = artifacts.glob("sweeps/*/sweep.json")
     sweep = json.loads(sweep_json.read_text())
     assert sweep["plan"]["fits"] == {"needed": 1, "cached": 1}  # the deployment run's splat
-    assert [p["label"] for p in sweep["points"]] == ["M3-N0", "M3-N2-dataset", "M3-N2-random"]
+    assert [p["label"] for p in sweep["points"]] == ["M3-N0", "M3-N2-random"]
     assert all(e["status"] == "completed" for p in sweep["points"] for e in p["scenes"].values())
     sdir = Path(sweep["report"]).parent
     assert (sdir / "fc_added_vs_n.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -9,5 +9,6 @@ def manifests(root: Path) -> dict[tuple[str, str, str], str]:
     out = {}
     for m in Path(root).glob("scenes/*/*/*/manifest.json"):
         doc = json.loads(m.read_text())
-        out[(doc["scene"], doc["stage"], doc["key"])] = doc["created"]
+        if m.parent.name == doc["key"]:  # not a writer's .tmp-<key>-... folder (a run killed before its rename)
+            out[(doc["scene"], doc["stage"], doc["key"])] = doc["created"]
     return out

@@ -178,8 +178,9 @@ def test_c_truncated_payload_is_recomputed(base, tmp_path):
 def test_d_detector_change_reuses_splat_and_render(base, tmp_path):
     root = _copy(base, tmp_path)
     before = manifests(root)
-    result = _run(base["result"]["dataset"], root, config={"detect": {"max_grasps_per_view": 50}})
+    result = _run(base["result"]["dataset"], root, num_scenes=1, config={"detect": {"max_grasps_per_view": 50}})
     after = manifests(root)
+    assert list(result["scenes"]) == ["0000"]  # one scene shows it (the stages' keys are per scene)
     for sid, entry in result["scenes"].items():
         old = base["result"]["scenes"][sid]["artifacts"]
         for stage in ("load", "real", "splat", "views", "render"):
