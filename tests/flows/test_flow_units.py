@@ -132,7 +132,7 @@ def test_the_splat_and_render_keys_name_the_rasterizer_auto_resolves_to():
 
 def test_an_artifact_deletion_answered_503_is_tried_again_without_prefects_back_off(caplog):
     """Prefect's SQLite server answers 503 to a deletion when SQLite refused its write (measured:
-    twice in each smoke run, and Prefect's client then slept about 2 s each time). A loopback HTTP
+    8 times in 6 one-scene smoke runs, and Prefect's client then slept about 2 s each time). A loopback HTTP
     server plays that answer (twice 503, then 204) to the client :func:`artifact_client` gives: the
     deletion is sent three times and Prefect's client never logs its back-off ("Another attempt
     will be made in ...")."""
