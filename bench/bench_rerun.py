@@ -46,6 +46,40 @@ class _CountingSleep:
         time.sleep(seconds)
 
 
+def _runs(clients: dict, dataset: str, tmp: Path, fresh: int, cached: int, sleeps: tuple) -> list[tuple]:
+    """Per client: ``fresh`` runs on new roots, then ``cached`` reruns of the last; one row per run."""
+    import tasks.reduce
+    from flows.nvs_grasp import run_pipeline
+
+    prefect_sleeps, quick_sleeps = sleeps
+    rows = []
+    for name, make in clients.items():
+        tasks.reduce.artifact_client = make
+        for i in range(fresh + cached):
+            root = tmp / f"{name}-{min(i, fresh - 1)}"
+            n_p, n_q = len(prefect_sleeps.calls), len(quick_sleeps.calls)
+            w0, c0 = time.perf_counter(), time.process_time()
+            run_pipeline(dataset=dataset, num_scenes=1, profile="smoke", artifacts=str(root))
+            back = prefect_sleeps.calls[n_p:]
+            rows.append((name, "fresh" if i < fresh else "cached", time.perf_counter() - w0,
+                         time.process_time() - c0, len(back), sum(back), len(quick_sleeps.calls) - n_q))
+            r = rows[-1]
+            print(f"  {r[0]:<7} {r[1]:<6} wall {r[2]:6.2f} s  cpu {r[3]:6.2f} s  "
+                  f"Prefect back-offs {r[4]} ({r[5]:.1f} s)  quick retries {r[6]}", flush=True)
+    return rows
+
+
+def _table(clients: dict, rows: list[tuple], locked: int) -> None:
+    print(f"{'client':<8} {'runs':<7} {'n':>2} {'wall s (mean)':>14} {'back-offs':>10} {'slept s':>8} {'quick retries':>14}")
+    for name in clients:
+        for kind in ("fresh", "cached"):
+            sel = [r for r in rows if r[0] == name and r[1] == kind]
+            if sel:
+                print(f"{name:<8} {kind:<7} {len(sel):>2} {sum(r[2] for r in sel) / len(sel):>14.2f} "
+                      f"{sum(r[4] for r in sel):>10d} {sum(r[5] for r in sel):>8.1f} {sum(r[6] for r in sel):>14d}")
+    print(f"server: {locked} requests answered 503 (retryable database errors), both clients together")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", type=int, default=4, help="cached reruns per client")
@@ -62,15 +96,14 @@ def main() -> None:
     from nvsgrasp.config import build_config
     from nvsgrasp.data.synthetic import generate_dataset
 
-    prefect_sleeps, quick_sleeps = _CountingSleep(), _CountingSleep()
-    prefect.client.base.time = prefect_sleeps  # Prefect's back-off sleeps there
-    tasks.reduce.time = quick_sleeps  # the quick transport's retries sleep there
+    sleeps = _CountingSleep(), _CountingSleep()
+    prefect.client.base.time = sleeps[0]  # Prefect's back-off sleeps there
+    tasks.reduce.time = sleeps[1]  # the quick transport's retries sleep there
     clients = {"prefect": lambda: get_client(sync_client=True), "quick": tasks.reduce.artifact_client}
 
     print(describe())
     tmp = Path(tempfile.mkdtemp(prefix="bench-rerun-"))
     server = None
-    rows = []
     try:
         ds = build_config("smoke").dataset
         dataset = str(tmp / "dataset")
@@ -83,33 +116,13 @@ def main() -> None:
                 w0 = time.perf_counter()
                 run_pipeline(dataset=dataset, num_scenes=1, profile="smoke", artifacts=str(tmp / "warm-up"))
                 print(f"  warm-up run (imports, first calls; not counted): {time.perf_counter() - w0:.1f} s", flush=True)
-                for name, make in clients.items():
-                    tasks.reduce.artifact_client = make
-                    for i in range(args.fresh + args.runs):
-                        fresh = i < args.fresh
-                        root = tmp / f"{name}-{min(i, args.fresh - 1)}"
-                        n_p, n_q = len(prefect_sleeps.calls), len(quick_sleeps.calls)
-                        w0, c0 = time.perf_counter(), time.process_time()
-                        run_pipeline(dataset=dataset, num_scenes=1, profile="smoke", artifacts=str(root))
-                        back = prefect_sleeps.calls[n_p:]
-                        rows.append((name, "fresh" if fresh else "cached", time.perf_counter() - w0,
-                                     time.process_time() - c0, len(back), sum(back), len(quick_sleeps.calls) - n_q))
-                        r = rows[-1]
-                        print(f"  {r[0]:<7} {r[1]:<6} wall {r[2]:6.2f} s  cpu {r[3]:6.2f} s  "
-                              f"Prefect back-offs {r[4]} ({r[5]:.1f} s)  quick retries {r[6]}", flush=True)
+                rows = _runs(clients, dataset, tmp, args.fresh, args.runs, sleeps)
             locked = server.log_path.read_text(errors="replace").count("Encountered retryable exception in request")
     finally:
         if server is not None:
             server.stop()
         shutil.rmtree(tmp, ignore_errors=True)
-    print(f"{'client':<8} {'runs':<7} {'n':>2} {'wall s (mean)':>14} {'back-offs':>10} {'slept s':>8} {'quick retries':>14}")
-    for name in clients:
-        for kind in ("fresh", "cached"):
-            sel = [r for r in rows if r[0] == name and r[1] == kind]
-            if sel:
-                print(f"{name:<8} {kind:<7} {len(sel):>2} {sum(r[2] for r in sel) / len(sel):>14.2f} "
-                      f"{sum(r[4] for r in sel):>10d} {sum(r[5] for r in sel):>8.1f} {sum(r[6] for r in sel):>14d}")
-    print(f"server: {locked} requests answered 503 (retryable database errors), both clients together")
+    _table(clients, rows, locked)
     print(describe())
 
 
