@@ -210,14 +210,15 @@ def artifact_client():
     writes; when another connection commits in between (while a flow runs, the server records its
     events all the time) SQLite refuses the write at once with "database is locked", which its busy
     timeout does not cover, and the server answers 503. Prefect's client then sleeps about 2 s
-    before it tries again (8 times in 6 one-scene smoke runs, bench/bench_rerun.py). On a loopback API (the temporary
-    server, ``make serve``: where a SQLite server runs) the client gets a transport that sends such
-    a DELETE again after :data:`DELETE_RETRY_S` instead (docs/flow.md, Prefect UI artifacts)."""
+    before it tries again (8 times in 6 one-scene smoke runs, bench/bench_rerun.py). On a loopback
+    API over plain HTTP (the temporary server, ``make serve``: where a SQLite server runs) the
+    client gets a transport that sends such a DELETE again after :data:`DELETE_RETRY_S` instead
+    (docs/flow.md, Prefect UI artifacts)."""
     from prefect.client.orchestration import get_client
     from prefect.settings import PREFECT_API_URL
 
-    host = httpx.URL(PREFECT_API_URL.value() or "http://127.0.0.1").host
-    if host in ("127.0.0.1", "localhost", "::1"):
+    api = httpx.URL(PREFECT_API_URL.value() or "http://127.0.0.1")
+    if api.scheme == "http" and api.host in ("127.0.0.1", "localhost", "::1"):  # no TLS settings to carry over
         return get_client(sync_client=True, httpx_settings={"transport": _QuickRetryTransport()})
     return get_client(sync_client=True)
 
