@@ -4,7 +4,6 @@ here, so ``nvsgrasp run`` with a bad input fails in well under a second instead 
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 from storage import ArtifactStore
 from storage.store import ArtifactError
@@ -47,7 +46,8 @@ def check_inputs(dataset: str, scenes: list[int] | None, num_scenes: int | None,
         raise ValueError(f"scenes {sorted(scenes)}: scene ids are >= 0")
     if dataset == "synthetic":
         return
-    if not Path(dataset).expanduser().is_dir():
-        raise FileNotFoundError(f"dataset {dataset!r}: no such folder (give a GraspNet-layout root or 'synthetic')")
-    if not select_scenes(str(Path(dataset).expanduser()), scenes, num_scenes):
+    from nvsgrasp.data.graspnet import dataset_root
+
+    root = dataset_root(dataset)
+    if not select_scenes(str(root), scenes, num_scenes):
         raise ValueError(f"dataset {dataset}: no scenes to run (no scenes/scene_NNNN folders)")

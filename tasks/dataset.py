@@ -62,10 +62,9 @@ def dataset_task(artifacts: str, dataset: str, cfg: DatasetConfig, num_scenes: i
         FileNotFoundError: ``dataset`` is neither ``synthetic`` nor an existing folder.
     """
     if dataset != "synthetic":
-        root = Path(dataset).expanduser()
-        if not root.is_dir():
-            raise FileNotFoundError(f"dataset {dataset!r}: no such folder (give a GraspNet-layout root or 'synthetic')")
-        return str(root.resolve())
+        from nvsgrasp.data.graspnet import dataset_root
+
+        return str(dataset_root(dataset))
     from nvsgrasp.data.synthetic import generate_dataset
 
     out = os.path.join(ArtifactStore(artifacts).local_datasets_dir(), synthetic_dataset_name(cfg))

@@ -268,6 +268,18 @@ def _has_mesh(root: Path, object_id: int) -> bool:
     return True
 
 
+def dataset_root(dataset: str) -> Path:
+    """The GraspNet-layout root that ``dataset`` (a user's path, ``~`` allowed) names, resolved.
+
+    Raises:
+        FileNotFoundError: no such folder.
+    """
+    root = Path(dataset).expanduser()
+    if not root.is_dir():
+        raise FileNotFoundError(f"dataset {dataset!r}: no such folder (give a GraspNet-layout root or 'synthetic')")
+    return root.resolve()
+
+
 def list_scenes(root: str | Path) -> list[int]:
     """Scene ids present under ``root/scenes`` (folders named scene_%04d), sorted.
 
