@@ -105,10 +105,4 @@ fi
 if "$VENV/bin/python" -c "import nvsgrasp.detect.weights" 2>/dev/null; then
   "$VENV/bin/nvsgrasp" weights fetch >/dev/null
 fi
-# 6. The compiled rasterizer's kernels, compiled once now into numba's cache beside their source
-#    (nvsgrasp/splat/__pycache__): a cold compile costs ~35 CPU-s, which otherwise the first render
-#    of a run pays, and in a test suite every process that renders before the cache is written.
-#    Loading them from the cache takes a fraction of a second, so this is quick once done.
-compiled="$("$VENV/bin/python" -c 'from nvsgrasp.splat.rasterize_numba import compile_kernels; print(len(compile_kernels()))')"
-[ "$compiled" = 0 ] || echo "setup: compiled the rasterizer's $compiled kernels (numba's cache)"
 echo "setup: ready ($VENV)"

@@ -1013,32 +1013,3 @@ def rasterize_numba(gaussians: Gaussians, camera: RasterCamera, tile: int = DEFA
     if dtype != torch.float32:
         rgb, dep, alpha = rgb.to(dtype), dep.to(dtype), alpha.to(dtype)
     return RasterOutput(rgb, dep, alpha, proj, info[0], info[0] * tile * tile)
-
-
-#: The compiled functions that are not inlined (the ``inline="always"`` helpers are compiled into their
-#: callers): a render and its backward launch all of them but ``_sum_terms``, which
-#: ``_composite_backward`` calls.
-KERNELS = (_project_forward, _visible_by_depth, _project_backward, _bin_count, _bin_fill, _bin_offsets,
-           _pair_table, _sum_terms, _composite_forward, _composite_backward, _gather_pairs)
-
-
-def compile_kernels() -> tuple[str, ...]:
-    """Compile every kernel now, or load it from numba's on-disk cache, by one forward and backward
-    pass of a tiny splat (16 Gaussians, a 32×24 view). A cold compile costs ~40 CPU-s; setup runs
-    this once (scripts/setup.sh), so that the first render of a run, or of each of a test suite's
-    processes, loads the kernels in a fraction of a second instead of compiling them all at once.
-
-    Returns:
-        The names of the kernels compiled here (and written to the cache); empty when every kernel
-        came from the cache.
-    """
-    g = torch.Generator().manual_seed(0)
-    n = 16
-    means = (torch.rand(n, 3, generator=g) - 0.5) * 0.2 + torch.tensor([0.0, 0.0, 1.0])
-    gaussians = Gaussians(means, torch.full((n, 3), -3.5), torch.nn.functional.normalize(torch.randn(n, 4, generator=g)),
-                          torch.zeros(n), torch.rand(n, 3, generator=g))
-    gaussians = Gaussians(*(x.requires_grad_() for x in gaussians))
-    K = torch.tensor([[30.0, 0.0, 16.0], [0.0, 30.0, 12.0], [0.0, 0.0, 1.0]])
-    out = rasterize_numba(gaussians, RasterCamera(torch.eye(4), K, 32, 24))
-    (out.rgb.sum() + out.depth.sum() + out.alpha.sum()).backward()
-    return tuple(k.__name__ for k in KERNELS if k.stats.cache_misses)

@@ -186,31 +186,6 @@ def test_fit_with_numba_backend_runs_and_matches_torch(small_scene):
     assert fits["numba"].history["num_gaussians"].tolist() == fits["torch"].history["num_gaussians"].tolist()
 
 
-def test_compile_kernels_covers_a_fit_and_a_render_and_fills_the_disk_cache(small_scene):
-    """Setup compiles the kernels once (scripts/setup.sh, ``compile_kernels``): that must compile what a
-    fit and a render launch (neither compiles anything after it) and write it where a new process
-    loads it from (a second call there compiles nothing)."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    from nvsgrasp.splat import render_splat
-    from nvsgrasp.splat.rasterize_numba import KERNELS, compile_kernels
-
-    compile_kernels()
-    signatures = {k.__name__: list(k.signatures) for k in KERNELS}
-    assert all(signatures[k] for k in signatures if k != "_sum_terms"), signatures  # (compiled into its caller)
-    sc, rgbs, depths, poses = small_scene
-    cfg = build_config("demo", sets=["splat.device=cpu", "splat.fit.iterations=3", "splat.backend=numba"]).splat
-    fit = fit_splat(rgbs, depths, poses, sc.K, cfg)
-    render_splat(fit.params, poses, sc.K, sc.width, sc.height, cfg)
-    assert {k.__name__: list(k.signatures) for k in KERNELS} == signatures
-    code = "from nvsgrasp.splat.rasterize_numba import compile_kernels; print(compile_kernels())"
-    r = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2], capture_output=True,
-                       text=True, check=False)
-    assert r.returncode == 0 and r.stdout.strip() == "()", r.stdout + r.stderr
-
-
 LAYER_PROBE = """
 import open3d  # as every pipeline process does: it loads its own libtbb.so.12, which numba then finds
 import numba, torch
