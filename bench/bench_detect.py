@@ -1,4 +1,5 @@
-"""Detection speed: contact_graspnet per 20 k-point view (with a phase breakdown) and antipodal.
+"""Detection speed: contact_graspnet per 20 k-point view (with a phase breakdown), the ball query's
+two implementations side by side, and antipodal.
 
 Run: ``.venv/bin/python -m bench.bench_detect [--repeats N] [--threads T]``. Prints figures and the
 machine line (with its load average: on a shared box, medians under load are far above the best).
@@ -77,6 +78,39 @@ def _time_detect(det, pts, cols, cfg, repeats: int):
     return walls, gs
 
 
+def bench_ball_query(repeats: int) -> None:
+    """One network pass with the ball query's torch ops (the CUDA path) and with its compiled CPU
+    kernel, alternated on the same clouds (a 4,096-point cloud as the smoke profile's, the 20,000
+    points of a synthetic view), the same seed: CPU seconds per pass, and whether every head agrees."""
+    from nvsgrasp.detect import pointnet2
+    from nvsgrasp.detect.contact_graspnet import load_model
+
+    _, fast = load_model("cpu")
+    (pts, _), _ = _synthetic_view_cloud("contact_graspnet", 20000)
+    rng = np.random.default_rng(0)
+    variants = {"torch ops": pointnet2._first_in_ball_torch, "compiled": pointnet2._first_in_ball_numba}
+    compiled = pointnet2._first_in_ball_numba
+    for n in (4096, 20000):
+        x = torch.from_numpy(np.ascontiguousarray(pts[rng.choice(len(pts), n, replace=False)] - pts.mean(0), np.float32))
+        cpus: dict[str, list[float]] = {k: [] for k in variants}
+        heads = {}
+        for r in range(repeats + 1):  # the first round warms both up
+            for name, impl in variants.items():
+                pointnet2._first_in_ball_numba = impl  # what ball_query calls on a CPU tensor
+                try:
+                    c = time.process_time()
+                    raw = fast(x, rng=np.random.default_rng(0))
+                    if r:
+                        cpus[name].append(time.process_time() - c)
+                finally:
+                    pointnet2._first_in_ball_numba = compiled
+                heads[name] = [np.asarray(v) for v in vars(raw).values() if isinstance(v, torch.Tensor)]
+        same = all(np.array_equal(a, b) for a, b in zip(*heads.values(), strict=True))
+        print(f"ball query, network pass on {n} points: " + "; ".join(
+            f"{k} CPU median {statistics.median(v):.3f} s (best {min(v):.3f})" for k, v in cpus.items())
+            + f"; every head identical: {same}")
+
+
 def bench_antipodal(repeats: int) -> None:
     from nvsgrasp.detect import get_detector
 
@@ -95,6 +129,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     print(describe())
     bench_contact_graspnet(args.repeats)
+    bench_ball_query(args.repeats)
     bench_antipodal(args.repeats)
     print(describe())
 

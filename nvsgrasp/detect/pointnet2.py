@@ -1,4 +1,4 @@
-"""PointNet++ neighbourhood ops in plain numpy/PyTorch (no torch_cluster / torch_geometric).
+"""PointNet++ neighbourhood ops in numpy, PyTorch and numba (no torch_cluster / torch_geometric).
 
 These reproduce the exact semantics the Contact-GraspNet checkpoint was trained with
 (docs/detect.md, contact_graspnet), which differ from "textbook" PointNet++:
@@ -14,13 +14,15 @@ These reproduce the exact semantics the Contact-GraspNet checkpoint was trained 
 
 All functions take and return torch tensors on the caller's device, except FPS, which runs in
 numpy on the CPU (a Python loop of numpy ops on 20 k points is ~10x faster than the same loop in
-torch, because torch's per-op overhead dominates at this size).
+torch, because torch's per-op overhead dominates at this size). On a CPU the ball query's walk is
+a compiled loop (numba) that gives the torch ops' indices and counts bit for bit (docs/detect.md).
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
+from numba import njit
 
 __all__ = ["BallQuery", "ball_query", "farthest_point_sample", "knn_interpolate", "squared_distances"]
 
@@ -123,9 +125,29 @@ def ball_query(
         raise ValueError(f"self_loop needs at most as many centres as sources, got {m} > {n}")
     if order == "nearest":
         return _ball_query_nearest(src, centres, radii, k, self_loop, chunk)
+    first = _first_in_ball_numba if src.device.type == "cpu" else _first_in_ball_torch
+    idx, count = first(src, centres, radii, k, k + (1 if self_loop else 0), block)
+    ar = torch.arange(m, device=src.device)
+    index, valid, counts = [], [], []
+    for j in range(len(radii)):
+        val = idx[j] >= 0
+        pad = ar if self_loop else torch.where(val[:, 0], idx[j, :, 0], torch.zeros_like(ar))
+        out = torch.where(val, idx[j], pad[:, None])
+        if self_loop:
+            out[:, k] = ar
+            val[:, k] = True
+        index.append(out)
+        valid.append(val)
+        counts.append(count[j])
+    return BallQuery(index, valid, counts)
+
+
+def _first_in_ball_torch(src, centres, radii, k: int, width: int, block: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`ball_query`'s ``index`` rule in torch ops (any device): (R, M, width) int64 indices of
+    each centre's first ``k`` in-ball sources per radius (-1 beyond them) and (R, M) in-ball counts."""
+    m, n = centres.shape[0], src.shape[0]
     dev = src.device
     R = len(radii)
-    width = k + (1 if self_loop else 0)
     idx = torch.full((R, m, width), -1, dtype=torch.long, device=dev)
     count = torch.zeros((R, m), dtype=torch.long, device=dev)
     r2 = [float(r) ** 2 for r in radii]
@@ -160,19 +182,60 @@ def ball_query(
             idx[j, g[keep], rank[keep]] = cj[keep] + start
             count[j] += torch.bincount(g, minlength=m)
         full = count >= k
-    ar = torch.arange(m, device=dev)
-    index, valid, counts = [], [], []
-    for j in range(R):
-        val = idx[j] >= 0
-        pad = ar if self_loop else torch.where(val[:, 0], idx[j, :, 0], torch.zeros_like(ar))
-        out = torch.where(val, idx[j], pad[:, None])
-        if self_loop:
-            out[:, k] = ar
-            val[:, k] = True
-        index.append(out)
-        valid.append(val)
-        counts.append(count[j])
-    return BallQuery(index, valid, counts)
+    return idx, count
+
+
+def _first_in_ball_numba(src, centres, radii, k: int, width: int, block: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_first_in_ball_torch` compiled for the CPU (:func:`_first_in_ball_kernel`): the same
+    indices and counts, bit for bit (tests/detect/test_pointnet2_ops.py), in about a third of the time."""
+    R, m = len(radii), centres.shape[0]
+    idx = np.full((R, m, width), -1, np.int64)
+    count = np.zeros((R, m), np.int64)
+    # r² in double, then float32: what the comparison of a float32 tensor with a Python float does.
+    r2 = np.array([float(r) ** 2 for r in radii], np.float32)
+    xyz = np.ascontiguousarray(src.detach().numpy().T, np.float32)
+    c = np.ascontiguousarray(centres.detach().numpy(), np.float32)
+    _first_in_ball_kernel(xyz, c, r2, k, block, idx, count)
+    return torch.from_numpy(idx), torch.from_numpy(count)
+
+
+@njit(cache=True, error_model="numpy")
+def _first_in_ball_kernel(xyz, centres, r2, k, block, idx, count):  # pragma: no cover (compiled)
+    """Per centre, walk the sources ``xyz`` (3, N) in index order, ``block`` at a time: the squared
+    distance ``(dx² + dy²) + dz²`` in float32 (torch's order over xyz, no fused multiply-add), then per
+    radius still open the in-ball sources, the first ``k`` into ``idx`` (R, M, ≥ k) and all of them
+    counted in ``count`` (R, M); a radius closes after the block in which its count reached ``k``
+    and the centre's walk ends when every radius is closed, as in :func:`_first_in_ball_torch`."""
+    n, m, R = xyz.shape[1], centres.shape[0], r2.shape[0]
+    xs, ys, zs = xyz[0], xyz[1], xyz[2]
+    closed = np.zeros(R, np.bool_)
+    d2 = np.empty(block, np.float32)
+    for i in range(m):
+        cx, cy, cz = centres[i, 0], centres[i, 1], centres[i, 2]
+        closed[:] = False
+        n_closed = 0
+        for start in range(0, n, block):
+            stop = min(start + block, n)
+            for p in range(start, stop):
+                dx = xs[p] - cx
+                dy = ys[p] - cy
+                dz = zs[p] - cz
+                d2[p - start] = (dx * dx + dy * dy) + dz * dz
+            for j in range(R):
+                if closed[j]:
+                    continue
+                rj, c = r2[j], count[j, i]
+                for q in range(stop - start):
+                    if d2[q] < rj:
+                        if c < k:
+                            idx[j, i, c] = start + q
+                        c += 1
+                count[j, i] = c
+                if c >= k:
+                    closed[j] = True
+                    n_closed += 1
+            if n_closed == R:
+                break
 
 
 def _ball_query_nearest(src, centres, radii, k, self_loop, chunk) -> BallQuery:

@@ -86,3 +86,26 @@ def test_blocked_ball_query_equals_brute_force_on_a_multi_block_cloud():
             inside = np.flatnonzero((d * d).sum(1) < np.float32(r) ** 2)[:64]
             got = bq.index[j][i][bq.valid[j][i]].numpy()
             np.testing.assert_array_equal(got, inside)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_compiled_ball_query_equals_the_torch_one_bit_for_bit(seed):
+    """The CPU kernel and the torch ops (the CUDA path) give the same indices and counts, counts cut at
+    the block where a ball filled included: random clouds, k and blocks, with sources on the spheres
+    of the radii (the strict r² test decides there) and repeated points."""
+    from nvsgrasp.detect.pointnet2 import _first_in_ball_numba, _first_in_ball_torch
+
+    rng = np.random.default_rng(seed)
+    n, m = int(rng.integers(300, 9000)), int(rng.integers(20, 400))
+    src = (rng.random((n, 3)) * rng.uniform(0.05, 0.4) - 0.1).astype(np.float32)
+    centres = src[rng.choice(n, m, replace=False)]
+    radii = [0.08, 0.004, 0.02][: int(rng.integers(2, 4))]  # large balls fill, small ones do not
+    direction = rng.normal(size=(200, 3))
+    on_sphere = centres[rng.integers(0, m, 200)] + (direction / np.linalg.norm(direction, axis=1, keepdims=True)
+                                                     * rng.choice(radii, 200)[:, None])
+    src = np.concatenate([src, on_sphere.astype(np.float32), src[:50]])[rng.permutation(n + 250)]
+    k, block = int(rng.choice([4, 16, 64])), int(rng.choice([64, 500, 2048]))
+    a = _first_in_ball_torch(torch.from_numpy(src), torch.from_numpy(centres), radii, k, k + 1, block)
+    b = _first_in_ball_numba(torch.from_numpy(src), torch.from_numpy(centres), radii, k, k + 1, block)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    assert int((a[1] >= k).sum()) > 0 and int((a[1] < k).sum()) > 0  # full and partly filled balls both
