@@ -125,7 +125,8 @@ def ball_query(
         raise ValueError(f"self_loop needs at most as many centres as sources, got {m} > {n}")
     if order == "nearest":
         return _ball_query_nearest(src, centres, radii, k, self_loop, chunk)
-    first = _first_in_ball_numba if src.device.type == "cpu" else _first_in_ball_torch
+    compiled = src.device.type == "cpu" and src.dtype == centres.dtype == torch.float32
+    first = _first_in_ball_numba if compiled else _first_in_ball_torch
     idx, count = first(src, centres, radii, k, k + (1 if self_loop else 0), block)
     ar = torch.arange(m, device=src.device)
     index, valid, counts = [], [], []
@@ -186,8 +187,9 @@ def _first_in_ball_torch(src, centres, radii, k: int, width: int, block: int) ->
 
 
 def _first_in_ball_numba(src, centres, radii, k: int, width: int, block: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`_first_in_ball_torch` compiled for the CPU (:func:`_first_in_ball_kernel`): the same
-    indices and counts, bit for bit (tests/detect/test_pointnet2_ops.py), in about a third of the time."""
+    """:func:`_first_in_ball_torch` compiled for float32 CPU tensors (:func:`_first_in_ball_kernel`):
+    the same indices and counts, bit for bit (tests/detect/test_detect_cgn_ops.py), without the torch
+    ops' per-op overhead (docs/detect.md)."""
     R, m = len(radii), centres.shape[0]
     idx = np.full((R, m, width), -1, np.int64)
     count = np.zeros((R, m), np.int64)
