@@ -34,7 +34,7 @@ VISUAL_BRANCH = "nms"
 #: Cloud points in each scene's .glb in the report (every k-th of the fused real views): ~1.5 MB a scene.
 VISUAL_GLB_POINTS = 50_000
 #: Bump when the report's content or layout changes, so that current reports are rebuilt.
-REPORT_VERSION = 7
+REPORT_VERSION = 8
 
 
 def write_report(

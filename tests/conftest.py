@@ -8,11 +8,26 @@ seconds without a server), then the rest; within each group the collection order
 OpenMP threads wait passively here (``OMP_WAIT_POLICY=PASSIVE``, read when torch loads its OpenMP
 runtime, so before any test module imports torch; subprocesses inherit it): two xdist workers each
 running torch with two threads on two cores otherwise spin-wait for each other's cores, which
-doubled the CPU time of tests/detect and tests/splat (docs/measurements.md, Flow and runners)."""
+doubled the CPU time of tests/detect and tests/splat (docs/measurements.md, Flow and runners).
+
+One intra-op thread per test (torch, and numba's rasterizer, which takes torch's count): the suite
+runs one xdist worker per core, so a second thread in each only adds CPU time (a 4,096-point network
+pass took 0.47 CPU-s on one thread and 0.65 on two, docs/measurements.md, "The suite's CPU time").
+Tests of the threaded paths set their thread counts themselves (e.g.
+tests/splat/test_rasterize_numba.py, independent of the thread count)."""
 
 import os
 
+import pytest
+
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def _rank(item) -> int:

@@ -23,9 +23,29 @@ class Report:
 
 
 def png(fig) -> bytes:
+    """The figure as PNG bytes at 100 dpi (no Software tag: the same figure gives the same bytes).
+
+    zlib level 3 instead of PIL's 6: on a smoke run's 15 pictures the encoding took 37 % of the CPU
+    time for 12 % more bytes (bench/bench_report.py; the figures are in docs/measurements.md).
+    """
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, metadata={"Software": None})
+    fig.savefig(buf, format="png", dpi=100, metadata={"Software": None}, pil_kwargs={"compress_level": 3})
     return buf.getvalue()
+
+
+def fixed_margins(fig, nrows: int, ncols: int, *, left: float, right: float, top: float, bottom: float,
+                  wgap: float = 0.0, hgap: float = 0.0) -> None:
+    """Place a figure's grid of subplots with margins and gaps given in inches.
+
+    The report sets its layout this way instead of with matplotlib's layout engines (``tight_layout``,
+    ``layout="constrained"``), which measure every label's extent at each draw: with them the report's
+    pictures took about a third more CPU time (bench/bench_report.py prints the cost per picture kind).
+    """
+    w, h = fig.get_size_inches()
+    aw = max((w - left - right - (ncols - 1) * wgap) / ncols, 1e-3)
+    ah = max((h - top - bottom - (nrows - 1) * hgap) / nrows, 1e-3)
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h,
+                        wspace=wgap / aw, hspace=hgap / ah)
 
 
 def _fmt(v) -> str:

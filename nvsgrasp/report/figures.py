@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from nvsgrasp.grasps import SETS, GraspSet
-from nvsgrasp.report.common import png
+from nvsgrasp.report.common import fixed_margins, png
 
 
 def _integer_histogram(ax, v: np.ndarray) -> None:
@@ -43,6 +43,8 @@ def histogram_grid_png(panels: Mapping[str, Sequence[int]], title: str, xlabel: 
     nrows = -(-n // ncols)
     fig = Figure(figsize=(3.4 * ncols + 0.6 if n > 1 else 5.0, 2.6 * nrows + 0.6))
     grid = fig.subplots(nrows, ncols, sharey=True, squeeze=False)
+    # inches: y label and ticks; x label and ticks; the title and a panel title; between panels
+    fixed_margins(fig, nrows, ncols, left=0.6, right=0.15, top=0.6, bottom=0.5, wgap=0.2, hgap=0.85)
     axes = grid.ravel()
     for ax in axes[n:]:
         ax.set_visible(False)
@@ -56,8 +58,7 @@ def histogram_grid_png(panels: Mapping[str, Sequence[int]], title: str, xlabel: 
         ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))  # gains are whole numbers
     for ax in grid[:, 0]:
         ax.set_ylabel("scenes")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fig.suptitle(title, fontsize=10, y=1 - 0.08 / fig.get_figheight(), va="top")
     return png(fig)
 
 
@@ -89,48 +90,67 @@ def render_check_png(
     and a 5th with ``seen``: the GT image with the pixels no real view observes in magenta. Depth
     rows share one colour scale over the depths present (a colour bar in metres; black = no depth).
 
+    The cells are one image (a mosaic, white between the cells) drawn in one axes, not one axes per
+    cell: the same picture at a fraction of matplotlib's cost.
+
     Args:
         rgb_pred, rgb_gt: (K, H, W, 3) uint8. depth_pred, depth_gt: (K, H, W) float32 m (0 = none).
         seen: optional (K, H, W) bool (nvsgrasp.splat.metrics.seen_mask).
         kinds: optional view kind per view (``real``, ``novel``), named in each column's title.
     """
+    import matplotlib
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
 
     k = len(view_ids)
     if k == 0:
         raise ValueError("render_check_png: needs at least one view")
-    rows = [rgb_pred, rgb_gt, depth_pred, depth_gt]
+    depths = np.concatenate([np.ravel(depth_gt), np.ravel(depth_pred)])
+    positive = depths[np.isfinite(depths) & (depths > 0)]
+    dmin, dmax = (float(positive.min()), float(positive.max())) if len(positive) else (0.0, 1.0)
+    dmax = max(dmax, dmin + 1e-3)
+    norm, cmap = Normalize(dmin, dmax), matplotlib.colormaps["viridis"]
+
+    def coloured(depth: np.ndarray) -> np.ndarray:
+        d = np.asarray(depth, np.float64)
+        rgb = (cmap(norm(np.where(d > 0, d, dmin)))[..., :3] * 255).round().astype(np.uint8)
+        rgb[~(d > 0)] = 0  # black = no depth
+        return rgb
+
+    rows = [np.asarray(rgb_pred, np.uint8), np.asarray(rgb_gt, np.uint8),
+            np.stack([coloured(d) for d in depth_pred]), np.stack([coloured(d) for d in depth_gt])]
     labels = ["render", "dataset", "depth render", "depth dataset"]
     if seen is not None:
         unseen = (~np.asarray(seen, bool)) & (np.asarray(depth_gt) > 0)
         rows.append(np.where(unseen[..., None], np.array([255, 0, 255], np.uint8), rgb_gt))
         labels.append("unseen (magenta)")
-    import matplotlib
-
-    fig = Figure(figsize=(2.6 * k + 0.6, 1.6 * len(rows)), layout="constrained")
-    axes = np.asarray(fig.subplots(len(rows), k, squeeze=False))
-    depths = np.concatenate([np.ravel(depth_gt), np.ravel(depth_pred)])
-    positive = depths[np.isfinite(depths) & (depths > 0)]
-    dmin, dmax = (float(positive.min()), float(positive.max())) if len(positive) else (0.0, 1.0)
-    dmax = max(dmax, dmin + 1e-3)
-    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="black")  # black = no depth
-    depth_im = None
+    h, w = rows[0].shape[1:3]
+    gap = max(2, w // 40)  # pixels between cells
+    mosaic = np.full((len(rows) * (h + gap) - gap, k * (w + gap) - gap, 3), 255, np.uint8)
+    for i, row in enumerate(rows):
+        for j in range(k):
+            mosaic[i * (h + gap):i * (h + gap) + h, j * (w + gap):j * (w + gap) + w] = row[j]
+    cell_w = 2.4  # inches
+    left, right, top, bottom = 0.3, 1.0, 0.3, 0.1
+    aw = cell_w * mosaic.shape[1] / w
+    ah = aw * mosaic.shape[0] / mosaic.shape[1]
+    fig = Figure(figsize=(left + aw + right, top + ah + bottom))
+    fw, fh = fig.get_size_inches()
+    ax = fig.add_axes((left / fw, bottom / fh, aw / fw, ah / fh))
+    ax.imshow(mosaic, aspect="auto")
+    ax.set_axis_off()
     for j, vid in enumerate(view_ids):
-        for i, img in enumerate(row[j] for row in rows):
-            ax = axes[i, j]
-            if img.ndim == 3:
-                ax.imshow(img)
-            else:
-                depth_im = ax.imshow(np.ma.masked_where(~(img > 0), img), cmap=cmap, vmin=dmin, vmax=dmax)
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if j == 0:
-                ax.set_ylabel(labels[i], fontsize=8)
-        axes[0, j].set_title(f"{kinds[j]} view {int(vid)}" if kinds is not None else f"view {int(vid)}", fontsize=8)
-    if depth_im is not None:
-        cb = fig.colorbar(depth_im, ax=axes[2:4, :].ravel().tolist(), shrink=0.9, pad=0.02)
-        cb.set_label("depth, m (black: none)", fontsize=8)
-        cb.ax.tick_params(labelsize=7)
+        ax.text(j * (w + gap) + w / 2, -gap, f"{kinds[j]} view {int(vid)}" if kinds is not None else f"view {int(vid)}",
+                ha="center", va="bottom", fontsize=8)
+    for i, label in enumerate(labels):
+        ax.text(-gap, i * (h + gap) + h / 2, label, rotation=90, ha="right", va="center", fontsize=8)
+    y0 = bottom + ah * (1 - (4 * (h + gap) - gap) / mosaic.shape[0])  # the depth rows' span, inches
+    y1 = bottom + ah * (1 - 2 * (h + gap) / mosaic.shape[0])
+    cax = fig.add_axes(((left + aw + 0.12) / fw, (y0 + 0.05 * (y1 - y0)) / fh, 0.12 / fw, 0.9 * (y1 - y0) / fh))
+    cb = fig.colorbar(ScalarMappable(norm, cmap), cax=cax)
+    cb.set_label("depth, m (black: none)", fontsize=8)
+    cb.ax.tick_params(labelsize=7)
     return png(fig)
 
 
@@ -304,23 +324,26 @@ def grasp_sets_png(rgb: np.ndarray, K: np.ndarray, T_scene_cam: np.ndarray, pane
     all_uv = np.concatenate([d[3].uv.reshape(-1, 2) for d in drawn])
     all_uv = all_uv[np.isfinite(all_uv).all(axis=1)]
     u0, u1, v0, v1 = _crop_box(all_uv, w, h)
-    panel_w = 4.4
-    fig = Figure(figsize=(panel_w * len(panels), panel_w * (v1 - v0) / (u1 - u0) + 1.15))
+    panel_w, gap = 4.4, 0.15
+    titles = [f"{p.label}\n{_panel_subtitle(p, cats, len(top))}" for p, cats, top, *_ in drawn]
+    # inches: the figure's title, the panels' titles (9 pt lines), the legend below
+    top_in = (0.3 if title else 0.05) + 0.16 * max(t.count("\n") + 1 for t in titles) + 0.08
+    bottom_in = 0.35
+    image_h = (panel_w - gap) * (v1 - v0) / (u1 - u0)
+    fig = Figure(figsize=(panel_w * len(panels), image_h + top_in + bottom_in))
     axes = np.atleast_1d(fig.subplots(1, len(panels), squeeze=False)[0])
+    fixed_margins(fig, 1, len(panels), left=gap / 2, right=gap / 2, top=top_in, bottom=bottom_in, wgap=gap)
     light = (0.55 * np.asarray(rgb, np.float64) + 0.45 * 255).astype(np.uint8)
     present = set()
-    for ax, (p, cats, top, proj, order, _) in zip(axes, drawn):
+    for ax, (p, cats, top, proj, order, _), text in zip(axes, drawn, titles):
         _draw_panel(ax, light, cats[top], proj, order)
         present.update(cats.tolist())
-        ax.set_title(f"{p.label}\n{_panel_subtitle(p, cats, len(top))}", fontsize=9)
+        ax.set_title(text, fontsize=9)
         ax.set_xlim(u0, u1)
         ax.set_ylim(v1, v0)
     shown = [c for c in reversed(CATEGORIES) if c != "fc_unchecked" or c in present]
     fig.legend(handles=[Patch(color=np.array(CATEGORY_COLORS[c]) / 255.0, label=CATEGORY_LABELS[c]) for c in shown],
                loc="lower center", ncol=len(shown), fontsize=9, frameon=False)
-    top_frac = 1.0
     if title:
-        fig.suptitle(title, fontsize=10, y=0.995)
-        top_frac = 1 - 0.3 / fig.get_figheight()
-    fig.tight_layout(rect=(0, 0.3 / fig.get_figheight(), 1, top_frac))
+        fig.suptitle(title, fontsize=10, y=1 - 0.05 / fig.get_figheight(), va="top")
     return png(fig)

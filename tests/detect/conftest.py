@@ -6,14 +6,8 @@ from __future__ import annotations
 import os
 
 import pytest
-import torch
 
 from nvsgrasp.detect import weights
-
-
-@pytest.fixture(scope="session", autouse=True)
-def _two_threads():
-    torch.set_num_threads(2)
 
 
 @pytest.fixture(scope="session")

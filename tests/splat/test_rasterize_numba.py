@@ -19,8 +19,6 @@ from nvsgrasp.splat.raster_types import Gaussians, RasterCamera
 from nvsgrasp.splat.rasterize import ALPHA_MAX, T_STOP, rasterize
 from nvsgrasp.splat.rasterize_numba import rasterize_numba
 
-torch.set_num_threads(2)
-
 pytestmark = pytest.mark.slow  # about a minute (tests/conftest.py hands it out early)
 
 NAMES = ["means", "log_scales", "quats", "opacity_logits", "colors"]
@@ -112,6 +110,7 @@ def test_deterministic_and_independent_of_the_thread_count():
     W, H = 96, 54
     params, T, K = random_scene(3000, W, H, True, torch.float32, seed=7, stack=True)
     results = []
+    before = torch.get_num_threads()
     try:
         for threads in (2, 1, 2):
             torch.set_num_threads(threads)
@@ -120,7 +119,7 @@ def test_deterministic_and_independent_of_the_thread_count():
             grads = torch.autograd.grad(image(out).square().sum(), params)
             results.append((image(out).detach(), grads))
     finally:
-        torch.set_num_threads(2)
+        torch.set_num_threads(before)
     for img, grads in results[1:]:
         assert torch.equal(img, results[0][0])
         for a, b in zip(grads, results[0][1]):

@@ -21,8 +21,6 @@ from nvsgrasp.splat.adam import Adam
 from nvsgrasp.splat.fit import iteration_shares
 from nvsgrasp.splat.strategy import SplaTAMStrategy, append_gaussians, densify_mask, remove_gaussians
 
-torch.set_num_threads(2)
-
 REAL = [126, 128, 130]
 HELD_OUT = [127, 129]
 

@@ -13,8 +13,6 @@ from nvsgrasp.splat._dense import rasterize_dense
 from nvsgrasp.splat.raster_types import Gaussians, RasterCamera
 from nvsgrasp.splat.rasterize import ALPHA_MAX, EPS2D, project_gaussians, rasterize
 
-torch.set_num_threads(2)
-
 
 @pytest.mark.parametrize("aniso,stack", CASES)
 @pytest.mark.parametrize("tile", [8, 4])
