@@ -188,7 +188,11 @@ def gripper_mesh(grasps: GraspSet, index: int = 0, color: Sequence[int] | None =
 
 
 def gripper_meshes(grasps: GraspSet, colors: np.ndarray | None = None, shape: GripperShape = DEFAULT_SHAPE) -> list:
-    """One ``trimesh.Trimesh`` per grasp, in the grasps' frame, each with one face colour.
+    """One ``trimesh.Trimesh`` per grasp, in the grasps' frame, each in one colour.
+
+    The colour is given per vertex, as glTF stores it: a .glb of these meshes has the same bytes as
+    with the colour per face, and trimesh's export skips converting faces' colours to vertices'
+    (2.5x faster for 500 grippers, docs/measurements.md, Report).
 
     Args:
         colors: (N, 4) uint8 RGBA per grasp (e.g. :func:`grasp_colors`); default light grey.
@@ -201,5 +205,5 @@ def gripper_meshes(grasps: GraspSet, colors: np.ndarray | None = None, shape: Gr
         raise ValueError(f"colors: expected shape ({n}, 4), got {cols.shape}")
     verts = gripper_vertices(grasps, shape)
     return [trimesh.Trimesh(vertices=verts[i], faces=GRIPPER_FACES, process=False,
-                            face_colors=np.tile(cols[i].astype(np.uint8), (len(GRIPPER_FACES), 1)))
+                            vertex_colors=np.tile(cols[i].astype(np.uint8), (len(verts[i]), 1)))
             for i in range(n)]

@@ -119,8 +119,8 @@ def grasp_scene(
         raise ValueError(f"fc: expected {len(grasps)} values (one per grasp), got {len(fc)}")
     scene = trimesh.Scene()
     for o in objects:
-        mesh = trimesh.Trimesh(vertices=np.asarray(o.vertices), faces=np.asarray(o.faces), process=False)
-        mesh.visual.face_colors = np.tile(np.array(OBJECT_COLOR, np.uint8), (len(mesh.faces), 1))
+        mesh = trimesh.Trimesh(vertices=np.asarray(o.vertices), faces=np.asarray(o.faces), process=False,
+                               vertex_colors=np.tile(np.array(OBJECT_COLOR, np.uint8), (len(o.vertices), 1)))
         name = f"object_{int(o.object_id)}"
         scene.add_geometry(mesh, node_name=name, geom_name=name, transform=np.asarray(o.pose, np.float64))
     if cloud_points is not None and len(cloud_points):

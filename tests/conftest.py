@@ -11,10 +11,10 @@ running torch with two threads on two cores otherwise spin-wait for each other's
 doubled the CPU time of tests/detect and tests/splat (docs/measurements.md, Flow and runners).
 
 One intra-op thread per test (torch, and numba's rasterizer, which takes torch's count): the suite
-runs one xdist worker per core, so a second thread in each only adds CPU time (a 4,096-point network
-pass took 0.47 CPU-s on one thread and 0.65 on two, docs/measurements.md, "The suite's CPU time").
-Tests of the threaded paths set their thread counts themselves (e.g.
-tests/splat/test_rasterize_numba.py, independent of the thread count)."""
+runs one xdist worker per core, so a second thread in each only adds CPU time (a 4,096-point
+network pass took 0.47 CPU-s on one thread and 0.65 on two: docs/measurements.md, "one torch
+thread per test under two xdist workers"). Tests of the threaded paths set their thread counts
+themselves (tests/splat/test_rasterize_numba.py, independent of the thread count)."""
 
 import os
 
