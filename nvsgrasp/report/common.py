@@ -94,7 +94,9 @@ def thumbnail_png(png: bytes, max_width: int = 800) -> bytes:
     if resized:
         img = img.resize((max_width, max(1, round(img.height * max_width / img.width))), Image.Resampling.LANCZOS)
     buf = io.BytesIO()
-    img.quantize(colors=256, method=Image.Quantize.FASTOCTREE).save(buf, format="PNG", optimize=True)
+    # PIL's default compression, not optimize=True: half the CPU time for 2.6 % more bytes
+    # (docs/measurements.md, Report, "the cost of drawing the report")
+    img.quantize(colors=256, method=Image.Quantize.FASTOCTREE).save(buf, format="PNG")
     out = buf.getvalue()
     return out if resized or len(out) < len(png) else png
 
