@@ -2,10 +2,11 @@
 (``nvsgrasp report``'s work: read the artifacts, tables, pictures, report.md and its UI copy), and
 how much of it each kind of picture takes.
 
-    .venv/bin/python -m bench.bench_report --artifacts ARTIFACTS [--repeats 3] [--against DIR]
+    .venv/bin/python -m bench.bench_report [--artifacts ARTIFACTS] [--repeats 3] [--against DIR]
 
-ARTIFACTS is the root of a finished run (e.g. ``nvsgrasp run --profile smoke --artifacts A``); its
-newest run's report is rebuilt in place, as ``nvsgrasp report`` does. ``--against DIR`` names a
+ARTIFACTS is the root of a finished run (default ``./artifacts``, where ``make demo`` writes; e.g.
+``nvsgrasp run --profile smoke --artifacts A``); its newest run's report is rebuilt in place, as
+``nvsgrasp report`` does. Without a finished run there, the bench says so and is skipped. ``--against DIR`` names a
 checkout of other code (e.g. ``git worktree add DIR main``): each round then rebuilds the report once
 with that code and once with this one, alternated in separate processes, so that both figures come
 from the same stretch of the machine's drifting speed.
@@ -65,13 +66,17 @@ def _one_process(cwd: Path, artifacts: str) -> dict[str, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--artifacts", required=True, help="root of a finished run")
+    ap.add_argument("--artifacts", default="./artifacts", help="root of a finished run (default: make demo's)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--against", type=Path, default=None, help="a checkout of other code, timed alternately")
     ap.add_argument("--once", action="store_true", help="(internal) one rebuild in this process, as JSON")
     args = ap.parse_args()
     if args.once:
         print(json.dumps(rebuild_once(args.artifacts)))
+        return
+    if not list(Path(args.artifacts).glob("runs/*/run.json")):
+        print(f"bench_report: skipped, {args.artifacts} holds no finished run (runs/<key>/run.json; "
+              "`make demo` writes one to ./artifacts, or pass --artifacts)")
         return
     print(describe())
     variants = {"this code": ROOT} if args.against is None else {f"{args.against}": args.against, "this code": ROOT}
