@@ -25,8 +25,8 @@ class Report:
 def png(fig) -> bytes:
     """The figure as PNG bytes at 100 dpi (no Software tag: the same figure gives the same bytes).
 
-    zlib level 3 instead of PIL's 6: on a smoke run's 15 pictures the encoding took 37 % of the CPU
-    time for 12 % more bytes (bench/bench_report.py; the figures are in docs/measurements.md).
+    zlib level 3 instead of PIL's 6: encoding a smoke run's 15 pictures took 0.47 instead of 1.27
+    CPU-s, for 12 % more bytes (docs/measurements.md, Report, "the cost of drawing the report").
     """
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100, metadata={"Software": None}, pil_kwargs={"compress_level": 3})
