@@ -15,14 +15,17 @@ These reproduce the exact semantics the Contact-GraspNet checkpoint was trained 
 All functions take and return torch tensors on the caller's device, except FPS, which runs in
 numpy on the CPU (a Python loop of numpy ops on 20 k points is ~10x faster than the same loop in
 torch, because torch's per-op overhead dominates at this size). On a CPU the ball query's walk is
-a compiled loop (numba) that gives the torch ops' indices and counts bit for bit (docs/detect.md).
+a compiled loop (numba, nvsgrasp/detect/ball_query_numba.py) that gives the torch ops' indices and
+counts bit for bit (docs/detect.md); where numba does not load, the torch ops run, as the splat
+falls back to the torch rasterizer.
 """
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
-from numba import njit
 
 __all__ = ["BallQuery", "ball_query", "farthest_point_sample", "knn_interpolate", "squared_distances"]
 
@@ -125,7 +128,7 @@ def ball_query(
         raise ValueError(f"self_loop needs at most as many centres as sources, got {m} > {n}")
     if order == "nearest":
         return _ball_query_nearest(src, centres, radii, k, self_loop, chunk)
-    compiled = src.device.type == "cpu" and src.dtype == centres.dtype == torch.float32
+    compiled = src.device.type == "cpu" and src.dtype == centres.dtype == torch.float32 and _kernel() is not None
     first = _first_in_ball_numba if compiled else _first_in_ball_torch
     idx, count = first(src, centres, radii, k, k + (1 if self_loop else 0), block)
     ar = torch.arange(m, device=src.device)
@@ -186,8 +189,18 @@ def _first_in_ball_torch(src, centres, radii, k: int, width: int, block: int) ->
     return idx, count
 
 
+@functools.cache
+def _kernel():
+    """The compiled walk (``ball_query_numba.first_in_ball``), or None where numba does not load."""
+    try:
+        from nvsgrasp.detect.ball_query_numba import first_in_ball
+    except Exception:  # noqa: BLE001 - a missing or binary-incompatible numba/llvmlite fails in several ways
+        return None
+    return first_in_ball
+
+
 def _first_in_ball_numba(src, centres, radii, k: int, width: int, block: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`_first_in_ball_torch` compiled for float32 CPU tensors (:func:`_first_in_ball_kernel`):
+    """:func:`_first_in_ball_torch` compiled for float32 CPU tensors (:func:`_kernel`):
     the same indices and counts, bit for bit (tests/detect/test_detect_cgn_ops.py), without the torch
     ops' per-op overhead (docs/detect.md)."""
     R, m = len(radii), centres.shape[0]
@@ -197,47 +210,8 @@ def _first_in_ball_numba(src, centres, radii, k: int, width: int, block: int) ->
     r2 = np.array([float(r) ** 2 for r in radii], np.float32)
     xyz = np.ascontiguousarray(src.detach().numpy().T, np.float32)
     c = np.ascontiguousarray(centres.detach().numpy(), np.float32)
-    _first_in_ball_kernel(xyz, c, r2, k, block, idx, count)
+    _kernel()(xyz, c, r2, k, block, idx, count)
     return torch.from_numpy(idx), torch.from_numpy(count)
-
-
-@njit(cache=True, error_model="numpy")
-def _first_in_ball_kernel(xyz, centres, r2, k, block, idx, count):  # pragma: no cover (compiled)
-    """Per centre, walk the sources ``xyz`` (3, N) in index order, ``block`` at a time: the squared
-    distance ``(dx² + dy²) + dz²`` in float32 (torch's order over xyz, no fused multiply-add), then per
-    radius still open the in-ball sources, the first ``k`` into ``idx`` (R, M, ≥ k) and all of them
-    counted in ``count`` (R, M); a radius closes after the block in which its count reached ``k``
-    and the centre's walk ends when every radius is closed, as in :func:`_first_in_ball_torch`."""
-    n, m, R = xyz.shape[1], centres.shape[0], r2.shape[0]
-    xs, ys, zs = xyz[0], xyz[1], xyz[2]
-    closed = np.zeros(R, np.bool_)
-    d2 = np.empty(block, np.float32)
-    for i in range(m):
-        cx, cy, cz = centres[i, 0], centres[i, 1], centres[i, 2]
-        closed[:] = False
-        n_closed = 0
-        for start in range(0, n, block):
-            stop = min(start + block, n)
-            for p in range(start, stop):
-                dx = xs[p] - cx
-                dy = ys[p] - cy
-                dz = zs[p] - cz
-                d2[p - start] = (dx * dx + dy * dy) + dz * dz
-            for j in range(R):
-                if closed[j]:
-                    continue
-                rj, c = r2[j], count[j, i]
-                for q in range(stop - start):
-                    if d2[q] < rj:
-                        if c < k:
-                            idx[j, i, c] = start + q
-                        c += 1
-                count[j, i] = c
-                if c >= k:
-                    closed[j] = True
-                    n_closed += 1
-            if n_closed == R:
-                break
 
 
 def _ball_query_nearest(src, centres, radii, k, self_loop, chunk) -> BallQuery:
