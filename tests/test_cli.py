@@ -231,6 +231,36 @@ def test_a_reader_that_went_away_ends_the_command_quietly(tmp_path, extra):
 
 
 # ---------------------------------------------------------------------------- run and sweep: the log file
+LOST_SIGTERM = """
+import os, signal, sys, time
+from flows.cli.console import stop_on_sigterm
+stop_on_sigterm(grace_s=1.0)
+
+class Finalized:
+    def __del__(self):  # the SIGTERM lands here, so the handler's KeyboardInterrupt is lost
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(1000):
+            pass
+
+Finalized()
+time.sleep(30)
+print("still running")
+"""
+
+
+def test_a_sigterm_whose_interrupt_is_lost_still_ends_the_command():
+    """A signal handler's exception raised inside a finalizer is printed and dropped ("Exception
+    ignored in"): a SIGTERM'd `nvsgrasp run` went on to finish its scene that way (in asyncio's
+    transport ``__del__``). The watchdog ends the process anyway, one grace period later, with
+    128 + SIGTERM."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, "-c", LOST_SIGTERM], capture_output=True, text=True, cwd=root, timeout=60,
+                       check=False)
+    assert "Exception ignored in" in r.stderr and "KeyboardInterrupt" in r.stderr, r.stderr  # the interrupt was lost
+    assert r.returncode == 143 and "still running" not in r.stdout, (r.returncode, r.stdout, r.stderr)
+    assert "nvsgrasp: terminated (SIGTERM)" in r.stderr.splitlines()[-1], r.stderr
+
+
 @pytest.mark.parametrize("verbose", [False, True], ids=["default", "verbose"])
 def test_prefect_lines_go_to_the_log_file_and_warnings_to_the_console_too(tmp_path, verbose):
     """`nvsgrasp run` without --verbose: a Prefect INFO line (and the project's) only in the log file,

@@ -173,11 +173,55 @@ def logs_to_file(path: str, verbose: bool = False) -> Callable[[], None]:
     return restore
 
 
-def stop_on_sigterm() -> None:
-    """SIGTERM unwinds like Ctrl-C (so a temporary Prefect server is stopped on the way out)."""
+#: How long a SIGTERM'd command may take to unwind before it ends at once (:func:`stop_on_sigterm`).
+SIGTERM_GRACE_S = 10.0
+_WATCHDOG: list = []  # the watchdog's socket pair, kept open (and installed once) for the process's life
+
+
+def stop_on_sigterm(grace_s: float = SIGTERM_GRACE_S) -> None:
+    """SIGTERM unwinds like Ctrl-C (so a temporary Prefect server is stopped on the way out), and the
+    process ends within ``grace_s`` seconds of it even when that unwinding never starts.
+
+    It may not: a Python signal handler's exception is raised wherever the main thread happens to be,
+    and is lost when that is a finalizer (``__del__``, e.g. asyncio's transports') or C code that
+    clears errors; and while a flow runs, the handler that runs is Prefect's own (its
+    ``TerminationSignal``), not this one. Both were seen: a SIGTERM'd ``nvsgrasp run`` went on to
+    finish its scene (docs/flow.md). So a watchdog thread also hears of every SIGTERM, through the
+    interpreter's wakeup file descriptor (written by its C-level handler whichever Python handler is
+    set), and ends the process with status 143 (128 + SIGTERM) once ``grace_s`` has passed. The
+    temporary server follows its parent on its own (flows.prefect_server's supervisor); artifacts
+    are written whole or not at all (storage), so nothing half-written stays behind."""
+    import os
     import signal
+    import socket
+    import threading
 
     def handler(signum, frame):
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, handler)
+    if _WATCHDOG:
+        return
+    reader, writer = socket.socketpair()
+    writer.setblocking(False)
+    try:
+        signal.set_wakeup_fd(writer.fileno(), warn_on_full_buffer=False)
+    except ValueError:  # not the main thread: no watchdog, the handler alone
+        reader.close()
+        writer.close()
+        return
+    _WATCHDOG.extend((reader, writer))
+
+    def watchdog() -> None:
+        while True:
+            got = reader.recv(64)
+            if not got:
+                return
+            if signal.SIGTERM in got:
+                break
+        time.sleep(grace_s)
+        os.write(2, f"nvsgrasp: terminated (SIGTERM); the command had not stopped {grace_s:g} s later, so it "
+                    "ends now\n".encode())
+        os._exit(128 + signal.SIGTERM)
+
+    threading.Thread(target=watchdog, name="nvsgrasp-sigterm-watchdog", daemon=True).start()
