@@ -230,7 +230,7 @@ def test_a_reader_that_went_away_ends_the_command_quietly(tmp_path, extra):
     assert (r.returncode, r.stderr) == (141, "")
 
 
-# ---------------------------------------------------------------------------- run and sweep: the log file
+# ---------------------------------------------------------------------------- run and sweep: SIGTERM
 LOST_SIGTERM = """
 import os, signal, sys, time
 from flows.cli.console import stop_on_sigterm
@@ -261,6 +261,7 @@ def test_a_sigterm_whose_interrupt_is_lost_still_ends_the_command():
     assert "nvsgrasp: terminated (SIGTERM)" in r.stderr.splitlines()[-1], r.stderr
 
 
+# ---------------------------------------------------------------------------- run and sweep: the log file
 @pytest.mark.parametrize("verbose", [False, True], ids=["default", "verbose"])
 def test_prefect_lines_go_to_the_log_file_and_warnings_to_the_console_too(tmp_path, verbose):
     """`nvsgrasp run` without --verbose: a Prefect INFO line (and the project's) only in the log file,
