@@ -39,11 +39,12 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         "splat": {"fit": {"iterations": 75, "init_stride": 1, "mapping": "joint", "lr_scale": 4.0,
                           "lr_opacity_logits": 0.2, "lr_log_scales": 0.02, "weight_depth": 3.0}},
     },
-    # Small images, few iterations, the pretrained detector: seconds per scene, and still FC grasps
-    # and covered objects in every scene, branch and set (tested; the figures are in docs/flow.md).
+    # Small images, few iterations, 2 novel views, the pretrained detector: seconds per scene (7
+    # network passes), and still FC grasps and covered objects in every scene, branch and set
+    # (tested; the figures are in docs/flow.md).
     "smoke": {
         "dataset": {"synthetic_scenes": 2, "synthetic_width": 160, "synthetic_height": 90},
-        "views": {"num_novel": 4},
+        "views": {"num_novel": 2},
         "splat": {"fit": {"iterations": 20, "init_stride": 2, "mapping": "joint", "lr_scale": 4.0}},
         "detect": {"num_points": 4096, "max_grasps_per_view": 200},
         "run": {"readings": False},

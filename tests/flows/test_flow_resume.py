@@ -84,10 +84,11 @@ def test_base_run_outputs(base, smoke_dataset):
             assert art["path"] == str(root / "scenes" / sid / stage / art["key"])
         refs = {st: store.ref(st, sid, a["key"]) for st, a in entry["artifacts"].items()}
         views = codecs.read_views(store, refs["views"])
-        assert (views["kind"] == "real").sum() == 3 and (views["kind"] == "novel").sum() == 4
+        vc, ds = build_config("smoke").views, build_config("smoke").dataset
+        assert (views["kind"] == "real").sum() == vc.num_real and (views["kind"] == "novel").sum() == vc.num_novel
         r = codecs.read_render(store, refs["render"])
-        ds = build_config("smoke").dataset
-        assert r["rgb"].shape == (7, ds.synthetic_height, ds.synthetic_width, 3) and r["rgb"].dtype == np.uint8
+        n_views = vc.num_real + vc.num_novel
+        assert r["rgb"].shape == (n_views, ds.synthetic_height, ds.synthetic_width, 3) and r["rgb"].dtype == np.uint8
         np.testing.assert_array_equal(r["view_ids"], views["view_id"].to_numpy())
         grasps = codecs.read_grasps(store, refs["detect"])
         # dataset-nearest novel views have dataset images: detected on renders (novel) and on the images (oracle)
@@ -140,7 +141,8 @@ def test_b_killed_run_resumes(base, prefect_api, smoke_dataset, tmp_path):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 180
-        while not list(root.glob("scenes/*/splat/*/manifest.json")):
+        # a finished splat artifact: its folder renamed from the writer's .tmp-<key>-... onto <key>
+        while not [m for m in root.glob("scenes/*/splat/*/manifest.json") if not m.parent.name.startswith(".")]:
             assert proc.poll() is None, "the flow process ended before any splat artifact appeared"
             assert time.monotonic() < deadline, "no splat artifact within 180 s"
             time.sleep(0.05)

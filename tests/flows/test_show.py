@@ -18,6 +18,7 @@ import trimesh
 from PIL import Image
 
 from nvsgrasp import report as rp
+from nvsgrasp.config import build_config
 from nvsgrasp.gripper import CATEGORY_COLORS, grasp_colors
 from nvsgrasp.postprocess import BRANCHES as POST_BRANCHES
 from storage import ArtifactStore, codecs
@@ -222,7 +223,8 @@ def test_the_report_reads_no_dataset_image(run, tmp_path):
     sc = codecs.read_loaded_scene(store, refs["load"])
     r = codecs.read_render(store, refs["render"])
     check, real = rp.shown_views(codecs.read_views(store, refs["views"]))
-    assert len(check) == rp.CHECK_VIEWS and len(real) == 3
+    views = build_config("smoke").views  # check views: the first CHECK_VIEWS novel views with a dataset image
+    assert len(check) == min(rp.CHECK_VIEWS, views.num_novel) and len(real) == views.num_real
     assert sorted(r["gt_view_ids"].tolist()) == sorted(set(check + real))
     for k, v in enumerate(r["gt_view_ids"]):  # the stored images are the dataset's, exactly
         np.testing.assert_array_equal(r["gt_rgb"][k], sc.rgb(int(v)))
