@@ -24,6 +24,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 import open3d as o3d
@@ -225,78 +226,111 @@ def render_views(
     """Render a :class:`PreparedScene` from V cameras (arguments as :func:`render_scene_views`)."""
     K, T = _check_view_inputs(K, width, height, T_table_cam)
     width, height = int(width), int(height)
-    has_objects = len(prep.faces) > 0
-    ext, texture = prep.table_half_extent_m, prep.table_texture
     light = np.asarray(light_dir_table, dtype=np.float64)
     light = (light / np.linalg.norm(light)).astype(np.float32)
-    amb = np.float32(ambient)
     d_cam = pixel_rays_cam(K, width, height).reshape(-1, 3)  # (HW, 3), z = 1
     inv_len = (1.0 / np.linalg.norm(d_cam, axis=1)).astype(np.float32)  # rotation keeps ray lengths
-    d_cam = d_cam.astype(np.float32)
-    HW = len(d_cam)
-    V = len(T)
-    rgb = np.zeros((V * HW, 3), dtype=np.uint8)
-    depth = np.zeros(V * HW, dtype=np.float32)
-    label = np.zeros(V * HW, dtype=np.int32)
-    inc = np.zeros(V * HW, dtype=np.float32)
+    rays = _Rays(d_cam.astype(np.float32), inv_len, light, np.float32(ambient))
+    HW, V = len(d_cam), len(T)
+    out = _Images(np.zeros((V * HW, 3), dtype=np.uint8), np.zeros(V * HW, dtype=np.float32),
+                  np.zeros(V * HW, dtype=np.int32), np.zeros(V * HW, dtype=np.float32))
     per_cast = max(1, MAX_RAYS_PER_CAST // HW)
     for v0 in range(0, V, per_cast):
-        Tc = T[v0 : v0 + per_cast]
-        n = len(Tc)
-        rays = np.empty((n, HW, 6), dtype=np.float32)
-        rays[..., :3] = Tc[:, None, :3, 3]
-        rays[..., 3:] = np.matmul(d_cam[None], np.transpose(Tc[:, :3, :3], (0, 2, 1)).astype(np.float32))
-        rays = rays.reshape(-1, 6)
-        dirs = rays[:, 3:]  # (n HW, 3) table frame
-        if has_objects:
-            hit = prep.scene.cast_rays(o3d.core.Tensor(rays))
-            t_obj = hit["t_hit"].numpy().reshape(-1)  # inf where nothing is hit
-        else:
-            t_obj = np.full(n * HW, np.inf, dtype=np.float32)
-        if texture is not None:
-            # The table plane z = 0, intersected analytically: t = -o_z / d_z for rays going down.
-            oz = np.repeat(Tc[:, 2, 3].astype(np.float32), HW)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t_tab = -oz / dirs[:, 2]
-            on_tab = (dirs[:, 2] < 0) & (t_tab < t_obj)
-            sel = np.flatnonzero(on_tab)
-            view = sel // HW
-            xy = Tc[view, :2, 3] + t_tab[sel, None].astype(np.float64) * dirs[sel, :2]
-            inside = (np.abs(xy) <= ext).all(axis=1)
-            sel, xy = sel[inside], xy[inside]
-            on_tab[:] = False
-            on_tab[sel] = True
-            shade = amb + (1 - amb) * max(float(light[2]), 0.0)
-            out = v0 * HW + sel
-            rgb[out] = _to_u8(_sample(texture, xy, ext) * shade)
-            depth[out] = t_tab[sel]
-            inc[out] = dirs[sel, 2] * -inv_len[sel % HW]  # the table's normal is +z
-            sel = np.flatnonzero(np.isfinite(t_obj) & ~on_tab)
-        else:
-            sel = np.flatnonzero(np.isfinite(t_obj))
-        if not len(sel):
-            continue
-        g = hit["geometry_ids"].numpy().reshape(-1)[sel].astype(np.int64)
-        fidx = prep.offsets[g] + hit["primitive_ids"].numpy().reshape(-1)[sel].astype(np.int64)
-        uv = hit["primitive_uvs"].numpy().reshape(-1, 2)[sel]
-        # Barycentric interpolation: open3d's hit point is (1 - u - v) p0 + u p1 + v p2.
-        tri = prep.faces[fidx]
-        C = prep.albedo
-        u_, v_ = uv[:, 0:1], uv[:, 1:2]
-        albedo = C[tri[:, 0]] * (1.0 - u_ - v_) + C[tri[:, 1]] * u_ + C[tri[:, 2]] * v_
-        nrm = prep.face_normal[fidx]
-        cos_view = np.einsum("pc,pc->p", nrm, dirs[sel]) * inv_len[sel % HW]
-        # Face the camera (meshes that are open or wound inconsistently still shade sensibly).
-        lit = (nrm @ light) * np.where(cos_view > 0, np.float32(-1), np.float32(1))
-        shade = amb + (1 - amb) * np.clip(lit, 0.0, None)
-        out = v0 * HW + sel
-        rgb[out] = _to_u8(albedo * shade[:, None])
-        # The ray direction has camera-frame z = 1, so the ray parameter is the depth z itself.
-        depth[out] = t_obj[sel]
-        label[out] = prep.face_label[fidx]
-        inc[out] = np.abs(cos_view)
+        _render_batch(prep, T[v0 : v0 + per_cast], rays, out, v0 * HW)
     shape = (V, height, width)
-    return RenderResult(rgb.reshape(*shape, 3), depth.reshape(shape), label.reshape(shape), inc.reshape(shape))
+    return RenderResult(out.rgb.reshape(*shape, 3), out.depth.reshape(shape), out.label.reshape(shape),
+                        out.inc.reshape(shape))
+
+
+class _Rays(NamedTuple):
+    """What every batch of :func:`render_views` shares: the camera-frame rays and the light."""
+
+    d_cam: np.ndarray  # (HW, 3) float32 pixel rays, camera-frame z = 1
+    inv_len: np.ndarray  # (HW,) float32 1 / |ray|
+    light: np.ndarray  # (3,) float32 unit direction towards the light, table frame
+    ambient: np.float32
+
+
+class _Images(NamedTuple):
+    """:func:`render_views`' flat output buffers (V HW pixels), written batch by batch."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    label: np.ndarray
+    inc: np.ndarray
+
+
+def _render_batch(prep: PreparedScene, Tc: np.ndarray, rays: _Rays, out: _Images, base: int) -> None:
+    """Cast and shade the pixels of the cameras ``Tc`` (n, 4, 4) into ``out`` from pixel ``base`` on."""
+    HW = len(rays.d_cam)
+    n = len(Tc)
+    r = np.empty((n, HW, 6), dtype=np.float32)
+    r[..., :3] = Tc[:, None, :3, 3]
+    r[..., 3:] = np.matmul(rays.d_cam[None], np.transpose(Tc[:, :3, :3], (0, 2, 1)).astype(np.float32))
+    r = r.reshape(-1, 6)
+    dirs = r[:, 3:]  # (n HW, 3) table frame
+    hit = None
+    if len(prep.faces) > 0:
+        hit = prep.scene.cast_rays(o3d.core.Tensor(r))
+        t_obj = hit["t_hit"].numpy().reshape(-1)  # inf where nothing is hit
+    else:
+        t_obj = np.full(n * HW, np.inf, dtype=np.float32)
+    if prep.table_texture is not None:
+        on_tab = _shade_table(prep, Tc, dirs, t_obj, rays, out, base)
+        sel = np.flatnonzero(np.isfinite(t_obj) & ~on_tab)
+    else:
+        sel = np.flatnonzero(np.isfinite(t_obj))
+    if len(sel):
+        _shade_objects(prep, hit, sel, dirs, t_obj, rays, out, base)
+
+
+def _shade_table(prep: PreparedScene, Tc: np.ndarray, dirs: np.ndarray, t_obj: np.ndarray, rays: _Rays,
+                 out: _Images, base: int) -> np.ndarray:
+    """Shade the rays that reach the textured table before any object; returns their mask (n HW,)."""
+    HW, ext, amb = len(rays.d_cam), prep.table_half_extent_m, rays.ambient
+    # The table plane z = 0, intersected analytically: t = -o_z / d_z for rays going down.
+    oz = np.repeat(Tc[:, 2, 3].astype(np.float32), HW)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_tab = -oz / dirs[:, 2]
+    on_tab = (dirs[:, 2] < 0) & (t_tab < t_obj)
+    sel = np.flatnonzero(on_tab)
+    view = sel // HW
+    xy = Tc[view, :2, 3] + t_tab[sel, None].astype(np.float64) * dirs[sel, :2]
+    inside = (np.abs(xy) <= ext).all(axis=1)
+    sel, xy = sel[inside], xy[inside]
+    on_tab[:] = False
+    on_tab[sel] = True
+    shade = amb + (1 - amb) * max(float(rays.light[2]), 0.0)
+    px = base + sel
+    out.rgb[px] = _to_u8(_sample(prep.table_texture, xy, ext) * shade)
+    out.depth[px] = t_tab[sel]
+    out.inc[px] = dirs[sel, 2] * -rays.inv_len[sel % HW]  # the table's normal is +z
+    return on_tab
+
+
+def _shade_objects(prep: PreparedScene, hit: dict, sel: np.ndarray, dirs: np.ndarray, t_obj: np.ndarray,
+                   rays: _Rays, out: _Images, base: int) -> None:
+    """Shade the rays ``sel`` that hit an object first (open3d's ``cast_rays`` answer ``hit``)."""
+    HW, amb = len(rays.d_cam), rays.ambient
+    g = hit["geometry_ids"].numpy().reshape(-1)[sel].astype(np.int64)
+    fidx = prep.offsets[g] + hit["primitive_ids"].numpy().reshape(-1)[sel].astype(np.int64)
+    uv = hit["primitive_uvs"].numpy().reshape(-1, 2)[sel]
+    # Barycentric interpolation: open3d's hit point is (1 - u - v) p0 + u p1 + v p2.
+    tri = prep.faces[fidx]
+    C = prep.albedo
+    u_, v_ = uv[:, 0:1], uv[:, 1:2]
+    albedo = C[tri[:, 0]] * (1.0 - u_ - v_) + C[tri[:, 1]] * u_ + C[tri[:, 2]] * v_
+    nrm = prep.face_normal[fidx]
+    cos_view = np.einsum("pc,pc->p", nrm, dirs[sel]) * rays.inv_len[sel % HW]
+    # Face the camera (meshes that are open or wound inconsistently still shade sensibly).
+    lit = (nrm @ rays.light) * np.where(cos_view > 0, np.float32(-1), np.float32(1))
+    shade = amb + (1 - amb) * np.clip(lit, 0.0, None)
+    px = base + sel
+    out.rgb[px] = _to_u8(albedo * shade[:, None])
+    # The ray direction has camera-frame z = 1, so the ray parameter is the depth z itself.
+    out.depth[px] = t_obj[sel]
+    out.label[px] = prep.face_label[fidx]
+    out.inc[px] = np.abs(cos_view)
 
 
 def _vertex_albedo(mesh: trimesh.Trimesh) -> np.ndarray:
