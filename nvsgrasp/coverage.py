@@ -15,12 +15,14 @@ Pure numpy; no file paths, no orchestration.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from nvsgrasp.config import ViewsConfig
 from nvsgrasp.geometry import backproject, transform_points
+
+if TYPE_CHECKING:  # annotations only (as in nvsgrasp.views)
+    from nvsgrasp.config import ViewsConfig
 
 __all__ = ["CoverageChoice", "DepthRenderer", "choose_coverage", "surface_voxels", "voxel_ids"]
 

@@ -34,12 +34,16 @@ The result is the views table of docs/formats.md: ``view_id`` (int64), ``kind`` 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import pandas as pd
 
-from nvsgrasp.config import ViewsConfig
 from nvsgrasp.coverage import CoverageChoice, DepthRenderer, choose_coverage
 from nvsgrasp.geometry import look_at
+
+if TYPE_CHECKING:  # annotations only: storage's codecs import this module's columns without pydantic's models
+    from nvsgrasp.config import ViewsConfig
 
 VIEW_COLUMNS = ["view_id", "kind", "pose", "has_gt", "source"]
 

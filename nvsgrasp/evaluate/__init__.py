@@ -23,11 +23,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 
-from nvsgrasp.config import EvaluateConfig
 from nvsgrasp.evaluate import graspnetapi
 from nvsgrasp.evaluate.assign import assign_owners
 from nvsgrasp.evaluate.collision import CollisionResult, gripper_boxes, gripper_collision, obb_overlaps_aabb
@@ -37,6 +37,9 @@ from nvsgrasp.evaluate.force_closure import FCResult, contact_angles, force_clos
 from nvsgrasp.evaluate.scene import MeshIndex, SceneMesh, scene_meshes
 from nvsgrasp.geometry import is_rotation
 from nvsgrasp.grasps import SETS, GraspSet, sets_for
+
+if TYPE_CHECKING:  # annotations only: storage's codecs import the summary columns without pydantic's models
+    from nvsgrasp.config import EvaluateConfig
 
 __all__ = [
     "SUMMARY_COLUMNS",

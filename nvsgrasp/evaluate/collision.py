@@ -27,11 +27,14 @@ a grasp's remaining triples are skipped once it collides.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from nvsgrasp.config import EvaluateConfig
 from nvsgrasp.evaluate.scene import MeshIndex
+
+if TYPE_CHECKING:  # annotations only (as in nvsgrasp.views)
+    from nvsgrasp.config import EvaluateConfig
 
 __all__ = ["CollisionResult", "gripper_boxes", "gripper_collision", "obb_overlaps_aabb"]
 

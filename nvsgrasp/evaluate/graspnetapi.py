@@ -41,16 +41,19 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 
-from nvsgrasp.config import EvaluateConfig
 from nvsgrasp.evaluate.contacts import JawContacts, contact_columns
 from nvsgrasp.evaluate.force_closure import force_closure
 from nvsgrasp.evaluate.scene import MeshIndex, SceneMesh
 from nvsgrasp.geometry import transform_points
 from nvsgrasp.grasps import GraspSet
+
+if TYPE_CHECKING:  # annotations only (as in nvsgrasp.views)
+    from nvsgrasp.config import EvaluateConfig
 
 __all__ = [
     "PointCollision",
