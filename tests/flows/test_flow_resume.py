@@ -84,7 +84,8 @@ def test_base_run_outputs(base, smoke_dataset):
             assert art["path"] == str(root / "scenes" / sid / stage / art["key"])
         refs = {st: store.ref(st, sid, a["key"]) for st, a in entry["artifacts"].items()}
         views = codecs.read_views(store, refs["views"])
-        vc, ds = build_config("smoke").views, build_config("smoke").dataset
+        smoke = build_config("smoke")
+        vc, ds = smoke.views, smoke.dataset
         assert (views["kind"] == "real").sum() == vc.num_real and (views["kind"] == "novel").sum() == vc.num_novel
         r = codecs.read_render(store, refs["render"])
         n_views = vc.num_real + vc.num_novel
