@@ -142,8 +142,8 @@ def test_b_killed_run_resumes(base, prefect_api, smoke_dataset, tmp_path):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 180
-        # a finished splat artifact: its folder renamed from the writer's .tmp-<key>-... onto <key>
-        while not [m for m in root.glob("scenes/*/splat/*/manifest.json") if not m.parent.name.startswith(".")]:
+        # a finished splat artifact (the store's listing skips a writer's .tmp-<key>-... folder)
+        while not any(True for _ in ArtifactStore(root).iter_artifacts(stage="splat")):
             assert proc.poll() is None, "the flow process ended before any splat artifact appeared"
             assert time.monotonic() < deadline, "no splat artifact within 180 s"
             time.sleep(0.05)
